@@ -1,0 +1,132 @@
+"""Host-side rendering of batched env states with MuJoCo's own renderer.
+
+This is NOT a jittable module: it runs between compiled epochs (thesis §6.3, "we only collect this information
+once every epoch"). One call copies the whole batch of MJX states to the host once, then for each env writes
+its state into an `MjData` (`DeclutterEnv.write_mujoco`), runs `mj_forward` and renders from the scene camera
+with the robot's geom group hidden. Hiding the arm stands for the thesis's "the arm moves away after each
+rollout to obtain a view of the table" (§5.1) without moving it.
+
+Ground-truth visibility comes from the segmentation render: the number of pixels each object shows. An object
+is *visible* when it shows at least `min_pixels` pixels. The default, 10 pixels at 240×320, is about a quarter
+of the unoccluded image of the smallest object the presets place; it is scaled with the image area so that a
+larger render does not change which objects count as visible.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import jax
+import mujoco
+import numpy as np
+
+ROBOT_GROUP = 1  # geom group of the arm and gripper (docs/design.md, scene conventions)
+_REF_AREA = 240 * 320
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    height: int = 240  # image rows
+    width: int = 320  # image columns
+    camera: str = "scene_cam"  # the static camera opposite the arm, pitched 45°
+    hide_robot: bool = True  # hide geom group ROBOT_GROUP (the arm "moves away" for the view)
+    min_pixels: float = 10.0  # pixels an object must show at 240x320 to count as visible (scaled by area)
+
+    def validate(self):
+        if self.height < 8 or self.width < 8:
+            raise ValueError(f"render size must be at least 8x8, got {self.height}x{self.width}")
+
+
+class BatchRenderer:
+    """Renders RGB and per-object segmentation for a batch of env states.
+
+    NOT a jittable class: it owns an OpenGL context and a private copy of the env's MjModel.
+    """
+
+    def __init__(self, env, cfg: RenderConfig = RenderConfig()):
+        cfg.validate()
+        self.env, self.cfg = env, cfg
+        # A private model: write_mujoco may set per-env sizes and colours, which must not leak into env.mj_model.
+        self.model = copy.copy(env.mj_model)
+        glob = self.model.vis.global_
+        glob.offwidth, glob.offheight = max(glob.offwidth, cfg.width), max(glob.offheight, cfg.height)
+        self.data = mujoco.MjData(self.model)
+        cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, cfg.camera)
+        if cam < 0:
+            raise ValueError(f"scene has no camera named {cfg.camera!r}")
+        self.camera = cam
+        self.option = mujoco.MjvOption()
+        if cfg.hide_robot:
+            self.option.geomgroup[ROBOT_GROUP] = 0
+        self.n_objects = int(env.n_objects)
+        self.geom_to_object = self._geom_to_object()
+        self._renderer = mujoco.Renderer(self.model, cfg.height, cfg.width)
+        self.min_pixels = cfg.min_pixels * cfg.height * cfg.width / _REF_AREA
+
+    def _geom_to_object(self) -> np.ndarray:
+        """Lookup from geom id to object index (obj{i} bodies), -1 for everything else."""
+        lut = np.full(self.model.ngeom + 1, -1, np.int32)  # last slot: background (-1 ids)
+        for i in range(self.n_objects):
+            body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"obj{i}")
+            if body < 0:
+                raise ValueError(f"scene has no body obj{i}")
+            lut[:-1][self.model.geom_bodyid == body] = i
+        return lut
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _states_on_host(self, states):
+        host = jax.device_get(states)
+        n = int(np.shape(host.done)[0]) if np.ndim(host.done) else 0
+        return host, n
+
+    def render(self, states, segmentation: bool = True):
+        """Renders a batch of env states.
+
+        Returns (rgb, seg): rgb is uint8 (N, H, W, 3); seg is int32 (N, H, W) holding the object index shown at
+        each pixel, or -1 for table, floor and background (None when segmentation=False). An unbatched state
+        renders as a batch of one.
+        """
+        host, n = self._states_on_host(states)
+        if n == 0:
+            host = jax.tree.map(lambda x: np.asarray(x)[None], host)
+            n = 1
+        h, w = self.cfg.height, self.cfg.width
+        rgb = np.empty((n, h, w, 3), np.uint8)
+        seg = np.empty((n, h, w), np.int32) if segmentation else None
+        r = self._renderer
+        for i in range(n):
+            state_i = jax.tree.map(lambda x: x[i], host)
+            self.env.write_mujoco(state_i, self.model, self.data)
+            mujoco.mj_forward(self.model, self.data)
+            r.update_scene(self.data, camera=self.camera, scene_option=self.option)
+            rgb[i] = r.render()
+            if segmentation:
+                r.enable_segmentation_rendering()
+                r.update_scene(self.data, camera=self.camera, scene_option=self.option)
+                ids = r.render()
+                r.disable_segmentation_rendering()
+                geom = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
+                seg[i] = self.geom_to_object[geom]
+        return rgb, seg
+
+    def visible_pixels(self, seg: np.ndarray) -> np.ndarray:
+        """Pixels each object shows: int (N, n_objects)."""
+        seg = np.asarray(seg).reshape(seg.shape[0], -1)
+        counts = np.zeros((seg.shape[0], self.n_objects + 1), np.int64)
+        for i in range(seg.shape[0]):
+            counts[i] = np.bincount(seg[i] + 1, minlength=self.n_objects + 1)[: self.n_objects + 1]
+        return counts[:, 1:]
+
+    def visible_objects(self, seg: np.ndarray) -> np.ndarray:
+        """Number of objects showing at least `min_pixels` pixels: int (N,)."""
+        return (self.visible_pixels(seg) >= self.min_pixels).sum(axis=1)
