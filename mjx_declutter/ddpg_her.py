@@ -1,0 +1,318 @@
+"""DDPG + HER (+ NoisyNet) as one compiled training epoch (thesis §6.2.1, §6.2.3, §6.2.4, Algorithms 1–3).
+
+``make_train(env, cfg)`` returns a ``Trainer`` of three jitted functions:
+
+    init(key) -> TrainingState
+    epoch(ts) -> (ts, metrics)   # n_cycles × [roll out all envs → store → n_batches updates → target update]
+    evaluate(ts) -> metrics      # deterministic test rollouts: success rate and mean return
+
+Everything inside an epoch is ``lax.scan``; the host only runs between epochs. Defaults mirror the
+reference DDPG+HER of Andrychowicz et al. (2017) (baselines ``her``).
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+from typing import Any, Callable, Literal, NamedTuple, Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from mjx_declutter import noisy, replay
+from mjx_declutter.networks import Actor, Critic, Normaliser
+
+Noise = Literal["gaussian", "noisy-independent", "noisy-factorised", "none"]
+TargetClip = Literal["auto", "negative", "off"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Learner hyper-parameters; train.py builds the CLI from these fields."""
+    epochs: int = 50  # training epochs; each is n_cycles × (one episode in every env, then n_batches updates)
+    seed: int = 0  # seed of network init, exploration, env resets and replay sampling
+    num_envs: int = 64  # parallel environments; every cycle rolls out one episode in each
+    n_cycles: int = 50  # rollout/update cycles per epoch
+    n_batches: int = 40  # optimisation steps per cycle
+    batch_size: int = 256  # transitions per optimisation step
+    buffer_size: int = 1_000_000  # replay capacity in transitions (whole episodes, a multiple of num_envs)
+    layers: int = 3  # hidden layers of actor and critic
+    hidden: int = 256  # units per hidden layer
+    lr_actor: float = 1e-3  # Adam learning rate of the actor
+    lr_critic: float = 1e-3  # Adam learning rate of the critic
+    polyak: float = 0.95  # target ← polyak·target + (1 − polyak)·online, once per cycle
+    gamma: Optional[float] = None  # discount; none: 1 − 1/T
+    target_clip: TargetClip = "auto"  # critic target clip: negative=[−1/(1−γ), 0], off, auto=negative for reach/push
+    action_l2: float = 1.0  # weight of the mean (action/max_u)² penalty in the actor loss
+    max_u: float = 1.0  # actor output scale; the env receives action/max_u in [−1, 1]
+    noise: Noise = "gaussian"  # exploration: Gaussian+random actions, NoisyNet layers (independent/factorised), none
+    noisy_critic: bool = False  # also use NoisyNet layers in the critic (noisy-* only)
+    noise_eps: float = 0.2  # std of Gaussian action noise, times max_u (gaussian only)
+    random_eps: float = 0.3  # probability of a uniformly random action (gaussian only)
+    her: replay.Strategy = "future"  # HER goal relabelling strategy
+    replay_k: int = 4  # relabelled : original goals; a fraction 1 − 1/(1+k) is relabelled
+    norm_eps: float = 0.01  # minimum std of the obs/goal normaliser
+    norm_clip: float = 5.0  # normalised inputs are clipped to ±norm_clip
+    clip_obs: float = 200.0  # raw obs and goals are clipped to ±clip_obs before normalising
+    n_test: int = 0  # deterministic test rollouts per evaluation; 0: num_envs
+
+    def validate(self) -> "TrainConfig":
+        """Raise ValueError with a one-line message for values the learner cannot use."""
+        positive = ("epochs", "num_envs", "n_cycles", "n_batches", "batch_size", "buffer_size", "layers",
+                    "hidden", "lr_actor", "lr_critic", "max_u", "norm_eps", "norm_clip", "clip_obs")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("n_test", "replay_k", "action_l2", "noise_eps", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.polyak < 1.0:
+            raise ValueError(f"polyak must be in [0, 1), got {self.polyak}")
+        if self.gamma is not None and not 0.0 < self.gamma < 1.0:
+            raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
+        if not 0.0 <= self.random_eps <= 1.0:
+            raise ValueError(f"random_eps must be in [0, 1], got {self.random_eps}")
+        if self.noisy_critic and not self.noise.startswith("noisy-"):
+            raise ValueError("noisy_critic needs --noise noisy-independent or noisy-factorised")
+        return self
+
+
+@flax.struct.dataclass
+class TrainingState:
+    actor_params: Any
+    critic_params: Any
+    target_actor_params: Any
+    target_critic_params: Any
+    actor_opt_state: Any
+    critic_opt_state: Any
+    obs_norm: Normaliser
+    goal_norm: Normaliser
+    replay: replay.ReplayState
+    key: jax.Array        # env resets, exploration and evaluation
+    noise_key: jax.Array  # NoisyNet ε: advanced after every optimisation step, fixed while acting (§6.2.3)
+    env_steps: jax.Array
+    updates: jax.Array
+    epoch: jax.Array
+
+
+class Trainer(NamedTuple):
+    init: Callable[[jax.Array], TrainingState]
+    epoch: Callable[[TrainingState], tuple[TrainingState, dict]]
+    evaluate: Callable[[TrainingState], dict]
+    trace_counts: collections.Counter  # Python-side traces per function, for tests
+    capacity: int  # replay capacity in episodes
+
+
+def _wmean(x: jax.Array, w: jax.Array) -> jax.Array:
+    return jnp.sum(w * x) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def make_losses(pi: Callable, q: Callable, gamma: float, clip_range: tuple[float, float],
+                action_l2: float, max_u: float):
+    """DDPG losses (Lillicrap et al. 2016, eqs. 4–6; thesis Algorithm 1, steps 5–7) over weighted batches.
+
+    ``pi(params, noise, og)`` and ``q(params, noise, og, u)`` apply the networks; a batch holds ``og``,
+    ``og2`` (normalised obs ‖ goal at t and t+1), ``u``, ``r`` and the weights ``w``; ``noise`` holds the
+    ε of each network for this update.
+    """
+    def critic_loss(critic_params, target_actor_params, target_critic_params, batch, noise):
+        u2 = pi(target_actor_params, noise["target_actor"], batch["og2"])
+        y = batch["r"] + gamma * q(target_critic_params, noise["target_critic"], batch["og2"], u2)
+        y = jax.lax.stop_gradient(jnp.clip(y, *clip_range))  # y = r + γ Q'(s', π'(s')), clipped (HER §4)
+        q_sa = q(critic_params, noise["critic"], batch["og"], batch["u"])
+        loss = _wmean((y - q_sa) ** 2, batch["w"])
+        return loss, {"q_mean": _wmean(q_sa, batch["w"]), "target_mean": _wmean(y, batch["w"])}
+
+    def actor_loss(actor_params, critic_params, batch, noise):
+        u = pi(actor_params, noise["actor"], batch["og"])
+        q_pi = q(critic_params, noise["critic"], batch["og"], u)
+        penalty = jnp.mean((u / max_u) ** 2, axis=-1)  # action L2 penalty of the HER reference
+        return -_wmean(q_pi, batch["w"]) + action_l2 * _wmean(penalty, batch["w"]), {}
+
+    return critic_loss, actor_loss
+
+
+def target_clip_range(cfg: TrainConfig, env, gamma: float) -> tuple[float, float]:
+    """The critic-target clip: [−1/(1−γ), 0] for −1/0 rewards, none for decluttering's positive rewards."""
+    mode = cfg.target_clip
+    if mode == "auto":
+        rng = getattr(env, "reward_range", None)
+        if rng is not None:
+            lo, hi = rng
+            return min(lo, 0.0) / (1.0 - gamma), max(hi, 0.0) / (1.0 - gamma)
+        task = getattr(getattr(env, "cfg", None), "task", None)
+        mode = "negative" if task in ("reach", "push") else "off"
+    if mode == "negative":
+        return -1.0 / (1.0 - gamma), 0.0
+    return -jnp.inf, jnp.inf
+
+
+def _tree_mean_finite(tree: Any) -> Any:
+    def mean(x):
+        ok = jnp.isfinite(x)
+        return jnp.where(ok, x, 0.0).sum() / jnp.maximum(ok.sum(), 1)
+    return jax.tree.map(mean, tree)
+
+
+def make_train(env, cfg: TrainConfig) -> Trainer:
+    """Build the compiled DDPG+HER learner for ``env`` (the DeclutterEnv contract of docs/design.md)."""
+    cfg.validate()
+    horizon, n_envs = env.episode_length, cfg.num_envs
+    n_test = cfg.n_test or n_envs
+    gamma = cfg.gamma if cfg.gamma is not None else 1.0 - 1.0 / horizon
+    capacity = max(cfg.buffer_size // horizon // n_envs, 1) * n_envs
+    noise_kind = {"noisy-independent": "independent", "noisy-factorised": "factorised"}.get(cfg.noise)
+    hidden = (cfg.hidden,) * cfg.layers
+    actor = Actor(env.action_size, hidden, cfg.max_u, noise_kind)
+    critic = Critic(hidden, cfg.max_u, noise_kind if cfg.noisy_critic else None)
+    actor_opt, critic_opt = optax.adam(cfg.lr_actor), optax.adam(cfg.lr_critic)
+    og0, u0 = jnp.zeros((env.obs_size + env.goal_size,)), jnp.zeros((env.action_size,))
+    actor_noise0 = jax.eval_shape(actor.init, jax.random.PRNGKey(0), og0).get("noise", {})
+    critic_noise0 = jax.eval_shape(critic.init, jax.random.PRNGKey(0), og0, u0).get("noise", {})
+    trace_counts = collections.Counter()
+
+    def pi(params, noise, og):
+        return actor.apply({"params": params, "noise": noise}, og)
+
+    def q(params, noise, og, u):
+        return critic.apply({"params": params, "noise": noise}, og, u)
+
+    critic_loss, actor_loss = make_losses(pi, q, gamma, target_clip_range(cfg, env, gamma),
+                                          cfg.action_l2, cfg.max_u)
+
+    def draw(noise0, key, kind):
+        return noisy.resample(noise0, key, kind) if kind else noise0
+
+    def update_noise(key):
+        k = jax.random.split(key, 4)
+        critic_kind = noise_kind if cfg.noisy_critic else None
+        return {"actor": draw(actor_noise0, k[0], noise_kind),
+                "target_actor": draw(actor_noise0, k[1], noise_kind),
+                "critic": draw(critic_noise0, k[2], critic_kind),
+                "target_critic": draw(critic_noise0, k[3], critic_kind)}
+
+    def normalise(ts, o, g):
+        o = ts.obs_norm.normalise(jnp.clip(o, -cfg.clip_obs, cfg.clip_obs), cfg.norm_eps, cfg.norm_clip)
+        g = ts.goal_norm.normalise(jnp.clip(g, -cfg.clip_obs, cfg.clip_obs), cfg.norm_eps, cfg.norm_clip)
+        return jnp.concatenate([o, g], axis=-1)
+
+    def act(ts, obs, noise, key, explore):
+        """Batched actions for (N, …) observations; ``noise`` is per env (N, …) when exploring with NoisyNet."""
+        og = normalise(ts, obs["observation"], obs["desired_goal"])
+        if explore and noise_kind:
+            u = jax.vmap(pi, in_axes=(None, 0, 0))(ts.actor_params, noise, og)
+        else:
+            u = pi(ts.actor_params, noisy.zeros(actor_noise0), og)
+        if explore and cfg.noise == "gaussian":
+            k_n, k_r, k_p = jax.random.split(key, 3)
+            u = jnp.clip(u + cfg.noise_eps * cfg.max_u * jax.random.normal(k_n, u.shape), -cfg.max_u, cfg.max_u)
+            rand = jax.random.uniform(k_r, u.shape, minval=-cfg.max_u, maxval=cfg.max_u)
+            u = jnp.where(jax.random.bernoulli(k_p, cfg.random_eps, (u.shape[0], 1)), rand, u)
+        return u
+
+    def rollout(ts, key, n, explore):
+        """One episode in each of n envs: (Episodes, blowup (n, T), stats)."""
+        k_reset, k_steps = jax.random.split(key)
+        states = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+        noise = None
+        if explore and noise_kind:  # one ε per env, held fixed over the episode (§6.2.3)
+            noise = jax.vmap(lambda k: noisy.resample(actor_noise0, k, noise_kind))(
+                jax.random.split(ts.noise_key, n))
+
+        def step(states, k):
+            u = act(ts, states.obs, noise, k, explore)
+            nxt = jax.vmap(env.step)(states, u / cfg.max_u)
+            return nxt, (states.obs, u, nxt.info, nxt.reward, nxt.metrics)
+
+        final, (obs, u, info, reward, metrics) = jax.lax.scan(step, states, jax.random.split(k_steps, horizon))
+        bt = lambda x: jnp.swapaxes(x, 0, 1)  # (T, n, …) -> (n, T, …)
+        with_final = lambda seq, last: jnp.concatenate([bt(seq), last[:, None]], axis=1)
+        episodes = replay.Episodes(
+            obs=with_final(obs["observation"], final.obs["observation"]),
+            ag=with_final(obs["achieved_goal"], final.obs["achieved_goal"]),
+            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, info))
+        blowup = bt(info["blowup"]) if "blowup" in info else jnp.zeros((n, horizon), bool)
+        valid = replay.episode_valid(episodes, blowup).astype(jnp.float32)
+        success = env.is_success(final.obs["achieved_goal"], final.obs["desired_goal"])
+        stats = {"success_rate": _wmean(jnp.asarray(success, jnp.float32), valid),
+                 "return": _wmean(jnp.where(valid > 0, reward.sum(0), 0.0), valid),
+                 "blowup_rate": 1.0 - valid.mean()}
+        stats.update({f"env/{k}": v for k, v in _tree_mean_finite(metrics).items()})
+        return episodes, blowup, stats
+
+    def update_step(ts, _):
+        buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward)
+        batch = {"og": normalise(ts, tr.o, tr.g), "og2": normalise(ts, tr.o2, tr.g), "u": tr.u,
+                 "r": tr.r, "w": tr.w}
+        noise_key, k = jax.random.split(ts.noise_key)
+        noise = update_noise(k)
+        (c_loss, aux), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(
+            ts.critic_params, ts.target_actor_params, ts.target_critic_params, batch, noise)
+        (a_loss, _), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(
+            ts.actor_params, ts.critic_params, batch, noise)
+        c_upd, c_opt_state = critic_opt.update(c_grad, ts.critic_opt_state)
+        a_upd, a_opt_state = actor_opt.update(a_grad, ts.actor_opt_state)
+        ts = ts.replace(critic_params=optax.apply_updates(ts.critic_params, c_upd),
+                        actor_params=optax.apply_updates(ts.actor_params, a_upd),
+                        critic_opt_state=c_opt_state, actor_opt_state=a_opt_state,
+                        replay=buf, noise_key=noise_key, updates=ts.updates + 1)
+        return ts, {"critic_loss": c_loss, "actor_loss": a_loss, **aux}
+
+    def polyak(target, online):
+        return jax.tree.map(lambda t, p: cfg.polyak * t + (1.0 - cfg.polyak) * p, target, online)
+
+    def store(ts, episodes, blowup, key):
+        """Insert episodes and update the normalisers with their valid transitions (HER-relabelled goals)."""
+        valid = replay.episode_valid(episodes, blowup)
+        clean = replay.sanitise(episodes)
+        mask = jnp.broadcast_to(valid[:, None], (n_envs, horizon))
+        goals = replay.relabel_all(key, clean, valid, cfg.her, cfg.replay_k)
+        clip = lambda x: jnp.clip(x, -cfg.clip_obs, cfg.clip_obs)
+        return ts.replace(replay=replay.insert(ts.replay, episodes, blowup),
+                          obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
+                          goal_norm=ts.goal_norm.update(clip(goals), mask))
+
+    def cycle(ts, _):
+        key, k_roll, k_her = jax.random.split(ts.key, 3)
+        episodes, blowup, stats = rollout(ts, k_roll, n_envs, explore=True)
+        ts = store(ts.replace(key=key), episodes, blowup, k_her)
+        ts = ts.replace(env_steps=ts.env_steps + n_envs * horizon)
+        ts, losses = jax.lax.scan(update_step, ts, None, length=cfg.n_batches)
+        ts = ts.replace(target_actor_params=polyak(ts.target_actor_params, ts.actor_params),
+                        target_critic_params=polyak(ts.target_critic_params, ts.critic_params))
+        return ts, {**{f"train/{k}": v for k, v in stats.items()}, **jax.tree.map(jnp.mean, losses)}
+
+    def epoch(ts):
+        trace_counts["epoch"] += 1
+        ts, metrics = jax.lax.scan(cycle, ts, None, length=cfg.n_cycles)
+        return ts.replace(epoch=ts.epoch + 1), jax.tree.map(jnp.mean, metrics)
+
+    def evaluate(ts):
+        trace_counts["evaluate"] += 1
+        _, _, stats = rollout(ts, jax.random.fold_in(ts.key, 0x7E57), n_test, explore=False)
+        return stats
+
+    def init(key):
+        trace_counts["init"] += 1
+        k_a, k_c, k_buf, k_noise, k_run = jax.random.split(key, 5)
+        a_params = actor.init(k_a, og0)["params"]
+        c_params = critic.init(k_c, og0, u0)["params"]
+        step_shape = jax.eval_shape(lambda k: env.step(env.reset(k), u0), k_run)
+        example = replay.Episodes(
+            obs=jax.ShapeDtypeStruct((1, horizon + 1, env.obs_size), jnp.float32),
+            ag=jax.ShapeDtypeStruct((1, horizon + 1, env.goal_size), jnp.float32),
+            g=jax.ShapeDtypeStruct((1, horizon, env.goal_size), jnp.float32),
+            u=jax.ShapeDtypeStruct((1, horizon, env.action_size), jnp.float32),
+            info=jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, horizon, *x.shape), x.dtype), step_shape.info))
+        return TrainingState(
+            actor_params=a_params, critic_params=c_params,
+            target_actor_params=a_params, target_critic_params=c_params,
+            actor_opt_state=actor_opt.init(a_params), critic_opt_state=critic_opt.init(c_params),
+            obs_norm=Normaliser.create(env.obs_size), goal_norm=Normaliser.create(env.goal_size),
+            replay=replay.init(capacity, example, k_buf), key=k_run, noise_key=k_noise,
+            env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32),
+            epoch=jnp.zeros((), jnp.int32))
+
+    return Trainer(init=jax.jit(init), epoch=jax.jit(epoch, donate_argnums=0), evaluate=jax.jit(evaluate),
+                   trace_counts=trace_counts, capacity=capacity)
