@@ -100,6 +100,7 @@ class Trainer(NamedTuple):
     init: Callable[[jax.Array], TrainingState]
     epoch: Callable[[TrainingState], tuple[TrainingState, dict]]
     evaluate: Callable[[TrainingState], dict]
+    update: Callable[[TrainingState], tuple[TrainingState, dict]]  # one optimisation step, not jitted
     trace_counts: collections.Counter  # Python-side traces per function, for tests
     capacity: int  # replay capacity in episodes
 
@@ -315,4 +316,4 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
             epoch=jnp.zeros((), jnp.int32))
 
     return Trainer(init=jax.jit(init), epoch=jax.jit(epoch, donate_argnums=0), evaluate=jax.jit(evaluate),
-                   trace_counts=trace_counts, capacity=capacity)
+                   update=lambda ts: update_step(ts, None), trace_counts=trace_counts, capacity=capacity)

@@ -113,13 +113,18 @@ def _pool_probs(valid: jax.Array) -> tuple[jax.Array, jax.Array]:
     return p, n > 0
 
 
+def future_index(t: jax.Array, u: jax.Array, horizon: int) -> jax.Array:
+    """t + 1 + ⌊u (T − t)⌋ for u ∈ [0, 1): a uniform index in [t+1, T] (HER reference sampler)."""
+    return jnp.minimum(t + 1 + jnp.floor(u * (horizon - t)).astype(t.dtype), horizon)
+
+
 def goal_indices(key: jax.Array, t: jax.Array, horizon: int, strategy: Strategy,
                  pool_p: jax.Array, ep: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(episode, time) indices of the achieved goal that replaces the desired goal of transition (ep, t)."""
     k_u, k_ep = jax.random.split(key)
     u = jax.random.uniform(k_u, t.shape)
     if strategy == "future":
-        t_g = t + 1 + jnp.floor(u * (horizon - t)).astype(t.dtype)
+        t_g = future_index(t, u, horizon)
     elif strategy == "episode":
         t_g = jnp.floor(u * (horizon + 1)).astype(t.dtype)
     elif strategy == "random":
