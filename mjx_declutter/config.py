@@ -1,0 +1,123 @@
+"""Environment configuration: one frozen dataclass and the scene presets of thesis §7.2 / §7.3.
+
+`EnvConfig` is data only. `validate()` runs on the host, once, before anything is traced, and raises a
+`ValueError` with a one-line message; nothing inside jit checks user input.
+"""
+import dataclasses
+from typing import Tuple
+
+TASKS = ("reach", "push", "declutter")
+REWARDS = ("exp1", "exp2", "exp3", "exp4", "exp5", "exp6")
+SHAPES = ("box", "sphere", "capsule")
+IMPLS = ("jax",)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+  task: str = "declutter"  # reach | push (FetchReach/FetchPush known-answer tasks) | declutter (thesis)
+  preset: str = "single"  # name of the preset this config came from (informational)
+  n_objects: int = 3  # objects on the table (reach: 0, push: 1)
+  n_stacks: int = 1  # number of stacks; each holds `stack_height` objects, the rest lie free
+  stack_height: int = 2  # objects per stack, bottom to top
+  shapes: Tuple[str, ...] = SHAPES  # shapes drawn for free objects and stack tops; stack bases are boxes
+  size_min: float = 0.02  # smallest object half-size (m), per dimension, per episode
+  size_max: float = 0.035  # largest object half-size (m)
+  density: float = 400.0  # object density (kg/m^3); mass follows the per-episode size
+  randomize_size: bool = True  # draw object sizes per episode (else every object is size_max-ish mid size)
+  randomize_color: bool = True  # draw object colours per episode (else a fixed palette)
+  scene_seed: int = 0  # seed of the compile-time shape assignment per object slot
+  spawn_half_extent: Tuple[float, float] = (0.2, 0.28)  # xy half extents of the spawn area around table centre
+  n_registered: int = 3  # registered objects (thesis §4.2): positions observed; ids 0..n_registered-1
+  n_registered_occluded: int = 2  # of those, how many are lower objects of stacks (occluded); rest unoccluded
+  reward: str = "exp6"  # declutter reward function, thesis Table 7.1
+  obs_goal: int = 3  # declutter observation/goal structure, thesis Table 7.2
+  near_threshold: float = 0.1  # "distance to registered object < 0.1" (thesis Table 7.1), m
+  distance_threshold: float = 0.05  # reach/push success radius (Fetch), m
+  target_range: float = 0.15  # reach/push goal offset range around the initial gripper (Fetch), m
+  obj_range: float = 0.15  # push object offset range around the initial gripper (Fetch), m
+  min_obj_gripper_dist: float = 0.1  # push: object starts at least this far from the gripper (Fetch), m
+  timestep: float = 0.005  # physics timestep (s); see docs/design.md "Physics setting"
+  substeps: int = 8  # physics steps per control step (control period = timestep * substeps)
+  solver_iterations: int = 8  # Newton solver iterations per physics step
+  ls_iterations: int = 8  # line-search iterations per solver iteration
+  max_geom_pairs: int = -1  # MJX broad-phase cap on candidate pairs per collision-function group (-1: all)
+  max_contact_points: int = -1  # MJX cap on emitted contacts per condim group (-1: all)
+  episode_length: int = 50  # control steps per episode (thesis §7.1)
+  action_scale: float = 0.05  # metres of mocap motion per unit action (Fetch)
+  impl: str = "jax"  # MJX backend passed to mjx.put_model (a later issue adds "warp")
+
+  @property
+  def control_dt(self) -> float:
+    return self.timestep * self.substeps
+
+  def validate(self) -> "EnvConfig":
+    """Host-side check of user input; raises ValueError with a one-line message. Returns self."""
+    _check(self.task in TASKS, f"task must be one of {TASKS}, got {self.task!r}")
+    _check(self.reward in REWARDS, f"reward must be one of {REWARDS}, got {self.reward!r}")
+    _check(self.obs_goal in (1, 2, 3), f"obs_goal must be 1, 2 or 3, got {self.obs_goal!r}")
+    _check(self.impl in IMPLS, f"impl must be one of {IMPLS}, got {self.impl!r}")
+    _check(len(self.shapes) > 0 and all(s in SHAPES for s in self.shapes),
+           f"shapes must be a non-empty subset of {SHAPES}, got {self.shapes!r}")
+    _check(self.n_objects >= 0, f"n_objects must be >= 0, got {self.n_objects}")
+    _check(self.n_stacks >= 0, f"n_stacks must be >= 0, got {self.n_stacks}")
+    _check(self.stack_height >= 2, f"stack_height must be >= 2, got {self.stack_height}")
+    _check(self.n_stacks * self.stack_height <= self.n_objects,
+           f"n_stacks * stack_height ({self.n_stacks * self.stack_height}) exceeds n_objects ({self.n_objects})")
+    _check(0 < self.size_min <= self.size_max,
+           f"need 0 < size_min <= size_max, got {self.size_min}, {self.size_max}")
+    _check(self.size_max <= 0.06, f"size_max must be <= 0.06 m (gripper opening), got {self.size_max}")
+    _check(self.timestep > 0 and self.substeps >= 1,
+           f"need timestep > 0 and substeps >= 1, got {self.timestep}, {self.substeps}")
+    _check(self.episode_length >= 1, f"episode_length must be >= 1, got {self.episode_length}")
+    _check(self.action_scale > 0, f"action_scale must be > 0, got {self.action_scale}")
+    _check(self.solver_iterations >= 1 and self.ls_iterations >= 1,
+           f"solver_iterations and ls_iterations must be >= 1, got {self.solver_iterations}, {self.ls_iterations}")
+    if self.task == "reach":
+      _check(self.n_objects == 0, f"task 'reach' needs n_objects == 0, got {self.n_objects}")
+    elif self.task == "push":
+      _check(self.n_objects == 1 and self.n_stacks == 0,
+             f"task 'push' needs n_objects == 1 and n_stacks == 0, got {self.n_objects}, {self.n_stacks}")
+    else:
+      _check(self.n_objects >= 1, f"task 'declutter' needs n_objects >= 1, got {self.n_objects}")
+      _check(1 <= self.n_registered <= self.n_objects,
+             f"n_registered must be in [1, n_objects={self.n_objects}], got {self.n_registered}")
+      _check(0 <= self.n_registered_occluded <= self.n_registered,
+             f"n_registered_occluded must be in [0, n_registered={self.n_registered}], "
+             f"got {self.n_registered_occluded}")
+      n_lower = self.n_stacks * (self.stack_height - 1)
+      _check(self.n_registered_occluded <= n_lower,
+             f"n_registered_occluded ({self.n_registered_occluded}) exceeds the stacked lower objects ({n_lower})")
+    return self
+
+
+def _check(ok: bool, message: str) -> None:
+  if not ok:
+    raise ValueError(message)
+
+
+_PRESETS = {
+    # thesis §7.2: three objects, a stack of two plus one free; all three registered.
+    "single": dict(n_objects=3, n_stacks=1, stack_height=2, n_registered=3, n_registered_occluded=1),
+    # thesis §7.3: several stacks and clusters.
+    "multi": dict(n_objects=12, n_stacks=3, stack_height=2, n_registered=3, n_registered_occluded=2,
+                  max_geom_pairs=24, max_contact_points=96),
+    "dense": dict(n_objects=30, n_stacks=6, stack_height=3, n_registered=3, n_registered_occluded=2,
+                  size_min=0.018, size_max=0.028, spawn_half_extent=(0.22, 0.3),
+                  max_geom_pairs=48, max_contact_points=160),
+    # known-answer tasks: FetchReach / FetchPush semantics with the same arm.
+    "reach": dict(task="reach", n_objects=0, n_stacks=0, n_registered=0, n_registered_occluded=0),
+    "push": dict(task="push", n_objects=1, n_stacks=0, n_registered=1, n_registered_occluded=0,
+                 shapes=("box",), size_min=0.025, size_max=0.025, randomize_size=False),
+}
+PRESETS = tuple(_PRESETS)
+
+
+def preset(name: str, **overrides) -> EnvConfig:
+  """The named preset (`single`, `multi`, `dense`, `reach`, `push`) with field overrides, validated."""
+  if name not in _PRESETS:
+    raise ValueError(f"preset must be one of {PRESETS}, got {name!r}")
+  fields = {f.name for f in dataclasses.fields(EnvConfig)}
+  unknown = sorted(set(overrides) - fields)
+  if unknown:
+    raise ValueError(f"unknown EnvConfig field(s): {', '.join(unknown)}")
+  return EnvConfig(**{"preset": name, **_PRESETS[name], **overrides}).validate()

@@ -1,0 +1,452 @@
+"""DeclutterEnv: the MJX environment of thesis §5 / §7.2-7.3, plus FetchReach / FetchPush known-answer tasks.
+
+The class does every untraced thing (MJCF, `mjx.put_model`, id lookups, settling the arm onto the mocap
+with MuJoCo C). `reset(key)` and `step(state, action)` are pure and unbatched; batch them with
+`jax.vmap` and auto-reset with `AutoReset`. See docs/design.md for the contract, the goal layout and the
+contour semantics.
+"""
+from typing import Any, Dict
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_declutter import scene
+from mjx_declutter.config import EnvConfig
+
+# Reward scales per thesis Table 7.1 over the raw terms of `DeclutterEnv._reward_terms`.
+REWARD_SCALES = {
+    "exp1": {"contours_vs_prev": 1.0},
+    "exp2": {"contours_vs_prev": 1.0, "near_registered": 1.0},
+    "exp3": {"contours_vs_start": 1.0, "near_registered": 5.0},
+    "exp4": {"contours_vs_prev": 1.0, "near_registered": 10.0},
+    "exp5": {"contours_vs_start": 0.5, "near_registered": 0.2, "increase": 0.3},
+    "exp6": {"contours_vs_start": 5.0, "near_registered": 10.0, "increase": 15.0},
+}
+REWARD_TERMS = ("contours_vs_prev", "contours_vs_start", "near_registered", "increase")
+CONTOUR_KEYS = ("contours", "contours_prev", "contours_start", "contours_max", "contours_measured")
+WORKSPACE_MARGIN = 0.02  # an object centre this far beyond the table top's edge is out of the workspace
+FAR = 1e6
+
+
+@flax.struct.dataclass
+class State:
+  data: mjx.Data
+  obs: Dict[str, jax.Array]
+  reward: jax.Array
+  done: jax.Array
+  metrics: Dict[str, jax.Array]
+  info: Dict[str, Any]
+
+
+class DeclutterEnv:
+  """Fetch-style arm on a cluttered table; tasks `reach`, `push` and `declutter` (cfg.task)."""
+
+  def __init__(self, cfg: EnvConfig):
+    self.cfg = cfg.validate()
+    self.slots = scene.slots(cfg)
+    self.mjcf = scene.build_mjcf(cfg)
+    self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
+    self.mx = mjx.put_model(self.mj_model, impl=cfg.impl)
+    m = self.mj_model
+    self.n_objects = cfg.n_objects
+    self.n_registered = {"declutter": cfg.n_registered, "push": 1, "reach": 0}[cfg.task]
+    self.episode_length = cfg.episode_length
+    self.action_size = 4
+    self._gripper = m.body("gripper").id
+    self._obj_body = np.array([m.body(f"obj{i}").id for i in range(self.n_objects)], np.int32)
+    self._obj_geom = np.array([m.geom(f"obj{i}_geom").id for i in range(self.n_objects)], np.int32)
+    self._obj_qpos = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
+    self._obj_qvel = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
+    self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in scene.ARM_JOINTS], np.int32)
+    self._finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
+    self._finger_qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
+    self._shape = np.array([["box", "sphere", "capsule"].index(s.shape) for s in self.slots], np.int32)
+    self._grid, self._cell = scene.grid(cfg)
+    self._grip_init = np.array(scene.GRIPPER_INIT[cfg.task], np.float32)
+    self._grip_lo = np.array([scene.TABLE_POS[0] - scene.TABLE_HALF[0] - 0.1,
+                              scene.TABLE_POS[1] - scene.TABLE_HALF[1] - 0.1,
+                              scene.TABLE_TOP + scene.FINGER_HALF_LENGTH + 0.003], np.float32)
+    self._grip_hi = np.array([scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1,
+                              scene.TABLE_POS[1] + scene.TABLE_HALF[1] + 0.1, scene.TABLE_TOP + 0.6], np.float32)
+    self._qpos0 = self._settled_qpos()
+    sizes = {"reach": (10, 3), "push": (25, 3)}
+    r, s = self.n_registered, cfg.obs_goal
+    self.obs_size, self.goal_size = sizes.get(cfg.task, (10 + 6 * r + (s >= 2), 3 * r + (s >= 2)))
+    # The info keys compute_reward reads; a learner keeps these per transition for HER.
+    self.reward_info_keys = ("contours", "contours_prev", "contours_start") if cfg.task == "declutter" else ()
+
+  # ---------------------------------------------------------------- setup (host)
+  def _settled_qpos(self) -> np.ndarray:
+    """Arm joint angles holding the gripper at its start pose: 1 s of MuJoCo C from an elbow-up guess."""
+    m, d = self.mj_model, mujoco.MjData(self.mj_model)
+    d.qpos[self._arm_qpos] = scene.ARM_QPOS_GUESS
+    d.mocap_pos[0] = self._grip_init
+    for i, q in zip(self._obj_qpos, range(self.n_objects)):
+      d.qpos[i:i + 3] = (3.0 + 0.2 * q, 0.0, 0.1)  # parked, out of the way
+    for _ in range(int(1.0 / m.opt.timestep)):
+      mujoco.mj_step(m, d)
+    return d.qpos.astype(np.float32).copy()
+
+  # ---------------------------------------------------------------- per-episode scene
+  def _sample_scene(self, key: jax.Array) -> Dict[str, jax.Array]:
+    """Per-object size, rgba, mass and diagonal inertia for one episode (scene randomisation)."""
+    cfg, n = self.cfg, self.n_objects
+    k_size, k_col = jax.random.split(key)
+    lo, hi = cfg.size_min, cfg.size_max
+    if cfg.randomize_size:
+      u = jax.random.uniform(k_size, (n, 3), minval=lo, maxval=hi)
+    else:
+      u = jnp.full((n, 3), 0.5 * (lo + hi))
+    shape = jnp.asarray(self._shape)[:, None]
+    # box: half extents; sphere: radius; capsule: 0.75 * (radius, half-length) so footprints fit a cell.
+    size = jnp.where(shape == 0, u, jnp.where(shape == 1, u[:, :1] * jnp.array([1.0, 0.0, 0.0]),
+                                              0.75 * u * jnp.array([1.0, 1.0, 0.0])))
+    mass, inertia = _mass_inertia(self._shape, size, cfg.density)
+    if cfg.randomize_color:
+      hsv = jax.random.uniform(k_col, (n, 3), minval=jnp.array([0.0, 0.5, 0.5]), maxval=1.0)
+      rgb = _hsv_to_rgb(hsv)
+    else:
+      rgb = jnp.asarray(_PALETTE)[jnp.arange(n) % len(_PALETTE)]
+    rgba = jnp.concatenate([rgb, jnp.ones((n, 1))], -1)
+    return {"size": size, "rgba": rgba, "mass": mass, "inertia": inertia}
+
+  def _model(self, scene_params: Dict[str, jax.Array]) -> mjx.Model:
+    """The MJX model with this env's per-episode object fields (batched under vmap)."""
+    if self.n_objects == 0:
+      return self.mx
+    g, b = self._obj_geom, self._obj_body
+    return self.mx.tree_replace({
+        "geom_size": self.mx.geom_size.at[g].set(scene_params["size"]),
+        "geom_rgba": self.mx.geom_rgba.at[g].set(scene_params["rgba"]),
+        "body_mass": self.mx.body_mass.at[b].set(scene_params["mass"]),
+        "body_inertia": self.mx.body_inertia.at[b].set(scene_params["inertia"]),
+    })
+
+  def _half_height(self, size: jax.Array) -> jax.Array:
+    """Vertical half extent of each object at rest (boxes upright, capsules lying)."""
+    return jnp.where(jnp.asarray(self._shape) == 0, size[:, 2], size[:, 0])
+
+  def _place_declutter(self, key: jax.Array, size: jax.Array):
+    """Object positions and yaw quaternions: stacks and free objects on random cells of the spawn grid."""
+    cfg = self.cfg
+    k_cell, k_jit, k_yaw = jax.random.split(key, 3)
+    n_units = cfg.n_stacks + (cfg.n_objects - cfg.n_stacks * cfg.stack_height)
+    cells = jax.random.permutation(k_cell, len(self._grid))[:n_units]
+    centres = jnp.asarray(self._grid, jnp.float32)[cells]
+    centres = centres + jax.random.uniform(k_jit, centres.shape, minval=-0.003, maxval=0.003)
+    yaw_unit = jax.random.uniform(k_yaw, (n_units,), minval=-np.pi, maxval=np.pi)
+    # Unit index per slot: stacks take units 0..n_stacks-1, free objects the rest in slot order.
+    unit = np.zeros(self.n_objects, np.int32)
+    free_count = 0
+    for i, sl in enumerate(self.slots):
+      if sl.stack >= 0:
+        unit[i] = sl.stack
+      else:
+        unit[i] = cfg.n_stacks + free_count
+        free_count += 1
+    hh = self._half_height(size)
+    # z: table top + the heights of the objects below in the same stack + own half height.
+    below = np.array([[1.0 if (a.stack == b.stack and a.stack >= 0 and a.level < b.level) else 0.0
+                       for a in self.slots] for b in self.slots], np.float32).reshape(self.n_objects, -1)
+    z = scene.TABLE_TOP + jnp.asarray(below) @ (2 * hh) + hh
+    xy = centres[unit]
+    pos = jnp.concatenate([xy, z[:, None]], -1)
+    return pos, yaw_unit[unit]
+
+  def _object_quat(self, yaw: jax.Array) -> jax.Array:
+    """World quaternions: yaw about z; capsules additionally lie down (their axis onto body x)."""
+    qyaw = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
+    lie = jnp.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0])
+    qlie = jax.vmap(_quat_mul, (0, None))(qyaw, lie)
+    return jnp.where((jnp.asarray(self._shape) == 2)[:, None], qlie, qyaw)
+
+  # ---------------------------------------------------------------- reset / step
+  def reset(self, key: jax.Array) -> State:
+    """A fresh episode. Pure and unbatched."""
+    cfg = self.cfg
+    k_rng, k_scene, k_place, k_goal, k_obj = jax.random.split(key, 5)
+    scene_params = self._sample_scene(k_scene)
+    qpos = jnp.asarray(self._qpos0)
+    grip0 = jnp.asarray(self._grip_init)
+    goal = jnp.zeros(3)
+    if cfg.task == "declutter":
+      pos, yaw = self._place_declutter(k_place, scene_params["size"])
+      quat = self._object_quat(yaw)
+    elif cfg.task == "push":
+      # FetchPush: object xy within obj_range of the gripper, at least min_obj_gripper_dist away.
+      offs = jax.random.uniform(k_obj, (16, 2), minval=-cfg.obj_range, maxval=cfg.obj_range)
+      ok = jnp.linalg.norm(offs, axis=-1) >= cfg.min_obj_gripper_dist
+      off = offs[jnp.argmax(ok)]
+      hh = self._half_height(scene_params["size"])
+      pos = jnp.concatenate([grip0[:2] + off, scene.TABLE_TOP + hh[:1]])[None]
+      quat = jnp.array([[1.0, 0.0, 0.0, 0.0]])
+      goal = jnp.concatenate([grip0[:2] + jax.random.uniform(k_goal, (2,), minval=-cfg.target_range,
+                                                             maxval=cfg.target_range), pos[0, 2:]])
+    else:
+      pos = quat = None
+      goal = grip0 + jax.random.uniform(k_goal, (3,), minval=-cfg.target_range, maxval=cfg.target_range)
+    if self.n_objects:
+      adr = jnp.asarray(self._obj_qpos)[:, None]
+      qpos = qpos.at[adr + jnp.arange(3)].set(pos).at[adr + 3 + jnp.arange(4)].set(quat)
+    data = mjx.make_data(self.mx, impl=self.cfg.impl)
+    data = data.replace(qpos=qpos, mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu))
+    # Kinematics is all the observation needs; mjx.step runs the full forward pass before integrating.
+    data = mjx.kinematics(self._model(scene_params), data)
+    zero = jnp.zeros(())
+    info = {
+        "rng": k_rng, "t": jnp.zeros((), jnp.int32), "goal": goal, "scene": scene_params,
+        "prev_grip": data.xpos[self._gripper], "blowup": jnp.zeros((), bool),
+        "truncated": jnp.zeros((), bool), "contours": zero, "contours_prev": zero,
+        "contours_start": zero, "contours_max": zero, "contours_measured": jnp.zeros((), bool),
+    }
+    obs = self._obs(data, info)
+    metrics = {"blowup": zero, "is_success": zero, "reward": zero,
+               **{f"reward/{k}": zero for k in (REWARD_TERMS if cfg.task == "declutter" else ())}}
+    return State(data=data, obs=obs, reward=zero, done=jnp.zeros(()), metrics=metrics, info=info)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    """One control step: move the mocap by action[:3] * action_scale, command the fingers, substep."""
+    cfg = self.cfg
+    action = jnp.clip(action, -1.0, 1.0)
+    data = state.data
+    grip = data.xpos[self._gripper]
+    # Fetch re-anchors the mocap on the gripper each step, so the command never winds up.
+    target = jnp.clip(grip + action[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
+    grip_cmd = action[3] if cfg.task == "declutter" else 0.0  # Fetch blocks the gripper for reach/push
+    fingers = data.qpos[self._finger_qpos]
+    ctrl = jnp.clip(fingers + grip_cmd * 0.05, *scene.FINGER_RANGE)
+    data = data.replace(mocap_pos=target[None], ctrl=ctrl)
+    model = self._model(state.info["scene"])
+    data = jax.lax.fori_loop(0, cfg.substeps, lambda _, d: mjx.step(model, d), data)
+
+    blowup = self._blowup(data)
+    t = state.info["t"] + 1
+    truncated = t >= cfg.episode_length
+    info = {**state.info, "t": t, "blowup": blowup, "truncated": truncated, "prev_grip": grip}
+    obs = self._obs(data, info)
+    reward, terms = self._reward_and_terms(obs["achieved_goal"], obs["desired_goal"], info)
+    success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
+    reward = jnp.where(blowup, 0.0, reward)
+    done = (truncated | blowup).astype(jnp.float32)
+    metrics = {"blowup": blowup.astype(jnp.float32), "is_success": success.astype(jnp.float32),
+               "reward": reward, **{f"reward/{k}": v for k, v in terms.items()}}
+    return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+
+  def _blowup(self, data: mjx.Data) -> jax.Array:
+    """Non-finite state, or an object centre outside the table top (+ margin) or its height band."""
+    bad = ~(jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all())
+    if self.n_objects:
+      p = data.xpos[self._obj_body]
+      half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
+      out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any()
+      out_z = ((p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)).any()
+      bad = bad | out_xy | out_z | ~jnp.isfinite(p).all()
+    return bad
+
+  # ---------------------------------------------------------------- observations and goals
+  def _obs(self, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, jax.Array]:
+    """Goal-env observation dict. Velocities are per control step (Fetch multiplies by dt)."""
+    cfg, dt = self.cfg, self.cfg.control_dt
+    grip = data.xpos[self._gripper]
+    grip_velp = grip - info["prev_grip"]  # displacement over the last control step = velp * dt
+    gripper_state = data.qpos[self._finger_qpos]
+    gripper_vel = data.qvel[self._finger_qvel] * dt
+    if cfg.task == "reach":
+      obs = jnp.concatenate([grip, gripper_state, grip_velp, gripper_vel])
+      ag, dg = grip, info["goal"]
+    elif cfg.task == "push":
+      b, v = self._obj_body[0], self._obj_qvel[0]
+      obj = data.xpos[b]
+      rot = _mat2euler(data.xmat[b])
+      velp = data.qvel[v:v + 3] * dt - grip_velp
+      velr = data.xmat[b] @ data.qvel[v + 3:v + 6] * dt  # free-joint angular velocity is in the body frame
+      obs = jnp.concatenate([grip, obj, obj - grip, gripper_state, rot, velp, velr, grip_velp, gripper_vel])
+      ag, dg = obj, info["goal"]
+    else:
+      reg = data.xpos[self._obj_body[:self.n_registered]]
+      parts = [grip, gripper_state, grip_velp, gripper_vel, reg.ravel(), (reg - grip).ravel()]
+      ag_parts, dg_parts = [reg.ravel()], [jnp.tile(grip, self.n_registered)]
+      if cfg.obs_goal >= 2:
+        target = info["contours_prev"] if cfg.obs_goal == 2 else info["contours_max"]
+        parts.append(info["contours"][None])
+        ag_parts.append(info["contours"][None])
+        dg_parts.append(target[None])
+      obs, ag, dg = (jnp.concatenate(p) for p in (parts, ag_parts, dg_parts))
+    clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=FAR, neginf=-FAR).astype(jnp.float32)
+    return {"observation": clean(obs), "achieved_goal": clean(ag), "desired_goal": clean(dg)}
+
+  # ---------------------------------------------------------------- rewards
+  def _reward_terms(self, achieved_goal, desired_goal, info) -> Dict[str, jax.Array]:
+    """Raw terms of thesis Table 7.1 (docs/design.md fixes the readings). Broadcasts over leading axes."""
+    r = self.n_registered
+    batch = achieved_goal.shape[:-1]
+    pa = achieved_goal[..., :3 * r].reshape(batch + (r, 3))
+    pd = desired_goal[..., :3 * r].reshape(batch + (r, 3))
+    near = (jnp.linalg.norm(pa - pd, axis=-1) < self.cfg.near_threshold).sum(-1).astype(jnp.float32)
+    current = achieved_goal[..., 3 * r] if self.cfg.obs_goal >= 2 else info["contours"]
+    prev, start = info["contours_prev"], info["contours_start"]
+    return {"contours_vs_prev": current - prev, "contours_vs_start": current - start,
+            "near_registered": near, "increase": jnp.sign(current - prev)}
+
+  def _reward_and_terms(self, achieved_goal, desired_goal, info):
+    if self.cfg.task != "declutter":
+      d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
+      return -(d > self.cfg.distance_threshold).astype(jnp.float32), {}
+    terms = self._reward_terms(achieved_goal, desired_goal, info)
+    scales = REWARD_SCALES[self.cfg.reward]
+    reward = sum(scales[k] * terms[k] for k in scales)
+    return jnp.asarray(reward, jnp.float32), terms
+
+  def compute_reward(self, achieved_goal, desired_goal, info) -> jax.Array:
+    """Pure reward for (possibly relabelled) goals; broadcasts over leading axes of goals and info."""
+    return self._reward_and_terms(achieved_goal, desired_goal, info)[0]
+
+  def is_success(self, achieved_goal, desired_goal) -> jax.Array:
+    """reach/push: d < 0.05. declutter: current contours >= the contour target (structures 2/3),
+    or every registered object within near_threshold of the gripper (structure 1)."""
+    if self.cfg.task != "declutter":
+      return jnp.linalg.norm(achieved_goal - desired_goal, axis=-1) < self.cfg.distance_threshold
+    r = self.n_registered
+    if self.cfg.obs_goal >= 2:
+      return (achieved_goal[..., 3 * r] >= desired_goal[..., 3 * r]) & (achieved_goal[..., 3 * r] > 0)
+    batch = achieved_goal.shape[:-1]
+    d = jnp.linalg.norm((achieved_goal - desired_goal).reshape(batch + (r, 3)), axis=-1)
+    return (d < self.cfg.near_threshold).all(-1)
+
+  # ---------------------------------------------------------------- contours
+  def set_contours(self, state: State, counts: jax.Array) -> State:
+    """Inject a measured contour count (pure, unbatched; vmap for a batch).
+
+    The first measurement after reset sets current, previous, starting and max to `counts`; later ones
+    shift current into previous and raise max. The observation is refreshed; the reward is not.
+    """
+    info = state.info
+    c = jnp.asarray(counts, jnp.float32).reshape(())
+    measured = info["contours_measured"]
+    info = {**info,
+            "contours": c,
+            "contours_prev": jnp.where(measured, info["contours"], c),
+            "contours_start": jnp.where(measured, info["contours_start"], c),
+            "contours_max": jnp.where(measured, jnp.maximum(info["contours_max"], c), c),
+            "contours_measured": jnp.ones((), bool)}
+    return state.replace(info=info, obs=self._obs(state.data, info))
+
+  # ---------------------------------------------------------------- host helpers
+  def write_mujoco(self, state_i: State, mj_model: mujoco.MjModel, mj_data: mujoco.MjData) -> None:
+    """Host: copy ONE env's state (qpos, qvel, mocap, ctrl, object size/rgba/mass/inertia) into MuJoCo C.
+
+    NOT a pure jittable method. Also refreshes geom_rbound/geom_aabb so MuJoCo C's broad phase matches.
+    """
+    d = state_i.data
+    mj_data.qpos[:] = np.asarray(d.qpos)
+    mj_data.qvel[:] = np.asarray(d.qvel)
+    mj_data.act[:] = np.asarray(d.act)
+    mj_data.ctrl[:] = np.asarray(d.ctrl)
+    mj_data.mocap_pos[:] = np.asarray(d.mocap_pos)
+    mj_data.mocap_quat[:] = np.asarray(d.mocap_quat)
+    mj_data.qacc_warmstart[:] = np.asarray(d.qacc_warmstart)
+    mj_data.time = float(d.time)
+    if self.n_objects:
+      sp = jax.tree_util.tree_map(np.asarray, state_i.info["scene"])
+      g, b = self._obj_geom, self._obj_body
+      mj_model.geom_size[g] = sp["size"]
+      mj_model.geom_rgba[g] = sp["rgba"]
+      mj_model.body_mass[b] = sp["mass"]
+      mj_model.body_inertia[b] = sp["inertia"]
+      aabb = _half_extents(self._shape, sp["size"])
+      mj_model.geom_aabb[g] = np.concatenate([np.zeros_like(aabb), aabb], -1)
+      mj_model.geom_rbound[g] = np.where(self._shape == 0, np.linalg.norm(sp["size"], axis=-1),
+                                         aabb[:, 2])
+    mujoco.mj_forward(mj_model, mj_data)
+
+
+class AutoReset:
+  """Resets finished episodes: jnp.where(done, fresh, cur) on data, obs and info.
+
+  The returned state keeps the finished step's reward, done and metrics; its info carries `final_obs`,
+  the observation before the reset (HER needs the last achieved goal). Contour counts restart with the
+  fresh episode (unmeasured).
+  """
+
+  def __init__(self, env: DeclutterEnv):
+    self.env = env
+
+  def __getattr__(self, name):
+    return getattr(self.env, name)
+
+  def reset(self, key: jax.Array) -> State:
+    state = self.env.reset(key)
+    return state.replace(info={**state.info, "final_obs": state.obs})
+
+  def step(self, state: State, action: jax.Array) -> State:
+    info = {k: v for k, v in state.info.items() if k != "final_obs"}
+    cur = self.env.step(state.replace(info=info), action)
+    key, sub = jax.random.split(cur.info["rng"])
+    fresh = self.env.reset(sub)
+    fresh = fresh.replace(info={**fresh.info, "rng": key})
+    done = cur.done > 0
+    pick = lambda f, c: jnp.where(done, f, c)
+    data = jax.tree_util.tree_map(pick, fresh.data, cur.data)
+    obs = jax.tree_util.tree_map(pick, fresh.obs, cur.obs)
+    new_info = jax.tree_util.tree_map(pick, fresh.info, {**cur.info, "rng": key})
+    return cur.replace(data=data, obs=obs, info={**new_info, "final_obs": cur.obs})
+
+
+# -------------------------------------------------------------------- pure helpers
+_PALETTE = np.array([[0.85, 0.2, 0.2], [0.2, 0.6, 0.9], [0.95, 0.75, 0.1], [0.3, 0.75, 0.3],
+                     [0.6, 0.3, 0.8], [0.95, 0.5, 0.15], [0.1, 0.7, 0.7], [0.9, 0.4, 0.6]], np.float32)
+
+
+def _mass_inertia(shape: np.ndarray, size: jax.Array, density: float):
+  """Mass and diagonal inertia (body frame) of box (half extents), sphere (r), capsule (r, half-length
+  along body z)."""
+  a, b, c = size[:, 0], size[:, 1], size[:, 2]
+  m_box = density * 8 * a * b * c
+  i_box = m_box[:, None] / 3 * jnp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2], -1)
+  r, h = size[:, 0], size[:, 1]
+  m_sph = density * 4 / 3 * np.pi * r**3
+  i_sph = jnp.repeat((0.4 * m_sph * r**2)[:, None], 3, -1)
+  m_cyl = density * np.pi * r**2 * 2 * h
+  i_axis = m_cyl * r**2 / 2 + m_sph * 0.4 * r**2
+  i_perp = m_cyl * (r**2 / 4 + (2 * h)**2 / 12) + m_sph * (0.4 * r**2 + h**2 + 0.75 * h * r)
+  m_cap = m_cyl + m_sph
+  i_cap = jnp.stack([i_perp, i_perp, i_axis], -1)
+  s = jnp.asarray(shape)
+  mass = jnp.where(s == 0, m_box, jnp.where(s == 1, m_sph, m_cap))
+  inertia = jnp.where((s == 0)[:, None], i_box, jnp.where((s == 1)[:, None], i_sph, i_cap))
+  return mass, inertia
+
+
+def _half_extents(shape: np.ndarray, size: np.ndarray) -> np.ndarray:
+  """Geom-frame half extents (aabb) of box / sphere / capsule from geom_size (NumPy, host)."""
+  r, h = size[:, 0], size[:, 1]
+  sph = np.stack([r, r, r], -1)
+  cap = np.stack([r, r, r + h], -1)
+  return np.where((shape == 0)[:, None], size, np.where((shape == 1)[:, None], sph, cap))
+
+
+def _hsv_to_rgb(hsv: jax.Array) -> jax.Array:
+  h, s, v = hsv[..., 0:1], hsv[..., 1:2], hsv[..., 2:3]
+  k = (jnp.array([5.0, 3.0, 1.0]) + h * 6.0) % 6.0
+  return v - v * s * jnp.clip(jnp.minimum(k, 4.0 - k), 0.0, 1.0)
+
+
+def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+  w1, x1, y1, z1 = a
+  w2, x2, y2, z2 = b
+  return jnp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                    w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def _mat2euler(mat: jax.Array) -> jax.Array:
+  """Euler angles of a rotation matrix, the convention of gymnasium-robotics `rotations.mat2euler`."""
+  cy = jnp.sqrt(mat[2, 2] ** 2 + mat[1, 2] ** 2)
+  ok = cy > 1e-6
+  ez = jnp.where(ok, -jnp.arctan2(mat[0, 1], mat[0, 0]), -jnp.arctan2(-mat[1, 0], mat[1, 1]))
+  ey = -jnp.arctan2(-mat[0, 2], cy)
+  ex = jnp.where(ok, -jnp.arctan2(mat[1, 2], mat[2, 2]), 0.0)
+  return jnp.stack([ex, ey, ez])

@@ -1,0 +1,221 @@
+"""MJCF builder: a Fetch-style 7-DoF arm, a mocap-driven gripper, a table and the object slots of a preset.
+
+Geometry follows gymnasium-robotics Fetch where it matters for the known-answer tasks: the table top is
+at z = 0.4 centred at (1.3, 0.75), the gripper starts near (1.34, 0.75, 0.53) pointing down and is
+driven by a mocap body welded to it.
+
+Scene randomisation (what MJX allows; see docs/design.md "Scene randomisation"). MJX compiles one
+collision function per pair of geom *types*, so geom types are fixed at compile time: each object slot
+gets one shape from `cfg.shapes`, drawn on the host with `cfg.scene_seed` (stack bases are always boxes,
+so that stacks can stand). Everything else is drawn per episode inside `reset` and kept in the env state:
+the geom size, the rgba, the mass and the diagonal inertia of every object (per-env model fields that
+`step` writes into the MJX model under vmap), plus the poses. MJX builds box collision geometry from
+`geom_size` at run time, so per-env sizes collide correctly. The compiled model holds the largest sizes,
+so `geom_rbound` (the MJX broad phase and MuJoCo C's) is conservative.
+
+Collision filtering (contype/conaffinity bits): table 1/0, objects 1/3, robot colliders 2/0. Hence
+objects touch the table, each other and the robot colliders (forearm, palm, fingers); robot links never
+touch each other or the table; every other robot geom is visual only.
+"""
+import dataclasses
+from typing import List, Tuple
+
+import numpy as np
+
+from mjx_declutter.config import EnvConfig
+
+TABLE_POS = (1.3, 0.75)  # table centre (x, y), Fetch
+TABLE_HALF = (0.25, 0.35)  # table top half extents (x, y), Fetch
+TABLE_TOP = 0.4  # table top height, Fetch
+BASE_POS = (0.75, 0.75)  # robot base (x, y): the table edge opposite the camera
+SHOULDER_Z = 0.8  # shoulder pan axis height
+UPPER_ARM, FOREARM, WRIST_TO_GRIP = 0.45, 0.4, 0.15  # link lengths (m)
+GRIP_DOWN_QUAT = (0.70710678, 0.0, 0.70710678, 0.0)  # gripper approach axis (body x) -> world -z
+GRIPPER_INIT = {"reach": (1.34, 0.75, 0.6), "push": (1.34, 0.75, 0.53), "declutter": (1.3, 0.75, 0.7)}
+FINGER_RANGE = (0.0, 0.05)  # finger slide range (m); 0 is closed
+FINGER_HALF_LENGTH = 0.025  # fingertips reach this far below the grip point
+ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "upperarm_roll", "elbow_flex", "forearm_roll",
+              "wrist_flex", "wrist_roll")
+# An elbow-up configuration near the declutter start; the env settles the arm onto the mocap from here.
+ARM_QPOS_GUESS = (0.0, -0.62, 0.0, 1.88, 0.0, 0.31, 0.0)
+CAMERA_DISTANCE = 1.15  # scene_cam distance from the table centre along the 45° line (m)
+CAMERA_FOVY = 45.0  # degrees; covers the table top with margin at 4:3 (tests/test_env.py checks it)
+
+
+@dataclasses.dataclass(frozen=True)
+class Slot:
+  """One object slot: its compile-time shape and its role in the per-episode layout."""
+  shape: str  # box | sphere | capsule
+  role: str  # lower (in a stack, occluded) | top (of a stack) | free
+  stack: int  # stack index, -1 if free
+  level: int  # 0 = bottom of its stack; 0 for free objects
+
+
+def slots(cfg: EnvConfig) -> List[Slot]:
+  """Object slots in id order: registered occluded first, then registered unoccluded, then the rest.
+
+  Unoccluded registered objects are free objects first, then stack tops (thesis §5.1: two occluded and
+  one unoccluded registered object by default).
+  """
+  rng = np.random.default_rng(cfg.scene_seed)
+  n_free = cfg.n_objects - cfg.n_stacks * cfg.stack_height
+  lower = [(s, l) for s in range(cfg.n_stacks) for l in range(cfg.stack_height - 1)]
+  tops = [(s, cfg.stack_height - 1) for s in range(cfg.n_stacks)]
+  # Bottom levels first, so registered occluded objects are the most hidden ones.
+  lower.sort(key=lambda sl: (sl[1], sl[0]))
+  free = [(-1, 0)] * n_free
+  unoccluded = free + tops
+  if cfg.task == "push":
+    shapes = ["box"]
+  else:
+    shapes = None
+  n_occ = cfg.n_registered_occluded if cfg.task == "declutter" else 0
+  n_reg = cfg.n_registered if cfg.task == "declutter" else 0
+  n_unocc = max(0, n_reg - n_occ)
+  ordered = lower[:n_occ] + unoccluded[:n_unocc] + lower[n_occ:] + unoccluded[n_unocc:]
+  out = []
+  for i, (s, l) in enumerate(ordered):
+    role = "free" if s < 0 else ("top" if l == cfg.stack_height - 1 else "lower")
+    if shapes is not None:
+      shape = shapes[0]
+    elif role == "lower":
+      shape = "box"
+    else:
+      shape = str(rng.choice(list(cfg.shapes)))
+    out.append(Slot(shape=shape, role=role, stack=s, level=l))
+  return out
+
+
+def grid(cfg: EnvConfig) -> Tuple[np.ndarray, float]:
+  """Centres (n_cells, 2) of the spawn grid and the cell size; one stack or free object per cell."""
+  cell = 3.0 * cfg.size_max + 0.006  # footprint radius <= 1.5 * size_max (see sample sizes in env.py)
+  hx, hy = cfg.spawn_half_extent
+  nx, ny = max(1, int(2 * hx // cell)), max(1, int(2 * hy // cell))
+  xs = TABLE_POS[0] + (np.arange(nx) - (nx - 1) / 2) * cell
+  ys = TABLE_POS[1] + (np.arange(ny) - (ny - 1) / 2) * cell
+  centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+  return centres, cell
+
+
+def _object_xml(i: int, slot: Slot, cfg: EnvConfig) -> str:
+  s = cfg.size_max
+  # Compiled at the largest size (conservative rbound); per-episode sizes replace geom_size.
+  size = {"box": f"{s} {s} {s}", "sphere": f"{s}", "capsule": f"{0.75 * s} {0.75 * s}"}[slot.shape]
+  # Park slots far apart below the table until reset places them (keeps the compiled state sane).
+  px, py = 3.0 + 0.2 * i, 0.0
+  return f"""
+    <body name="obj{i}" pos="{px} {py} 0.1">
+      <freejoint name="obj{i}_free"/>
+      <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+      <geom name="obj{i}_geom" type="{slot.shape}" size="{size}" contype="1" conaffinity="3"
+            condim="3" friction="1 0.005 0.0001" group="0" rgba="0.6 0.6 0.6 1"/>
+    </body>"""
+
+
+def build_mjcf(cfg: EnvConfig) -> str:
+  """The MJCF string of the scene for `cfg` (objects parked; `env.reset` places them)."""
+  objects = "".join(_object_xml(i, sl, cfg) for i, sl in enumerate(slots(cfg)))
+  gx, gy, gz = GRIPPER_INIT[cfg.task]
+  cx, cy = TABLE_POS
+  c45 = np.cos(np.pi / 4) * CAMERA_DISTANCE
+  cam_pos = f"{cx + c45:.4f} {cy} {TABLE_TOP + c45:.4f}"
+  numeric = (f'<numeric name="max_geom_pairs" data="{cfg.max_geom_pairs}"/>'
+             f'<numeric name="max_contact_points" data="{cfg.max_contact_points}"/>')
+  arm = 'contype="0" conaffinity="0" group="1"'
+  col = 'contype="2" conaffinity="0" group="1"'  # robot colliders: touch objects only
+  return f"""
+<mujoco model="mjx_declutter_{cfg.task}_{cfg.preset}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{cfg.timestep}" iterations="{cfg.solver_iterations}"
+          ls_iterations="{cfg.ls_iterations}" integrator="implicitfast" cone="pyramidal">
+    <flag eulerdamp="disable"/>
+  </option>
+  <custom>{numeric}</custom>
+  <visual><global offwidth="1280" offheight="960"/></visual>
+  <default>
+    <joint damping="2" armature="0.05"/>
+    <geom solref="0.01 1" solimp="0.95 0.99 0.001"/>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.9 0.9 0.9" rgb2="0.8 0.8 0.8"
+             width="64" height="64"/>
+    <material name="floor" texture="grid" texrepeat="8 8"/>
+    <material name="table" rgba="0.55 0.42 0.3 1" specular="0.1"/>
+    <material name="robot" rgba="0.85 0.85 0.85 1" specular="0.4" shininess="0.5"/>
+  </asset>
+  <worldbody>
+    <light pos="1.3 0.75 2.5" dir="0 0 -1" directional="true" diffuse="0.7 0.7 0.7"/>
+    <geom name="floor" type="plane" size="3 3 0.1" material="floor" contype="0" conaffinity="0" group="0"/>
+    <body name="table" pos="{cx} {cy} 0">
+      <geom name="table_top" type="plane" pos="0 0 {TABLE_TOP}" size="{TABLE_HALF[0]} {TABLE_HALF[1]} 0.05"
+            material="table" contype="1" conaffinity="0" condim="3" group="0"/>
+      <geom name="table_body" type="box" pos="0 0 {TABLE_TOP / 2 - 0.001}"
+            size="{TABLE_HALF[0]} {TABLE_HALF[1]} {TABLE_TOP / 2}" material="table"
+            contype="0" conaffinity="0" group="0"/>
+    </body>
+    <camera name="scene_cam" pos="{cam_pos}" xyaxes="0 1 0 -0.70710678 0 0.70710678" fovy="{CAMERA_FOVY}"/>
+    <body name="robot_base" pos="{BASE_POS[0]} {BASE_POS[1]} 0">
+      <geom name="pedestal" type="box" pos="0 0 {SHOULDER_Z / 2}" size="0.08 0.08 {SHOULDER_Z / 2}"
+            material="robot" {arm}/>
+      <body name="shoulder_pan_link" pos="0 0 {SHOULDER_Z}" gravcomp="1">
+        <joint name="shoulder_pan" type="hinge" axis="0 0 1"/>
+        <geom type="capsule" fromto="0 0 -0.03 0 0 0.03" size="0.06" material="robot" {arm}/>
+        <body name="shoulder_lift_link" pos="0.05 0 0" gravcomp="1">
+          <joint name="shoulder_lift" type="hinge" axis="0 1 0"/>
+          <inertial pos="0 0 0" mass="0.3" diaginertia="1e-3 1e-3 1e-3"/>
+          <body name="upperarm_roll_link" gravcomp="1">
+            <joint name="upperarm_roll" type="hinge" axis="1 0 0"/>
+            <geom type="capsule" fromto="0 0 0 {UPPER_ARM} 0 0" size="0.045" material="robot" {arm}/>
+            <body name="elbow_flex_link" pos="{UPPER_ARM} 0 0" gravcomp="1">
+              <joint name="elbow_flex" type="hinge" axis="0 1 0"/>
+              <inertial pos="0 0 0" mass="0.3" diaginertia="1e-3 1e-3 1e-3"/>
+              <body name="forearm_roll_link" gravcomp="1">
+                <joint name="forearm_roll" type="hinge" axis="1 0 0"/>
+                <geom name="forearm" type="capsule" fromto="0.04 0 0 {FOREARM} 0 0" size="0.035"
+                      material="robot" {col}/>
+                <body name="wrist_flex_link" pos="{FOREARM} 0 0" gravcomp="1">
+                  <joint name="wrist_flex" type="hinge" axis="0 1 0"/>
+                  <inertial pos="0 0 0" mass="0.3" diaginertia="1e-3 1e-3 1e-3"/>
+                  <body name="wrist_roll_link" gravcomp="1">
+                    <joint name="wrist_roll" type="hinge" axis="1 0 0"/>
+                    <geom type="capsule" fromto="0 0 0 {WRIST_TO_GRIP - 0.085} 0 0" size="0.03"
+                          material="robot" {arm}/>
+                    <body name="gripper" pos="{WRIST_TO_GRIP} 0 0" gravcomp="1">
+                      <site name="grip" size="0.005" rgba="1 0 0 1" group="3"/>
+                      <geom name="palm" type="box" pos="-0.055 0 0" size="0.02 0.06 0.02"
+                            material="robot" {col}/>
+                      <body name="left_finger" pos="-0.005 0 0" gravcomp="1">
+                        <joint name="left_finger" type="slide" axis="0 1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}"
+                               damping="5" armature="0.01"/>
+                        <geom name="left_finger_geom" type="box" pos="0 0.006 0" size="0.03 0.006 0.012"
+                              mass="0.1" material="robot" {col}/>
+                      </body>
+                      <body name="right_finger" pos="-0.005 0 0" gravcomp="1">
+                        <joint name="right_finger" type="slide" axis="0 -1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}"
+                               damping="5" armature="0.01"/>
+                        <geom name="right_finger_geom" type="box" pos="0 -0.006 0" size="0.03 0.006 0.012"
+                              mass="0.1" material="robot" {col}/>
+                      </body>
+                    </body>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+    <body name="mocap" mocap="true" pos="{gx} {gy} {gz}" quat="{' '.join(map(str, GRIP_DOWN_QUAT))}">
+      <geom type="box" size="0.005 0.005 0.005" rgba="0 0.5 1 0.3" contype="0" conaffinity="0" group="3"/>
+    </body>
+    {objects}
+  </worldbody>
+  <equality>
+    <weld name="grip_weld" body1="mocap" body2="gripper" relpose="0 0 0 1 0 0 0" solref="0.02 1"/>
+  </equality>
+  <actuator>
+    <position name="left_finger" joint="left_finger" kp="300" ctrlrange="{FINGER_RANGE[0]} {FINGER_RANGE[1]}"/>
+    <position name="right_finger" joint="right_finger" kp="300" ctrlrange="{FINGER_RANGE[0]} {FINGER_RANGE[1]}"/>
+  </actuator>
+</mujoco>
+"""
