@@ -52,12 +52,12 @@ def fuse_flops(h: int, w: int) -> int:
     return 2 * h * w * 5
 
 
-def matmul_rate(dtype, n: int, iters: int) -> float:
-    """Measured FLOP/s of an n x n x n jnp.dot in dtype (default precision, as HED's convs use)."""
+def matmul_rate(dtype, n: int, iters: int, precision=None) -> float:
+    """Measured FLOP/s of an n x n x n jnp.dot in dtype, at the precision HED's convs use."""
     ka, kb = jax.random.split(jax.random.key(0))
     a = jax.random.normal(ka, (n, n), dtype)
     b = jax.random.normal(kb, (n, n), dtype)
-    dot = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=dtype))
+    dot = jax.jit(lambda a, b: jnp.dot(a, b, precision=precision, preferred_element_type=dtype))
     dot(a, b).block_until_ready()
     t = time.perf_counter()
     for _ in range(iters):
@@ -85,7 +85,8 @@ def auto_chunk(batch: int, h: int, w: int, dtype) -> int:
     if not limit:
         return batch
     per_image = 3 * h * w * 64 * jnp.dtype(dtype).itemsize
-    return int(max(1, min(batch, limit // 2 // per_image)))
+    most = max(1, min(batch, limit // 2 // per_image))
+    return -(-batch // -(-batch // most))  # equal chunks: one compiled shape, not a big one and a remainder
 
 
 def time_hed(fn, images_dev, chunk: int, iters: int) -> tuple[float, int]:
@@ -164,6 +165,9 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=0, help="images per device call (0: from device memory)")
     p.add_argument("--matmul-n", type=int, default=0, help="matmul side for the rate (0: 8192 GPU, 1024 CPU)")
     p.add_argument("--render-frames", type=int, default=16, help="frames for render ms/frame (0: skip)")
+    p.add_argument("--precision", default=None, choices=["default", "high", "highest"],
+                   help="lax precision of HED's convs and of the matmul (default: XLA's; TF32 for float32 "
+                        "on recent NVIDIA GPUs)")
     p.add_argument("--cache-dir", default=None, help="HED weight cache (see hed_flax)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
@@ -175,12 +179,13 @@ def main(argv=None) -> int:
     assert abs(check / 1e9 - 47.0) < 0.05, "FLOP count disagrees with the 47.0 GFLOP reference"
 
     n = args.matmul_n or (8192 if dev.platform == "gpu" else 1024)
-    rates = {d: matmul_rate(jnp.dtype(d), n, iters=10 if dev.platform == "gpu" else 2) for d in args.dtypes}
+    rates = {d: matmul_rate(jnp.dtype(d), n, 10 if dev.platform == "gpu" else 2, args.precision)
+             for d in args.dtypes}
     for d, r in rates.items():
         print(f"measured matmul rate {d}: {r / 1e12:.2f} TFLOP/s ({n}^3 jnp.dot)")
 
     params = hed_flax.load_params(args.cache_dir)
-    fns = {d: hed_flax.make_hed_fn(params, jnp.dtype(d)) for d in args.dtypes}
+    fns = {d: hed_flax.make_hed_fn(params, jnp.dtype(d), args.precision) for d in args.dtypes}
     cfg = contours.ContourConfig()
     rows = []
     header = (f"{'size':>10} {'dtype':>9} {'chunk':>5} {'img/s':>9} {'GFLOP/img':>9} {'TFLOP/s':>8} "
@@ -212,7 +217,7 @@ def main(argv=None) -> int:
         if render_ms is None:
             print(f"  ({render_note})")
     result = dict(device_kind=dev.device_kind, platform=dev.platform, jax=jax.__version__,
-                  python=platform.python_version(), matmul_n=n,
+                  python=platform.python_version(), matmul_n=n, precision=args.precision,
                   matmul_tflop_per_s={d: r / 1e12 for d, r in rates.items()},
                   flops_240x320=check, contour_config=dataclasses.asdict(cfg), iters=args.iters, rows=rows,
                   render_note=render_note)
