@@ -61,9 +61,10 @@ def preprocess(images: jax.Array) -> jax.Array:
 class HED(nn.Module):
     """VGG16-HED: uint8 RGB (N, H, W, 3) -> fused edge probabilities (N, H, W) float32 in [0, 1].
 
-    The backbone convolutions run in `dtype` (float32 or bfloat16). The side outputs, their resizes, the
-    fuse layer and the sigmoid always run in float32: they are a negligible share of the FLOPs and the
-    fused logit is a sum of five resized logits, where bf16 rounding would add up.
+    The backbone convolutions run in `dtype` (float32 or bfloat16) at `precision`. The side outputs, their
+    resizes, the fuse layer and the sigmoid always run in float32 at HIGHEST precision (no TF32): they are
+    a negligible share of the FLOPs, and the fused logit is a sum of five resized logits, where rounding
+    would add up.
     """
 
     dtype: Any = jnp.float32
@@ -81,13 +82,15 @@ class HED(nn.Module):
                 x = nn.Conv(width, (3, 3), padding="SAME", dtype=self.dtype, precision=self.precision,
                             name=f"conv{b}_{i}")(x)
                 x = nn.relu(x)
-            side = nn.Conv(1, (1, 1), dtype=jnp.float32, name=f"dsn{b}")(x.astype(jnp.float32))
+            side = nn.Conv(1, (1, 1), dtype=jnp.float32, precision=jax.lax.Precision.HIGHEST,
+                           name=f"dsn{b}")(x.astype(jnp.float32))
             if side.shape[1:3] != (h, w):
                 # Half-pixel-centre bilinear, the same sampling as tf.image.resize(method='bilinear');
                 # upsampling only, so jax's antialiasing has no effect.
                 side = jax.image.resize(side, (n, h, w, 1), "bilinear")
             sides.append(side)
-        fused = nn.Conv(1, (1, 1), dtype=jnp.float32, name="fuse")(jnp.concatenate(sides, axis=-1))
+        fused = nn.Conv(1, (1, 1), dtype=jnp.float32, precision=jax.lax.Precision.HIGHEST,
+                        name="fuse")(jnp.concatenate(sides, axis=-1))
         return jax.nn.sigmoid(fused[..., 0])
 
 
