@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 
 import cv2
+import jax.numpy as jnp
 import numpy as np
 
 MODES = {"external": cv2.RETR_EXTERNAL, "list": cv2.RETR_LIST, "ccomp": cv2.RETR_CCOMP,
@@ -53,8 +54,9 @@ def _as_batch(prob) -> tuple[np.ndarray, bool]:
     prob = np.asarray(prob)
     if prob.ndim not in (2, 3) or 0 in prob.shape:
         raise ValueError(f"edge maps must have shape (N, H, W) or (H, W), got {prob.shape}")
-    if not np.issubdtype(prob.dtype, np.floating):
+    if not jnp.issubdtype(prob.dtype, jnp.floating):  # jnp's test also knows bfloat16
         raise ValueError(f"edge maps must be float probabilities in [0, 1], got dtype {prob.dtype}")
+    prob = prob.astype(np.float32, copy=False)
     return (prob[None], True) if prob.ndim == 2 else (prob, False)
 
 

@@ -4,6 +4,7 @@ Shapes are drawn as 3-pixel outlines of probability 0.9 on a 0.05 background, th
 boundaries. Every ring has an outer boundary and a hole, so "tree" (and "list") count two per ring.
 """
 import cv2
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -68,6 +69,8 @@ def test_batch_is_vectorised():
     counts = C.count_contours(maps)
     assert counts.dtype == np.int32 and counts.shape == (4,)
     assert C.count_contours(maps[0]).shape == ()
+    # Device arrays and bfloat16 maps count the same.
+    np.testing.assert_array_equal(C.count_contours(jnp.asarray(maps, jnp.bfloat16)), [3, 1, 1, 0])
 
 
 def test_threshold_ignores_weak_edges():
