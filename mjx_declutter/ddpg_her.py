@@ -173,6 +173,11 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
     critic_noise0 = jax.eval_shape(critic.init, jax.random.PRNGKey(0), og0, u0).get("noise", {})
     trace_counts = collections.Counter()
 
+    def reward_info(info):
+        """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER."""
+        keys = getattr(env, "reward_info_keys", None)
+        return dict(info) if keys is None else {k: info[k] for k in keys}
+
     def pi(params, noise, og):
         return actor.apply({"params": params, "noise": noise}, og)
 
@@ -232,7 +237,7 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         episodes = replay.Episodes(
             obs=with_final(obs["observation"], final.obs["observation"]),
             ag=with_final(obs["achieved_goal"], final.obs["achieved_goal"]),
-            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, info))
+            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, reward_info(info)))
         blowup = bt(info["blowup"]) if "blowup" in info else jnp.zeros((n, horizon), bool)
         valid = replay.episode_valid(episodes, blowup).astype(jnp.float32)
         success = env.is_success(final.obs["achieved_goal"], final.obs["desired_goal"])
@@ -305,7 +310,8 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
             ag=jax.ShapeDtypeStruct((1, horizon + 1, env.goal_size), jnp.float32),
             g=jax.ShapeDtypeStruct((1, horizon, env.goal_size), jnp.float32),
             u=jax.ShapeDtypeStruct((1, horizon, env.action_size), jnp.float32),
-            info=jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, horizon, *x.shape), x.dtype), step_shape.info))
+            info=jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, horizon, *x.shape), x.dtype),
+                              reward_info(step_shape.info)))
         return TrainingState(
             actor_params=a_params, critic_params=c_params,
             target_actor_params=a_params, target_critic_params=c_params,

@@ -1,0 +1,246 @@
+"""DDPG+HER learner: losses on hand examples, the normaliser, jit equivalence, tracing, and learning on a toy
+goal env (a point mass reaching a goal, written in jnp here so that these tests run in seconds)."""
+import dataclasses
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_declutter import ddpg_her
+from mjx_declutter.ddpg_her import TrainConfig, make_losses, make_train, target_clip_range
+from mjx_declutter.networks import Normaliser
+
+
+@flax.struct.dataclass
+class ToyState:
+    data: jax.Array
+    obs: dict
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict
+    info: dict
+
+
+class PointReach:
+    """2-D point mass; reward −1 until within 0.1 of the goal. ``blowup_every`` > 0 makes every k-th
+    episode (by reset key) explode at t = 3: NaN state and the blowup flag, like a diverged simulation."""
+    obs_size, goal_size, action_size, episode_length = 4, 2, 4, 10
+    reward_range = (-1.0, 0.0)
+
+    def __init__(self, blowup_every=0):
+        self.blowup_every = blowup_every
+
+    def _obs(self, pos, goal):
+        return {"observation": jnp.concatenate([pos, goal - pos]), "achieved_goal": pos, "desired_goal": goal}
+
+    def reset(self, key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        pos = jax.random.uniform(k1, (2,), minval=-1, maxval=1)
+        goal = jax.random.uniform(k2, (2,), minval=-1, maxval=1)
+        doomed = (jax.random.randint(k3, (), 0, max(self.blowup_every, 1)) == 0) & (self.blowup_every > 0)
+        info = {"blowup": jnp.zeros((), bool), "t": jnp.zeros((), jnp.int32), "doomed": doomed}
+        return ToyState(pos, self._obs(pos, goal), jnp.zeros(()), jnp.zeros(()), {"dist": jnp.zeros(())}, info)
+
+    def step(self, s, a):
+        goal = s.obs["desired_goal"]
+        t = s.info["t"] + 1
+        blowup = s.info["doomed"] & (t >= 3)
+        pos = jnp.clip(s.data + 0.3 * a[:2], -1.5, 1.5)
+        pos = jnp.where(blowup, jnp.nan, pos)
+        r = self.compute_reward(pos, goal, None)
+        info = {**s.info, "t": t, "blowup": blowup}
+        return ToyState(pos, self._obs(pos, goal), r, s.done, {"dist": jnp.linalg.norm(pos - goal)}, info)
+
+    def compute_reward(self, ag, g, info):
+        return -(jnp.linalg.norm(ag - g, axis=-1) > 0.1).astype(jnp.float32)
+
+    def is_success(self, ag, g):
+        return jnp.linalg.norm(ag - g, axis=-1) <= 0.1
+
+
+TINY = TrainConfig(num_envs=8, n_cycles=10, n_batches=10, batch_size=64, layers=2, hidden=64,
+                   buffer_size=4000, epochs=20)
+
+
+# ------------------------------------------------------------------ losses on a hand example
+def _hand_nets():
+    """pi(og) = a·og₀ (one action); q(og, u) = w·og + c·u. Noise arguments are ignored."""
+    pi = lambda p, noise, og: p["a"] * og[..., :1]
+    q = lambda p, noise, og, u: og @ p["w"] + p["c"] * u[..., 0]
+    return pi, q
+
+
+HAND_BATCH = {
+    "og": jnp.array([[1.0, 2.0], [0.5, -1.0]]), "og2": jnp.array([[2.0, 0.0], [-1.0, 1.0]]),
+    "u": jnp.array([[0.5], [-1.0]]), "r": jnp.array([-1.0, 0.0]), "w": jnp.array([1.0, 1.0])}
+NOISE = {"actor": None, "target_actor": None, "critic": None, "target_critic": None}
+CRITIC = {"w": jnp.array([0.5, -0.25]), "c": jnp.array(2.0)}
+T_ACTOR = {"a": jnp.array(0.5)}
+T_CRITIC = {"w": jnp.array([1.0, 1.0]), "c": jnp.array(1.0)}
+
+
+def test_critic_loss_hand_example():
+    pi, q = _hand_nets()
+    # target actor: u2 = 0.5·og2₀ = [1.0, −0.5]; Q'(og2, u2) = [2+0+1, −1+1−0.5] = [3, −0.5]
+    # y = r + 0.5·Q' = [0.5, −0.25]; clipped to [−2, 0]: [0, −0.25]
+    # Q(og, u) = [0.5−0.5+1, 0.25+0.25−2] = [1, −1.5]; loss = ((0−1)² + (−0.25+1.5)²)/2 = 1.28125
+    critic_loss, _ = make_losses(pi, q, gamma=0.5, clip_range=(-2.0, 0.0), action_l2=1.0, max_u=1.0)
+    loss, aux = critic_loss(CRITIC, T_ACTOR, T_CRITIC, HAND_BATCH, NOISE)
+    np.testing.assert_allclose(loss, 1.28125, rtol=1e-6)
+    np.testing.assert_allclose(aux["target_mean"], -0.125, rtol=1e-6)
+    np.testing.assert_allclose(aux["q_mean"], -0.25, rtol=1e-6)
+    # without the clip: y = [0.5, −0.25]; loss = (0.25 + 1.5625)/2
+    critic_off, _ = make_losses(pi, q, 0.5, (-jnp.inf, jnp.inf), 1.0, 1.0)
+    np.testing.assert_allclose(critic_off(CRITIC, T_ACTOR, T_CRITIC, HAND_BATCH, NOISE)[0], 0.90625, rtol=1e-6)
+    # gradient: only through Q(og, u) (the target is a constant): dL/dw = mean(2(Q−y)·og)
+    g = jax.grad(lambda p: critic_loss(p, T_ACTOR, T_CRITIC, HAND_BATCH, NOISE)[0])(CRITIC)
+    resid = np.array([1.0, -1.25])
+    np.testing.assert_allclose(g["w"], (2 * resid[:, None] * np.asarray(HAND_BATCH["og"])).mean(0), rtol=1e-6)
+    np.testing.assert_allclose(g["c"], (2 * resid * np.array([0.5, -1.0])).mean(), rtol=1e-6)
+    # weights: a zero-weight row is ignored
+    w_batch = {**HAND_BATCH, "w": jnp.array([1.0, 0.0])}
+    np.testing.assert_allclose(critic_loss(CRITIC, T_ACTOR, T_CRITIC, w_batch, NOISE)[0], 1.0, rtol=1e-6)
+
+
+def test_actor_loss_hand_example():
+    pi, q = _hand_nets()
+    _, actor_loss = make_losses(pi, q, 0.5, (-2.0, 0.0), action_l2=1.0, max_u=2.0)
+    actor = {"a": jnp.array(2.0)}
+    # u = 2·og₀ = [2, 1]; Q(og, u) = [0.5−0.5+4, 0.25+0.25+2] = [4, 2.5]
+    # loss = −mean Q + 1.0·mean((u/2)²) = −3.25 + (1 + 0.25)/2 = −2.625
+    loss, _ = actor_loss(actor, CRITIC, HAND_BATCH, NOISE)
+    np.testing.assert_allclose(loss, -2.625, rtol=1e-6)
+    # d/da: −mean(c·og₀) + mean(2·a·og₀²/max_u²) = −1.25 + (2·2·1 + 2·2·0.25)/4/2 ... checked numerically
+    g = jax.grad(lambda p: actor_loss(p, CRITIC, HAND_BATCH, NOISE)[0])(actor)
+    og0 = np.array([1.0, 0.5])
+    expected = -np.mean(2.0 * og0) + np.mean(2 * 2.0 * og0 ** 2 / 4.0)
+    np.testing.assert_allclose(g["a"], expected, rtol=1e-6)
+
+
+def test_target_clip_modes():
+    gamma = 0.98
+    neg = (-1 / (1 - gamma), 0.0)
+    cfg = TrainConfig()
+    np.testing.assert_allclose(target_clip_range(cfg, PointReach(), gamma), neg)  # from reward_range
+    task = lambda t: type("E", (), {"cfg": type("C", (), {"task": t})()})()
+    np.testing.assert_allclose(target_clip_range(cfg, task("push"), gamma), neg)
+    assert target_clip_range(cfg, task("declutter"), gamma) == (-np.inf, np.inf)
+    off = dataclasses.replace(cfg, target_clip="off")
+    assert target_clip_range(off, PointReach(), gamma) == (-np.inf, np.inf)
+    negative = dataclasses.replace(cfg, target_clip="negative")
+    np.testing.assert_allclose(target_clip_range(negative, task("declutter"), gamma), neg)
+
+
+# ------------------------------------------------------------------ normaliser
+def test_normaliser_matches_numpy_and_masks():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 2.0, (50, 3)).astype(np.float32) for _ in range(4)]
+    masks = [rng.random(50) < 0.7 for _ in range(4)]
+    batches[1][5] = np.nan                         # non-finite rows never count, masked or not
+    masks[1][5] = True
+    batches[2][masks[2] == 0] = 1e9                # masked-out rows are ignored whatever they hold
+    norm = Normaliser.create(3)
+    for x, m in zip(batches, masks):
+        norm = norm.update(jnp.asarray(x), jnp.asarray(m))
+    rows = np.concatenate([x[m & np.isfinite(x).all(1)] for x, m in zip(batches, masks)])
+    assert float(norm.count) == len(rows)
+    np.testing.assert_allclose(norm.mean, rows.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.std(0.01), rows.std(0), rtol=1e-4)
+    x = jnp.array([[3.0, 3.0, 1e6]])
+    out = norm.normalise(x, eps=0.01, clip=5.0)
+    np.testing.assert_allclose(out[0, :2], (3.0 - rows.mean(0)[:2]) / rows.std(0)[:2], rtol=1e-4)
+    assert float(out[0, 2]) == 5.0
+    # fresh normaliser: std floors at eps
+    np.testing.assert_allclose(Normaliser.create(2).std(0.01), [0.01, 0.01])
+
+
+# ------------------------------------------------------------------ compiled learner on the toy env
+@pytest.fixture(scope="module")
+def trained():
+    """One trainer, one run of TINY.epochs epochs, metrics per epoch."""
+    trainer = make_train(PointReach(), TINY)
+    ts = trainer.init(jax.random.PRNGKey(0))
+    history = []
+    for _ in range(TINY.epochs):
+        ts, metrics = trainer.epoch(ts)
+        history.append({**jax.device_get(metrics), **jax.device_get(trainer.evaluate(ts))})
+    return trainer, ts, history
+
+
+def test_epoch_traced_once_and_counters(trained):
+    trainer, ts, history = trained
+    assert trainer.trace_counts["epoch"] == 1 and trainer.trace_counts["evaluate"] == 1
+    n = TINY.epochs
+    assert int(ts.epoch) == n
+    assert int(ts.env_steps) == n * TINY.n_cycles * TINY.num_envs * PointReach.episode_length
+    assert int(ts.updates) == n * TINY.n_cycles * TINY.n_batches
+    assert trainer.capacity == 400 and int(ts.replay.valid.sum()) == 400  # 4000 transitions / T=10, full
+
+
+def test_toy_reach_learns(trained):
+    _, _, history = trained
+    assert history[0]["success_rate"] < 0.5
+    assert max(h["success_rate"] for h in history[-5:]) >= 0.9
+    assert history[-1]["q_mean"] < 0 and history[-1]["q_mean"] > -1 / (1 - (1 - 1 / 10))
+
+
+def test_update_jit_equals_no_jit(trained):
+    trainer, ts, _ = trained
+    jitted, m_jit = jax.jit(trainer.update)(ts)
+    with jax.disable_jit():
+        eager, m_eager = trainer.update(ts)
+    for a, b in zip(jax.tree.leaves((jitted.actor_params, jitted.critic_params, jitted.replay.key)),
+                    jax.tree.leaves((eager.actor_params, eager.critic_params, eager.replay.key))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(m_jit["critic_loss"], m_eager["critic_loss"], rtol=1e-4)
+    assert not np.array_equal(jitted.noise_key, ts.noise_key)      # noise resampled after every update
+    assert not np.allclose(jax.tree.leaves(jitted.actor_params)[0], jax.tree.leaves(ts.actor_params)[0])
+
+
+@pytest.mark.parametrize("noise", ["noisy-independent", "noisy-factorised"])
+def test_noisynet_learns_and_evaluates_without_noise(noise):
+    cfg = dataclasses.replace(TINY, noise=noise)
+    trainer = make_train(PointReach(), cfg)
+    ts = trainer.init(jax.random.PRNGKey(1))
+    sigma0 = jax.device_get(ts.actor_params["MLP_0"]["NoisyDense_0"]["sigma_w"])
+    best = 0.0
+    for _ in range(cfg.epochs):
+        ts, _ = trainer.epoch(ts)
+        best = max(best, float(trainer.evaluate(ts)["success_rate"]))
+    assert best >= 0.9
+    assert not np.allclose(ts.actor_params["MLP_0"]["NoisyDense_0"]["sigma_w"], sigma0)  # σ is learned
+    # evaluation uses the mean network: independent of the NoisyNet key
+    a = trainer.evaluate(ts)
+    b = trainer.evaluate(ts.replace(noise_key=jax.random.PRNGKey(99)))
+    np.testing.assert_array_equal(a["return"], b["return"])
+
+
+def test_blowups_stay_out_of_buffer_and_normaliser():
+    env = PointReach(blowup_every=3)
+    cfg = dataclasses.replace(TINY, n_cycles=3, n_batches=2, buffer_size=2400)
+    trainer = make_train(env, cfg)
+    ts, metrics = trainer.epoch(trainer.init(jax.random.PRNGKey(2)))
+    valid = np.asarray(ts.replay.valid)
+    assert 0 < valid.sum() < len(valid)                       # some episodes blew up, some did not
+    np.testing.assert_allclose(metrics["train/blowup_rate"], 1 - valid.mean(), atol=1e-6)
+    for leaf in jax.tree.leaves(ts.replay.episodes):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+    obs = np.asarray(ts.replay.episodes.obs)
+    assert np.all(obs[~valid] == 0) or np.all(np.isfinite(obs[~valid]))
+    assert float(ts.obs_norm.count) == valid.sum() * env.episode_length
+    assert float(ts.goal_norm.count) == valid.sum() * env.episode_length
+    for leaf in jax.tree.leaves((ts.obs_norm, ts.goal_norm, ts.actor_params, ts.critic_params)):
+        assert np.all(np.isfinite(leaf))
+    assert np.isfinite(metrics["critic_loss"]) and np.isfinite(metrics["train/return"])
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="num_envs"):
+        TrainConfig(num_envs=0).validate()
+    with pytest.raises(ValueError, match="polyak"):
+        TrainConfig(polyak=1.0).validate()
+    with pytest.raises(ValueError, match="noisy_critic"):
+        TrainConfig(noisy_critic=True).validate()
+    assert ddpg_her.TrainConfig().validate().gamma is None
