@@ -101,7 +101,7 @@ def test_single_image_matches_its_batch_row(hed32, batch):
 def test_module_matches_no_jit(params, batch):
     # The eager (op-by-op) module gives the jitted function's numbers.
     imgs, _ = batch
-    small = imgs[:1, :64, :96]
+    small = imgs[:1, :32, :48]
     with jax.disable_jit():
         eager = np.asarray(hed_flax.HED().apply(jax.tree.map(jnp.asarray, params), small))
     np.testing.assert_allclose(np.asarray(hed_flax.make_hed_fn(params)(small)), eager, atol=1e-5)
