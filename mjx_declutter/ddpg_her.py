@@ -3,8 +3,9 @@
 ``make_train(env, cfg)`` returns a ``Trainer`` of three jitted functions:
 
     init(key) -> TrainingState
-    epoch(ts) -> (ts, metrics)   # n_cycles × [roll out all envs → store → n_batches updates → target update]
-    evaluate(ts) -> metrics      # deterministic test rollouts: success rate and mean return
+    epoch(ts) -> (ts, metrics)   # n_cycles × [roll out all envs → store → n_batches updates → target update],
+                                 # then one deterministic test rollout: success_rate, return (+ train/… means)
+    evaluate(ts) -> metrics      # the test rollout alone, for use outside training
 
 Everything inside an epoch is ``lax.scan``; the host only runs between epochs. Defaults mirror the
 reference DDPG+HER of Andrychowicz et al. (2017) (baselines ``her``).
@@ -55,7 +56,6 @@ class TrainConfig:
     norm_eps: float = 0.01  # minimum std of the obs/goal normaliser
     norm_clip: float = 5.0  # normalised inputs are clipped to ±norm_clip
     clip_obs: float = 200.0  # raw obs and goals are clipped to ±clip_obs before normalising
-    n_test: int = 0  # deterministic test rollouts per evaluation; 0: num_envs
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError with a one-line message for values the learner cannot use."""
@@ -64,7 +64,7 @@ class TrainConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("n_test", "replay_k", "action_l2", "noise_eps", "seed"):
+        for name in ("replay_k", "action_l2", "noise_eps", "seed"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.polyak < 1.0:
@@ -160,7 +160,6 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
     """Build the compiled DDPG+HER learner for ``env`` (the DeclutterEnv contract of docs/design.md)."""
     cfg.validate()
     horizon, n_envs = env.episode_length, cfg.num_envs
-    n_test = cfg.n_test or n_envs
     gamma = cfg.gamma if cfg.gamma is not None else 1.0 - 1.0 / horizon
     capacity = max(cfg.buffer_size // horizon // n_envs, 1) * n_envs
     noise_kind = {"noisy-independent": "independent", "noisy-factorised": "factorised"}.get(cfg.noise)
@@ -169,8 +168,8 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
     critic = Critic(hidden, cfg.max_u, noise_kind if cfg.noisy_critic else None)
     actor_opt, critic_opt = optax.adam(cfg.lr_actor), optax.adam(cfg.lr_critic)
     og0, u0 = jnp.zeros((env.obs_size + env.goal_size,)), jnp.zeros((env.action_size,))
-    actor_noise0 = jax.eval_shape(actor.init, jax.random.PRNGKey(0), og0).get("noise", {})
-    critic_noise0 = jax.eval_shape(critic.init, jax.random.PRNGKey(0), og0, u0).get("noise", {})
+    actor_noise0 = noisy.zeros(jax.eval_shape(actor.init, jax.random.PRNGKey(0), og0).get("noise", {}))
+    critic_noise0 = noisy.zeros(jax.eval_shape(critic.init, jax.random.PRNGKey(0), og0, u0).get("noise", {}))
     trace_counts = collections.Counter()
 
     def reward_info(info):
@@ -204,17 +203,20 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         return jnp.concatenate([o, g], axis=-1)
 
     def act(ts, obs, noise, key, explore):
-        """Batched actions for (N, …) observations; ``noise`` is per env (N, …) when exploring with NoisyNet."""
+        """Batched actions for (n, …) observations. ``explore`` is a traced bool, so that training and
+        test rollouts share one compiled rollout; ``noise`` holds one NoisyNet ε per env."""
         og = normalise(ts, obs["observation"], obs["desired_goal"])
-        if explore and noise_kind:
-            u = jax.vmap(pi, in_axes=(None, 0, 0))(ts.actor_params, noise, og)
-        else:
-            u = pi(ts.actor_params, noisy.zeros(actor_noise0), og)
-        if explore and cfg.noise == "gaussian":
+        if noise_kind:  # ε = 0 (the mean network) when testing
+            noise = jax.tree.map(lambda e: jnp.where(explore, e, 0.0), noise)
+            return jax.vmap(pi, in_axes=(None, 0, 0))(ts.actor_params, noise, og)
+        u = pi(ts.actor_params, actor_noise0, og)
+        if cfg.noise == "gaussian":
             k_n, k_r, k_p = jax.random.split(key, 3)
-            u = jnp.clip(u + cfg.noise_eps * cfg.max_u * jax.random.normal(k_n, u.shape), -cfg.max_u, cfg.max_u)
+            noisy_u = jnp.clip(u + cfg.noise_eps * cfg.max_u * jax.random.normal(k_n, u.shape),
+                               -cfg.max_u, cfg.max_u)
             rand = jax.random.uniform(k_r, u.shape, minval=-cfg.max_u, maxval=cfg.max_u)
-            u = jnp.where(jax.random.bernoulli(k_p, cfg.random_eps, (u.shape[0], 1)), rand, u)
+            noisy_u = jnp.where(jax.random.bernoulli(k_p, cfg.random_eps, (u.shape[0], 1)), rand, noisy_u)
+            u = jnp.where(explore, noisy_u, u)
         return u
 
     def rollout(ts, key, n, explore):
@@ -222,7 +224,7 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         k_reset, k_steps = jax.random.split(key)
         states = jax.vmap(env.reset)(jax.random.split(k_reset, n))
         noise = None
-        if explore and noise_kind:  # one ε per env, held fixed over the episode (§6.2.3)
+        if noise_kind:  # one ε per env, held fixed over the episode (§6.2.3)
             noise = jax.vmap(lambda k: noisy.resample(actor_noise0, k, noise_kind))(
                 jax.random.split(ts.noise_key, n))
 
@@ -279,24 +281,41 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
                           obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
                           goal_norm=ts.goal_norm.update(clip(goals), mask))
 
-    def cycle(ts, _):
-        key, k_roll, k_her = jax.random.split(ts.key, 3)
-        episodes, blowup, stats = rollout(ts, k_roll, n_envs, explore=True)
-        ts = store(ts.replace(key=key), episodes, blowup, k_her)
-        ts = ts.replace(env_steps=ts.env_steps + n_envs * horizon)
+    def learn(ts, episodes, blowup, key):
+        """Store one rollout, then n_batches updates and one target update (HER reference cycle)."""
+        ts = store(ts, episodes, blowup, key).replace(env_steps=ts.env_steps + n_envs * horizon)
         ts, losses = jax.lax.scan(update_step, ts, None, length=cfg.n_batches)
         ts = ts.replace(target_actor_params=polyak(ts.target_actor_params, ts.actor_params),
                         target_critic_params=polyak(ts.target_critic_params, ts.critic_params))
-        return ts, {**{f"train/{k}": v for k, v in stats.items()}, **jax.tree.map(jnp.mean, losses)}
+        return ts, jax.tree.map(jnp.mean, losses)
+
+    def cycle(ts, i):
+        """Cycles 0..n_cycles−1 explore and learn; cycle n_cycles is the deterministic test rollout.
+
+        Sharing one rollout call site keeps a single copy of env.step in the compiled epoch, which
+        halves its compile time on CPU.
+        """
+        testing = i == cfg.n_cycles
+        key, k_roll, k_her = jax.random.split(ts.key, 3)
+        episodes, blowup, stats = rollout(ts, k_roll, n_envs, ~testing)
+        ts = ts.replace(key=key)
+        no_losses = jax.eval_shape(learn, ts, episodes, blowup, k_her)[1]
+        ts, losses = jax.lax.cond(
+            testing, lambda ts: (ts, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), no_losses)),
+            lambda ts: learn(ts, episodes, blowup, k_her), ts)
+        return ts, (stats, losses)
 
     def epoch(ts):
         trace_counts["epoch"] += 1
-        ts, metrics = jax.lax.scan(cycle, ts, None, length=cfg.n_cycles)
-        return ts.replace(epoch=ts.epoch + 1), jax.tree.map(jnp.mean, metrics)
+        ts, (stats, losses) = jax.lax.scan(cycle, ts, jnp.arange(cfg.n_cycles + 1))
+        train = jax.tree.map(lambda x: jnp.mean(x[:-1]), {**{f"train/{k}": v for k, v in stats.items()}, **losses})
+        test = jax.tree.map(lambda x: x[-1], stats)  # success_rate, return, … of the test rollout
+        return ts.replace(epoch=ts.epoch + 1), {**train, **test}
 
     def evaluate(ts):
+        """Deterministic test rollouts of the current policy, outside an epoch (the epoch reports its own)."""
         trace_counts["evaluate"] += 1
-        _, _, stats = rollout(ts, jax.random.fold_in(ts.key, 0x7E57), n_test, explore=False)
+        _, _, stats = rollout(ts, jax.random.fold_in(ts.key, 0x7E57), n_envs, jnp.array(False))
         return stats
 
     def init(key):

@@ -1,0 +1,208 @@
+"""The ``train`` command: DDPG + HER (+ NoisyNet) on a DeclutterEnv task (thesis Algorithm 3, §7.1).
+
+    python -m mjx_declutter.train --num-envs 64
+    python -m mjx_declutter.train --task reach --epochs 5 --logdir runs/reach
+    python -m mjx_declutter.train --logdir runs/reach --resume --epochs 10
+
+The flags are generated from ``EnvConfig`` (config.py), ``TrainConfig`` (ddpg_her.py) and ``RunConfig``
+(here); ``--help`` lists them. ``--preset`` picks the EnvConfig preset and the other environment flags
+override it; with neither ``--preset`` nor ``--task`` the task is ``DEFAULT_PRESET``.
+
+Each epoch is one compiled call; between epochs the host evaluates, logs one JSONL line and TensorBoard
+scalars, saves an orbax checkpoint (the whole training state, replay buffer included, so that a resumed run
+behaves identically) and advances the progress bar. ``--task declutter`` trains with whatever contour counts
+the env holds (the counts of a fresh reset) until the perception loop (render → HED → contours →
+``env.set_contours``) is wired in by the integration issue; ``run`` takes an ``on_epoch_end`` hook for it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from typing import Any, Callable, Optional, Sequence
+
+import jax
+import numpy as np
+
+from mjx_declutter import cli, config
+from mjx_declutter.config import EnvConfig
+from mjx_declutter.ddpg_her import TrainConfig, TrainingState, make_train
+
+PROG = "mjx_declutter.train"
+DEFAULT_PRESET = "push"  # the task trained when neither --preset nor --task is given
+RESUMABLE = ("epochs", "logdir", "resume", "progress", "keep_checkpoints")  # may differ on --resume
+ENV_CHOICES = {"task": config.TASKS, "preset": config.PRESETS, "reward": config.REWARDS,
+               "obs_goal": (1, 2, 3), "impl": config.IMPLS, "shapes": config.SHAPES}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Where a run writes and how it reports."""
+    logdir: str = "runs/{task}-seed{seed}"  # output directory ({task} and {seed} are filled in)
+    resume: bool = False  # continue from the latest checkpoint in logdir, with identical behaviour
+    keep_checkpoints: int = 3  # checkpoints kept in logdir/checkpoints (one per epoch)
+    progress: bool = True  # show a progress bar over epochs
+
+
+def parser() -> cli.ArgumentParser:
+    return cli.build_parser(PROG, (__doc__ or "").split("\n\n")[0], [
+        ("environment (EnvConfig; --preset first, the other flags override it)", EnvConfig, ENV_CHOICES,
+         {"task": f"the preset's ({DEFAULT_PRESET})", "preset": f"--task if it names one, else {DEFAULT_PRESET}"}),
+        ("learner (TrainConfig)", TrainConfig, None, None),
+        ("run", RunConfig, None, None),
+    ])
+
+
+def env_config(flags: dict) -> EnvConfig:
+    """The preset named by --preset (or by --task, or DEFAULT_PRESET) with the other env flags applied."""
+    overrides = cli.split(flags, EnvConfig)
+    name = overrides.pop("preset", None)
+    task = overrides.get("task")
+    if name is None:
+        name = task if task in config.PRESETS else ("single" if task == "declutter" else DEFAULT_PRESET)
+    return config.preset(name, **overrides)
+
+
+def configs(flags: dict) -> tuple[EnvConfig, TrainConfig, RunConfig]:
+    """Validated configs from explicit flags; raises ValueError with a one-line message."""
+    env_cfg = env_config(flags)
+    train_cfg = TrainConfig(**cli.split(flags, TrainConfig)).validate()
+    run_cfg = RunConfig(**cli.split(flags, RunConfig))
+    if run_cfg.keep_checkpoints < 1:
+        raise ValueError(f"keep_checkpoints must be >= 1, got {run_cfg.keep_checkpoints}")
+    logdir = run_cfg.logdir.format(task=env_cfg.task, seed=train_cfg.seed)
+    return env_cfg, train_cfg, dataclasses.replace(run_cfg, logdir=logdir)
+
+
+# ------------------------------------------------------------------ checkpoints
+def _manager(logdir: str, keep: int, read_only: bool = False):
+    import orbax.checkpoint as ocp
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only, read_only=read_only,
+                                           enable_async_checkpointing=False)
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(logdir, "checkpoints")), options=options)
+
+
+def latest_epoch(logdir: str) -> Optional[int]:
+    """The epoch of the newest checkpoint in logdir, or None."""
+    if not os.path.isdir(os.path.join(logdir, "checkpoints")):
+        return None
+    with _manager(logdir, 1, read_only=True) as mngr:
+        return mngr.latest_step()
+
+
+def saved_configs(logdir: str) -> tuple[EnvConfig, TrainConfig]:
+    import orbax.checkpoint as ocp
+    with _manager(logdir, 1, read_only=True) as mngr:
+        saved = mngr.restore(mngr.latest_step(), args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+    return cli.from_dict(EnvConfig, saved["config"]["env"]), cli.from_dict(TrainConfig, saved["config"]["train"])
+
+
+def resume_configs(flags: dict, logdir: str) -> tuple[EnvConfig, TrainConfig]:
+    """The checkpointed run's configs; explicit flags may only change what RESUMABLE lists."""
+    env_cfg, train_cfg = saved_configs(logdir)
+    saved = {**dataclasses.asdict(env_cfg), **dataclasses.asdict(train_cfg)}
+    for name, value in flags.items():
+        if name not in RESUMABLE and name in saved and saved[name] != value:
+            raise ValueError(f"--{name.replace('_', '-')} {value} differs from the checkpointed run's "
+                             f"{saved[name]}; only {', '.join('--' + r for r in RESUMABLE)} may change on --resume")
+    if "epochs" in flags:
+        train_cfg = dataclasses.replace(train_cfg, epochs=flags["epochs"]).validate()
+    return env_cfg, train_cfg
+
+
+# ------------------------------------------------------------------ the loop
+def epoch_record(ts: TrainingState, train: dict, test: dict, seconds: float, cfg: TrainConfig,
+                 horizon: int) -> dict:
+    """One JSONL line: test success/return, losses, throughput and the env metrics."""
+    steps = cfg.n_cycles * cfg.num_envs * horizon
+    rec = {"epoch": int(ts.epoch), "env_steps": int(ts.env_steps),
+           "success_rate": float(test["success_rate"]), "return": float(test["return"]),
+           "q_mean": float(train["q_mean"]), "actor_loss": float(train["actor_loss"]),
+           "critic_loss": float(train["critic_loss"]),
+           "env_steps_per_s": steps / seconds, "updates_per_s": cfg.n_cycles * cfg.n_batches / seconds,
+           "epoch_s": seconds}
+    rec.update({k: float(v) for k, v in train.items() if k.startswith("train/")})
+    rec.update({f"test/{k}": float(v) for k, v in test.items() if k not in ("success_rate", "return")})
+    return rec
+
+
+def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
+        on_epoch_end: Callable[[Any, TrainingState], TrainingState] | None = None,
+        env=None) -> list[dict]:
+    """Train (or resume) and return the epoch records. NOT a pure jittable function: the host loop.
+
+    ``on_epoch_end(env, ts) -> ts`` runs on the host after each epoch's evaluation (the perception hook).
+    """
+    import orbax.checkpoint as ocp
+    import tqdm
+    from tensorboardX import SummaryWriter
+
+    if env is None:
+        from mjx_declutter.env import DeclutterEnv
+        env = DeclutterEnv(env_cfg)
+    trainer = make_train(env, cfg)
+    logdir = run_cfg.logdir
+    os.makedirs(logdir, exist_ok=True)
+    saved_config = {"env": dataclasses.asdict(env_cfg), "train": dataclasses.asdict(cfg)}
+    records = []
+    with _manager(logdir, run_cfg.keep_checkpoints) as mngr, \
+            SummaryWriter(os.path.join(logdir, "tb")) as writer, \
+            open(os.path.join(logdir, "metrics.jsonl"), "a") as log:
+        ts = trainer.init(jax.random.PRNGKey(cfg.seed))
+        if run_cfg.resume:
+            abstract = jax.eval_shape(lambda: ts)
+            ts = mngr.restore(mngr.latest_step(),
+                              args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
+        t0 = time.perf_counter()
+        epoch_fn = trainer.epoch.lower(ts).compile()  # compile once, outside the timed epochs
+        evaluate = trainer.evaluate.lower(ts).compile()
+        compile_s = time.perf_counter() - t0
+        start = int(ts.epoch)
+        bar = tqdm.tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"train {env_cfg.task}",
+                        unit="epoch", disable=not run_cfg.progress, file=sys.stderr)
+        for _ in bar:
+            t0 = time.perf_counter()
+            ts, train = epoch_fn(ts)
+            train = jax.device_get(train)  # blocks until the epoch is done
+            seconds = time.perf_counter() - t0
+            test = jax.device_get(evaluate(ts))
+            if on_epoch_end is not None:
+                ts = on_epoch_end(env, ts)
+            rec = epoch_record(ts, train, test, seconds, cfg, env.episode_length)
+            if not records and start == 0:
+                rec["compile_s"] = compile_s
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            for k, v in rec.items():
+                if k != "epoch" and np.isfinite(v):
+                    writer.add_scalar(k, v, rec["env_steps"])
+            mngr.save(rec["epoch"], args=ocp.args.Composite(state=ocp.args.StandardSave(ts),
+                                                            config=ocp.args.JsonSave(saved_config)))
+            bar.set_postfix(success=f"{rec['success_rate']:.2f}", ret=f"{rec['return']:.1f}")
+            records.append(rec)
+        mngr.wait_until_finished()
+    return records
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict]:
+    p = parser()
+    flags = cli.given(p, argv)
+    try:
+        env_cfg, train_cfg, run_cfg = configs(flags)
+        latest = latest_epoch(run_cfg.logdir)
+        if run_cfg.resume:
+            if latest is None:
+                raise ValueError(f"--resume: no checkpoint in {run_cfg.logdir}/checkpoints")
+            env_cfg, train_cfg = resume_configs(flags, run_cfg.logdir)
+        elif latest is not None:
+            raise ValueError(f"{run_cfg.logdir} already holds checkpoints (latest epoch {latest}); pass --resume "
+                             "to continue that run or choose another --logdir")
+    except ValueError as e:
+        cli.fail(p.prog, e)
+    return run(env_cfg, train_cfg, run_cfg)
+
+
+if __name__ == "__main__":
+    main()
