@@ -11,11 +11,11 @@ import sys
 import zipfile
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from PIL import Image
 
 from mjx_declutter import hed_flax
 
@@ -27,7 +27,7 @@ BF16_MAX, BF16_MEAN = 3e-2, 3e-3
 
 
 def _fixture(name):
-    img = np.asarray(Image.open(FIXTURES / f"{name}.png").convert("RGB"))
+    img = cv2.cvtColor(cv2.imread(str(FIXTURES / f"{name}.png")), cv2.COLOR_BGR2RGB)
     with np.load(FIXTURES / f"{name}_keras.npz") as z:
         return img, z["prob"]
 
