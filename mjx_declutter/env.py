@@ -61,6 +61,8 @@ class DeclutterEnv:
     self._obj_geom = np.array([m.geom(f"obj{i}_geom").id for i in range(self.n_objects)], np.int32)
     self._obj_qpos = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
     self._obj_qvel = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
+    self._obj_dofs = (self._obj_qvel[:, None] + np.arange(6)).astype(np.int32)
+    self._subtreemass0 = m.body_subtreemass.copy()  # compiled values; write_mujoco may edit mj_model
     self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in scene.ARM_JOINTS], np.int32)
     self._finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
     self._finger_qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
@@ -118,13 +120,30 @@ class DeclutterEnv:
     """The MJX model with this env's per-episode object fields (batched under vmap)."""
     if self.n_objects == 0:
       return self.mx
-    g, b = self._obj_geom, self._obj_body
+    g, b, v = self._obj_geom, self._obj_body, self._obj_dofs
+    body_iw, dof_iw = _invweight(scene_params["mass"], scene_params["inertia"])
     return self.mx.tree_replace({
         "geom_size": self.mx.geom_size.at[g].set(scene_params["size"]),
         "geom_rgba": self.mx.geom_rgba.at[g].set(scene_params["rgba"]),
         "body_mass": self.mx.body_mass.at[b].set(scene_params["mass"]),
         "body_inertia": self.mx.body_inertia.at[b].set(scene_params["inertia"]),
+        # Constraint regularisation scales with these; stale compiled values make contacts explode.
+        "body_invweight0": self.mx.body_invweight0.at[b].set(body_iw),
+        "dof_invweight0": self.mx.dof_invweight0.at[v].set(dof_iw),
+        "dof_M0": self.mx.dof_M0.at[v].set(_dof_m0(scene_params["mass"], scene_params["inertia"])),
+        "body_subtreemass": self._subtreemass(scene_params["mass"]),
     })
+
+  def _subtreemass(self, mass, xp=jnp):
+    """body_subtreemass with new object masses (objects are children of the world body)."""
+    base, b = self._subtreemass0, self._obj_body
+    delta = mass.sum() - base[b].sum()
+    if xp is jnp:
+      return jnp.asarray(base).at[b].set(mass).at[0].add(delta)
+    out = base.copy()
+    out[b] = mass
+    out[0] += delta
+    return out
 
   def _half_height(self, size: jax.Array) -> jax.Array:
     """Vertical half extent of each object at rest (boxes upright, capsules lying)."""
@@ -357,6 +376,12 @@ class DeclutterEnv:
       mj_model.geom_rgba[g] = sp["rgba"]
       mj_model.body_mass[b] = sp["mass"]
       mj_model.body_inertia[b] = sp["inertia"]
+      body_iw, dof_iw = _invweight(sp["mass"], sp["inertia"], np)
+      mj_model.body_invweight0[b] = body_iw
+      mj_model.dof_invweight0[self._obj_dofs] = dof_iw
+      # MuJoCo C's contact regularisation reads these too (stale values blow up light objects).
+      mj_model.dof_M0[self._obj_dofs] = _dof_m0(sp["mass"], sp["inertia"], np)
+      mj_model.body_subtreemass[:] = self._subtreemass(sp["mass"], np)
       aabb = _half_extents(self._shape, sp["size"])
       mj_model.geom_aabb[g] = np.concatenate([np.zeros_like(aabb), aabb], -1)
       mj_model.geom_rbound[g] = np.where(self._shape == 0, np.linalg.norm(sp["size"], axis=-1),
@@ -419,6 +444,20 @@ def _mass_inertia(shape: np.ndarray, size: jax.Array, density: float):
   mass = jnp.where(s == 0, m_box, jnp.where(s == 1, m_sph, m_cap))
   inertia = jnp.where((s == 0)[:, None], i_box, jnp.where((s == 1)[:, None], i_sph, i_cap))
   return mass, inertia
+
+
+def _invweight(mass, inertia, xp=jnp):
+  """MuJoCo's body_invweight0 (n, 2) and dof_invweight0 (n, 6) of free bodies with diagonal inertia:
+  1/m for translation and mean(1/I) for rotation (what mj_setConst computes for a lone free body)."""
+  trans, rot = 1.0 / mass, xp.mean(1.0 / inertia, axis=-1)
+  body = xp.stack([trans, rot], -1)
+  dof = xp.concatenate([xp.repeat(trans[:, None], 3, -1), xp.repeat(rot[:, None], 3, -1)], -1)
+  return body, dof
+
+
+def _dof_m0(mass, inertia, xp=jnp):
+  """dof_M0 (n, 6) of free bodies with diagonal inertia: the diagonal of their mass matrix."""
+  return xp.concatenate([xp.repeat(mass[:, None], 3, -1), inertia], -1)
 
 
 def _half_extents(shape: np.ndarray, size: np.ndarray) -> np.ndarray:
