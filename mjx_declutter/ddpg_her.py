@@ -36,6 +36,7 @@ class TrainConfig:
     num_envs: int = 64  # parallel environments; every cycle rolls out one episode in each
     n_cycles: int = 50  # rollout/update cycles per epoch
     n_batches: int = 40  # optimisation steps per cycle
+    n_test: int = 1  # deterministic test rollouts (of num_envs episodes each) at the end of every epoch
     batch_size: int = 256  # transitions per optimisation step
     buffer_size: int = 1_000_000  # replay capacity in transitions (whole episodes, a multiple of num_envs)
     layers: int = 3  # hidden layers of actor and critic
@@ -59,7 +60,7 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError with a one-line message for values the learner cannot use."""
-        positive = ("epochs", "num_envs", "n_cycles", "n_batches", "batch_size", "buffer_size", "layers",
+        positive = ("epochs", "num_envs", "n_cycles", "n_batches", "n_test", "batch_size", "buffer_size", "layers",
                     "hidden", "lr_actor", "lr_critic", "max_u", "norm_eps", "norm_clip", "clip_obs")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -290,12 +291,12 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         return ts, jax.tree.map(jnp.mean, losses)
 
     def cycle(ts, i):
-        """Cycles 0..n_cycles−1 explore and learn; cycle n_cycles is the deterministic test rollout.
+        """Cycles 0..n_cycles−1 explore and learn; the n_test cycles after them are test rollouts.
 
         Sharing one rollout call site keeps a single copy of env.step in the compiled epoch, which
         halves its compile time on CPU.
         """
-        testing = i == cfg.n_cycles
+        testing = i >= cfg.n_cycles
         key, k_roll, k_her = jax.random.split(ts.key, 3)
         episodes, blowup, stats = rollout(ts, k_roll, n_envs, ~testing)
         ts = ts.replace(key=key)
@@ -307,9 +308,10 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
 
     def epoch(ts):
         trace_counts["epoch"] += 1
-        ts, (stats, losses) = jax.lax.scan(cycle, ts, jnp.arange(cfg.n_cycles + 1))
-        train = jax.tree.map(lambda x: jnp.mean(x[:-1]), {**{f"train/{k}": v for k, v in stats.items()}, **losses})
-        test = jax.tree.map(lambda x: x[-1], stats)  # success_rate, return, … of the test rollout
+        ts, (stats, losses) = jax.lax.scan(cycle, ts, jnp.arange(cfg.n_cycles + cfg.n_test))
+        train = {**{f"train/{k}": v for k, v in stats.items()}, **losses}
+        train = jax.tree.map(lambda x: jnp.mean(x[:cfg.n_cycles]), train)
+        test = jax.tree.map(lambda x: jnp.mean(x[cfg.n_cycles:]), stats)  # success_rate, return, … of the tests
         return ts.replace(epoch=ts.epoch + 1), {**train, **test}
 
     def evaluate(ts):

@@ -47,6 +47,7 @@ class RunConfig:
 
 
 def parser() -> cli.ArgumentParser:
+    """The CLI, generated from EnvConfig, TrainConfig and RunConfig."""
     return cli.build_parser(PROG, (__doc__ or "").split("\n\n")[0], [
         ("environment (EnvConfig; --preset first, the other flags override it)", EnvConfig, ENV_CHOICES,
          {"task": f"the preset's ({DEFAULT_PRESET})", "preset": f"--task if it names one, else {DEFAULT_PRESET}"}),

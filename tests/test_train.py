@@ -1,0 +1,165 @@
+"""The train command: generated CLI, one-line user errors, logs, checkpoints, resume, and end-to-end reach on the
+real DeclutterEnv.
+
+The end-to-end runs share one compiled epoch: they use the same configuration, so that after the first
+compile the others hit JAX's persistent compilation cache (tests/conftest.py) and only re-trace.
+"""
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+import pytest
+
+from mjx_declutter import cli, train
+from mjx_declutter.config import EnvConfig
+from mjx_declutter.ddpg_her import TrainConfig
+
+# Small enough for two CPU cores: one env (batched MJX steps are slow on CPU), short episodes, 10 test
+# episodes per epoch. FetchReach needs about this many episodes with HER (Andrychowicz et al. 2017, Fig. 3).
+REACH = ("--task reach --episode-length 25 --num-envs 1 --n-cycles 10 --n-batches 40 --n-test 10 "
+         "--no-progress").split()
+REACH_EPOCHS = 4
+TIMING = ("env_steps_per_s", "updates_per_s", "epoch_s", "compile_s")
+
+
+def _exit_2(capsys, argv):
+    with pytest.raises(SystemExit) as e:
+        train.main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    assert err.count("\n") == 1 and err.startswith("mjx_declutter.train: error: "), err
+    assert "Traceback" not in err
+    return err
+
+
+# ------------------------------------------------------------------ CLI (no env is built)
+def test_every_field_is_a_flag_once():
+    text = train.parser().format_help()
+    for cls in (EnvConfig, TrainConfig, train.RunConfig):
+        for f in dataclasses.fields(cls):
+            flag = "--" + f.name.replace("_", "-")
+            assert f" {flag} " in text.replace("\n", " ") or f"{flag}," in text or f"[{flag}" in text, flag
+    for flag in ("--task", "--preset", "--epochs", "--seed", "--reward", "--obs-goal", "--her", "--replay-k",
+                 "--noise", "--num-envs", "--logdir", "--resume"):
+        assert flag in text
+    assert "target ← polyak·target" in text           # the field comment is the help text
+    assert "{future,episode,random,final}" in text     # Literal fields become choices
+
+
+def test_duplicate_field_names_are_refused():
+    @dataclasses.dataclass(frozen=True)
+    class Other:
+        seed: int = 1  # clashes with TrainConfig.seed
+    with pytest.raises(TypeError, match="declared once"):
+        cli.build_parser("p", "", [("a", TrainConfig, None, None), ("b", Other, None, None)])
+
+
+def test_field_comments():
+    comments = cli.field_comments(TrainConfig)
+    assert comments["replay_k"].startswith("relabelled : original goals")
+    assert comments["gamma"] == "discount; none: 1 − 1/T"
+    assert len(comments) == len(dataclasses.fields(TrainConfig))
+
+
+def test_configs_from_flags():
+    env_cfg, train_cfg, run_cfg = train.configs(cli.given(train.parser(), []))
+    assert env_cfg.task == train.DEFAULT_PRESET and train_cfg == TrainConfig()
+    assert run_cfg.logdir == f"runs/{train.DEFAULT_PRESET}-seed0"
+    flags = cli.given(train.parser(), "--task reach --seed 3 --gamma none --noise noisy-factorised "
+                                      "--noisy-critic --her final --replay-k 2".split())
+    env_cfg, train_cfg, run_cfg = train.configs(flags)
+    assert env_cfg.task == "reach" and env_cfg.n_objects == 0 and run_cfg.logdir == "runs/reach-seed3"
+    assert train_cfg.gamma is None and train_cfg.noisy_critic and train_cfg.her == "final"
+    assert train_cfg.replay_k == 2
+    flags = cli.given(train.parser(), "--preset single --reward exp3 --obs-goal 2 --shapes box sphere".split())
+    env_cfg, _, _ = train.configs(flags)
+    assert (env_cfg.task, env_cfg.reward, env_cfg.obs_goal, env_cfg.shapes) == ("declutter", "exp3", 2,
+                                                                                ("box", "sphere"))
+    env_cfg, _, _ = train.configs(cli.given(train.parser(), ["--task", "declutter"]))
+    assert env_cfg.preset == "single"
+
+
+@pytest.mark.parametrize("argv,message", [
+    ("--num-envs abc", "invalid int value"),
+    ("--bogus 1", "unrecognized arguments"),
+    ("--noise loud", "invalid choice"),
+    ("--her past", "invalid choice"),
+    ("--reward exp9", "invalid choice"),
+    ("--obs-goal 4", "invalid choice"),
+    ("--num-envs 0", "num_envs must be > 0"),
+    ("--polyak 1.5", "polyak"),
+    ("--task reach --n-objects 2", "n_objects == 0"),
+    ("--noisy-critic", "noisy_critic"),
+    ("--keep-checkpoints 0", "keep_checkpoints"),
+])
+def test_user_errors_are_one_line_exit_2(capsys, argv, message):
+    assert message in _exit_2(capsys, argv.split())
+
+
+def test_user_error_in_a_subprocess_has_no_traceback(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "mjx_declutter.train", "--her", "sideways"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": os.path.dirname(os.path.dirname(__file__))})
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1].startswith("mjx_declutter.train: error: argument --her")
+
+
+def test_refuses_to_overwrite_and_to_resume_nothing(tmp_path, capsys):
+    logdir = str(tmp_path / "run")
+    assert "no checkpoint" in _exit_2(capsys, ["--logdir", logdir, "--resume"])
+    with ocp.CheckpointManager(os.path.join(logdir, "checkpoints")) as mngr:
+        mngr.save(7, args=ocp.args.Composite(state=ocp.args.StandardSave({"x": jnp.zeros(2)})))
+    err = _exit_2(capsys, ["--logdir", logdir])
+    assert "already holds checkpoints (latest epoch 7)" in err and "--resume" in err
+
+
+# ------------------------------------------------------------------ end to end on the real env
+@pytest.fixture(scope="module")
+def reach_run(tmp_path_factory):
+    logdir = str(tmp_path_factory.mktemp("reach"))
+    records = train.main([*REACH, "--epochs", str(REACH_EPOCHS), "--logdir", logdir])
+    return logdir, records
+
+
+@pytest.mark.slow
+def test_reach_reaches_095(reach_run):
+    _, records = reach_run
+    assert len(records) == REACH_EPOCHS
+    assert records[0]["success_rate"] < 0.95 or records[0]["env_steps"] <= 250  # not solved before learning
+    assert max(r["success_rate"] for r in records) >= 0.95, [r["success_rate"] for r in records]
+
+
+@pytest.mark.slow
+def test_logs_and_checkpoints(reach_run):
+    logdir, records = reach_run
+    with open(os.path.join(logdir, "metrics.jsonl")) as f:
+        lines = [json.loads(line) for line in f]
+    assert lines == records
+    for key in ("epoch", "env_steps", "success_rate", "return", "q_mean", "actor_loss", "critic_loss",
+                "env_steps_per_s", "updates_per_s", "train/env/is_success", "train/success_rate"):
+        assert key in lines[-1], key
+    assert [r["epoch"] for r in lines] == list(range(1, REACH_EPOCHS + 1))
+    assert lines[-1]["env_steps"] == REACH_EPOCHS * 10 * 1 * 25
+    assert any(name.startswith("events.out.tfevents") for name in os.listdir(os.path.join(logdir, "tb")))
+    assert train.latest_epoch(logdir) == REACH_EPOCHS
+    steps = sorted(int(d) for d in os.listdir(os.path.join(logdir, "checkpoints")) if d.isdigit())
+    assert steps == list(range(REACH_EPOCHS - 2, REACH_EPOCHS + 1))  # the last 3 are kept
+    env_cfg, train_cfg = train.saved_configs(logdir)
+    assert env_cfg.task == "reach" and env_cfg.episode_length == 25 and train_cfg.n_test == 10
+
+
+@pytest.mark.slow
+def test_resume_reproduces_the_next_epoch(reach_run, tmp_path, capsys):
+    _, reference = reach_run
+    logdir = str(tmp_path / "resumed")
+    first = train.main([*REACH, "--epochs", "1", "--logdir", logdir])
+    # a flag that would change the run is refused on --resume
+    assert "differs from the checkpointed run" in _exit_2(capsys, ["--logdir", logdir, "--resume", "--seed", "5"])
+    second = train.main(["--logdir", logdir, "--resume", "--epochs", "2", "--no-progress"])
+    strip = lambda r: {k: v for k, v in r.items() if k not in TIMING}
+    assert strip(first[0]) == strip(reference[0])
+    assert len(second) == 1 and strip(second[0]) == strip(reference[1])
