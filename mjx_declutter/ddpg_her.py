@@ -227,7 +227,7 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         noise = None
         if noise_kind:  # one ε per env, held fixed over the episode (§6.2.3)
             noise = jax.vmap(lambda k: noisy.resample(actor_noise0, k, noise_kind))(
-                jax.random.split(ts.noise_key, n))
+                jax.random.split(jax.random.fold_in(ts.noise_key, 1), n))
 
         def step(states, k):
             u = act(ts, states.obs, noise, k, explore)

@@ -21,8 +21,8 @@ from mjx_declutter.ddpg_her import TrainConfig
 # Small enough for two CPU cores: one env (batched MJX steps are slow on CPU), short episodes, 10 test
 # episodes per epoch. FetchReach needs about this many episodes with HER (Andrychowicz et al. 2017, Fig. 3).
 REACH = ("--task reach --episode-length 25 --num-envs 1 --n-cycles 10 --n-batches 40 --n-test 10 "
-         "--no-progress").split()
-REACH_EPOCHS = 4
+         "--keep-checkpoints 2 --no-progress").split()
+REACH_EPOCHS = 3
 TIMING = ("env_steps_per_s", "updates_per_s", "epoch_s", "compile_s")
 
 
@@ -129,7 +129,7 @@ def reach_run(tmp_path_factory):
 def test_reach_reaches_095(reach_run):
     _, records = reach_run
     assert len(records) == REACH_EPOCHS
-    assert records[0]["success_rate"] < 0.95 or records[0]["env_steps"] <= 250  # not solved before learning
+    assert records[0]["train/success_rate"] < 0.5  # exploring from scratch rarely succeeds: not trivial
     assert max(r["success_rate"] for r in records) >= 0.95, [r["success_rate"] for r in records]
 
 
@@ -147,7 +147,7 @@ def test_logs_and_checkpoints(reach_run):
     assert any(name.startswith("events.out.tfevents") for name in os.listdir(os.path.join(logdir, "tb")))
     assert train.latest_epoch(logdir) == REACH_EPOCHS
     steps = sorted(int(d) for d in os.listdir(os.path.join(logdir, "checkpoints")) if d.isdigit())
-    assert steps == list(range(REACH_EPOCHS - 2, REACH_EPOCHS + 1))  # the last 3 are kept
+    assert steps == [REACH_EPOCHS - 1, REACH_EPOCHS]  # --keep-checkpoints 2: older ones are deleted
     env_cfg, train_cfg = train.saved_configs(logdir)
     assert env_cfg.task == "reach" and env_cfg.episode_length == 25 and train_cfg.n_test == 10
 

@@ -1,0 +1,122 @@
+"""Push to success: train the FetchPush-style task until the test success rate reaches --target (0.9) or the
+wall-clock cap, and record the success-vs-env-steps curve (CSV + PNG).
+
+    python bench/push_to_success.py --num-envs 64 --max-minutes 5               # one GPU (the lead runs it)
+    python bench/push_to_success.py --num-envs 2 --n-cycles 1 --n-batches 2 --episode-length 5 \
+        --max-minutes 1 --max-epochs 2 --out /tmp/push                           # CPU smoke run
+
+Reference: FetchPush reaches ≈1.0 test success after ≈20 epochs of 19 workers × 2 episodes × 50 cycles, about
+1.9M env steps (Andrychowicz et al. 2017 / baselines her). The aim is ≥ 0.9 within 5 minutes on one H100 in no
+more env steps. Wall-clock counts from the start of the first epoch; compile time is reported apart.
+Every EnvConfig / TrainConfig flag of the train command is accepted too.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mjx_declutter import cli, train  # noqa: E402
+from mjx_declutter.config import EnvConfig  # noqa: E402
+from mjx_declutter.ddpg_her import TrainConfig, make_train  # noqa: E402
+
+REFERENCE_ENV_STEPS = 20 * 19 * 2 * 50 * 50  # 1.9M: FetchPush ≈ 1.0 success (baselines her)
+
+
+@dataclasses.dataclass(frozen=True)
+class Bench:
+    target: float = 0.9  # stop once the test success rate reaches this
+    max_minutes: float = 5.0  # wall-clock cap on training (compile excluded)
+    max_epochs: int = 1000  # epoch cap
+    out: str = "bench/push_to_success"  # output prefix: .csv, .png, .json
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot([r["env_steps"] / 1e6 for r in rows], [r["success_rate"] for r in rows], marker="o", ms=3)
+    ax.axvline(REFERENCE_ENV_STEPS / 1e6, ls="--", c="gray", label="reference 1.9M env steps")
+    ax.axhline(0.9, ls=":", c="gray")
+    ax.set_xlabel("env steps (millions)")
+    ax.set_ylabel("test success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = cli.build_parser("push_to_success", __doc__.split("\n\n")[0], [
+        ("environment", EnvConfig, train.ENV_CHOICES, None),
+        ("learner", TrainConfig, None, None), ("benchmark", Bench, None, None)])
+    flags = cli.given(p, argv)
+    flags.setdefault("task", "push")
+    try:
+        env_cfg = train.env_config(flags)
+        cfg = TrainConfig(**cli.split(flags, TrainConfig)).validate()
+        bench = Bench(**cli.split(flags, Bench))
+    except ValueError as e:
+        cli.fail(p.prog, e)
+    from mjx_declutter.env import DeclutterEnv
+    env = DeclutterEnv(env_cfg)
+    trainer = make_train(env, cfg)
+    ts = trainer.init(jax.random.PRNGKey(cfg.seed))
+    t0 = time.perf_counter()
+    epoch = trainer.epoch.lower(ts).compile()
+    compile_s = time.perf_counter() - t0
+    device = jax.devices()[0]
+    print(f"task {env_cfg.task} on {device.device_kind}: num_envs {cfg.num_envs}, n_cycles {cfg.n_cycles}, "
+          f"n_batches {cfg.n_batches}, batch {cfg.batch_size}, noise {cfg.noise}; compile {compile_s:.1f} s",
+          flush=True)
+    rows, reached = [], None
+    start = time.perf_counter()
+    for _ in range(bench.max_epochs):
+        ts, m = epoch(ts)
+        m = jax.device_get(m)
+        wall = time.perf_counter() - start
+        row = {"epoch": int(ts.epoch), "env_steps": int(ts.env_steps), "wall_s": wall,
+               "success_rate": float(m["success_rate"]), "return": float(m["return"]),
+               "train_success_rate": float(m["train/success_rate"]), "q_mean": float(m["q_mean"])}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        if reached is None and row["success_rate"] >= bench.target:
+            reached = row
+            break
+        if wall > 60 * bench.max_minutes:
+            break
+    out = Path(bench.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    title = f"{env_cfg.task}, {device.device_kind}, num_envs {cfg.num_envs}, noise {cfg.noise}"
+    plot(rows, out.with_suffix(".png"), title)
+    summary = {"device": device.device_kind, "compile_s": compile_s, "target": bench.target,
+               "reached": reached is not None, "env_steps_to_target": reached and reached["env_steps"],
+               "wall_s_to_target": reached and reached["wall_s"], "reference_env_steps": REFERENCE_ENV_STEPS,
+               "final": rows[-1], "train": dataclasses.asdict(cfg), "env": dataclasses.asdict(env_cfg)}
+    out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    if reached:
+        print(f"success {reached['success_rate']:.2f} >= {bench.target} after {reached['env_steps']} env steps, "
+              f"{reached['wall_s']:.1f} s wall-clock (+{compile_s:.1f} s compile) on {device.device_kind}")
+    else:
+        print(f"not reached: best success {max(r['success_rate'] for r in rows):.2f} after "
+              f"{rows[-1]['env_steps']} env steps, {rows[-1]['wall_s']:.1f} s")
+    print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.png')}, {out.with_suffix('.json')}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

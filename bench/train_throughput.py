@@ -1,0 +1,86 @@
+"""Training throughput: env steps per second *including* the DDPG updates, against num_envs.
+
+    python bench/train_throughput.py --num-envs-list 64 256 1024 4096          # GPU
+    python bench/train_throughput.py --num-envs-list 1 2 --n-cycles 1 --n-batches 2 --episode-length 5  # CPU smoke
+
+Each point builds the learner, compiles one epoch (timed separately), then times --repeats epochs. Prints a
+table and writes JSON (--out). Every EnvConfig / TrainConfig flag of the train command is accepted too.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mjx_declutter import cli, train  # noqa: E402
+from mjx_declutter.config import EnvConfig  # noqa: E402
+from mjx_declutter.ddpg_her import TrainConfig, make_train  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class Bench:
+    num_envs_list: tuple[int, ...] = (64, 256, 1024)  # num_envs values to measure
+    repeats: int = 2  # timed epochs per point (after the compiled first call)
+    out: str = "bench/train_throughput.json"  # JSON output path
+
+
+def measure(env, cfg: TrainConfig, repeats: int) -> dict:
+    trainer = make_train(env, cfg)
+    ts = trainer.init(jax.random.PRNGKey(cfg.seed))
+    t0 = time.perf_counter()
+    epoch = trainer.epoch.lower(ts).compile()
+    compile_s = time.perf_counter() - t0
+    ts, m = epoch(ts)  # warm-up epoch (first execution)
+    jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        ts, m = epoch(ts)
+    jax.block_until_ready(m)
+    seconds = (time.perf_counter() - t0) / repeats
+    steps = cfg.n_cycles * cfg.num_envs * env.episode_length
+    test_steps = cfg.n_test * cfg.num_envs * env.episode_length
+    return {"num_envs": cfg.num_envs, "epoch_s": seconds, "compile_s": compile_s,
+            "env_steps_per_s": steps / seconds, "all_env_steps_per_s": (steps + test_steps) / seconds,
+            "updates_per_s": cfg.n_cycles * cfg.n_batches / seconds, "n_cycles": cfg.n_cycles,
+            "n_batches": cfg.n_batches, "batch_size": cfg.batch_size}
+
+
+def main(argv=None):
+    p = cli.build_parser("train_throughput", __doc__.split("\n\n")[0], [
+        ("environment", EnvConfig, train.ENV_CHOICES, None),
+        ("learner", TrainConfig, None, None), ("benchmark", Bench, None, None)])
+    flags = cli.given(p, argv)
+    flags.setdefault("task", "push")
+    try:
+        env_cfg = train.env_config(flags)
+        base = TrainConfig(**cli.split(flags, TrainConfig)).validate()
+        bench = Bench(**cli.split(flags, Bench))
+    except ValueError as e:
+        cli.fail(p.prog, e)
+    from mjx_declutter.env import DeclutterEnv
+    env = DeclutterEnv(env_cfg)
+    device = jax.devices()[0]
+    rows = []
+    print(f"task {env_cfg.task}, device {device.device_kind} ({device.platform}), T={env.episode_length}")
+    print(f"{'num_envs':>9} {'env steps/s':>12} {'updates/s':>10} {'epoch s':>9} {'compile s':>10}")
+    for n in bench.num_envs_list:
+        row = measure(env, dataclasses.replace(base, num_envs=n), bench.repeats)
+        rows.append(row)
+        print(f"{n:>9} {row['env_steps_per_s']:>12.0f} {row['updates_per_s']:>10.1f} {row['epoch_s']:>9.2f} "
+              f"{row['compile_s']:>10.1f}", flush=True)
+    out = {"device": device.device_kind, "platform": device.platform, "task": env_cfg.task,
+           "episode_length": env.episode_length, "env": dataclasses.asdict(env_cfg), "rows": rows}
+    Path(bench.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(bench.out).write_text(json.dumps(out, indent=1))
+    print(f"wrote {bench.out}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
