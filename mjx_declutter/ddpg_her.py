@@ -45,7 +45,7 @@ class TrainConfig:
     lr_critic: float = 1e-3  # Adam learning rate of the critic
     polyak: float = 0.95  # target ← polyak·target + (1 − polyak)·online, once per cycle
     gamma: Optional[float] = None  # discount; none: 1 − 1/T
-    target_clip: TargetClip = "auto"  # critic target clip: negative=[−1/(1−γ), 0], off, auto=negative for reach/push
+    target_clip: TargetClip = "auto"  # critic target clip: negative=[−1/(1−γ), 0], off, auto (from the env's rewards)
     action_l2: float = 1.0  # weight of the mean (action/max_u)² penalty in the actor loss
     max_u: float = 1.0  # actor output scale; the env receives action/max_u in [−1, 1]
     noise: Noise = "gaussian"  # exploration: Gaussian+random actions, NoisyNet layers (independent/factorised), none
@@ -60,8 +60,8 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError with a one-line message for values the learner cannot use."""
-        positive = ("epochs", "num_envs", "n_cycles", "n_batches", "n_test", "batch_size", "buffer_size", "layers",
-                    "hidden", "lr_actor", "lr_critic", "max_u", "norm_eps", "norm_clip", "clip_obs")
+        positive = ("epochs", "num_envs", "n_cycles", "n_batches", "n_test", "batch_size", "buffer_size",
+                    "layers", "hidden", "lr_actor", "lr_critic", "max_u", "norm_eps", "norm_clip", "clip_obs")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

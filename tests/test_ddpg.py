@@ -112,7 +112,7 @@ def test_actor_loss_hand_example():
     # loss = −mean Q + 1.0·mean((u/2)²) = −3.25 + (1 + 0.25)/2 = −2.625
     loss, _ = actor_loss(actor, CRITIC, HAND_BATCH, NOISE)
     np.testing.assert_allclose(loss, -2.625, rtol=1e-6)
-    # d/da: −mean(c·og₀) + mean(2·a·og₀²/max_u²) = −1.25 + (2·2·1 + 2·2·0.25)/4/2 ... checked numerically
+    # d/da = −mean(c·og₀) + action_l2·mean(2·a·og₀²/max_u²)
     g = jax.grad(lambda p: actor_loss(p, CRITIC, HAND_BATCH, NOISE)[0])(actor)
     og0 = np.array([1.0, 0.5])
     expected = -np.mean(2.0 * og0) + np.mean(2 * 2.0 * og0 ** 2 / 4.0)
