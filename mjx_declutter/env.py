@@ -91,7 +91,7 @@ class DeclutterEnv:
       d.qpos[i:i + 3] = (3.0 + 0.2 * q, 0.0, 0.1)  # parked, out of the way
     for _ in range(int(1.0 / m.opt.timestep)):
       mujoco.mj_step(m, d)
-    return d.qpos.astype(np.float32).copy()
+    return d.qpos.copy()
 
   # ---------------------------------------------------------------- per-episode scene
   def _sample_scene(self, key: jax.Array) -> Dict[str, jax.Array]:
@@ -189,8 +189,10 @@ class DeclutterEnv:
     cfg = self.cfg
     k_rng, k_scene, k_place, k_goal, k_obj = jax.random.split(key, 5)
     scene_params = self._sample_scene(k_scene)
-    qpos = jnp.asarray(self._qpos0)
-    grip0 = jnp.asarray(self._grip_init)
+    data = mjx.make_data(self.mx, impl=self.cfg.impl)
+    ftype = data.qpos.dtype  # float32 unless jax_enable_x64
+    qpos = jnp.asarray(self._qpos0, ftype)
+    grip0 = jnp.asarray(self._grip_init, ftype)
     goal = jnp.zeros(3)
     if cfg.task == "declutter":
       pos, yaw = self._place_declutter(k_place, scene_params["size"])
@@ -211,8 +213,7 @@ class DeclutterEnv:
     if self.n_objects:
       adr = jnp.asarray(self._obj_qpos)[:, None]
       qpos = qpos.at[adr + jnp.arange(3)].set(pos).at[adr + 3 + jnp.arange(4)].set(quat)
-    data = mjx.make_data(self.mx, impl=self.cfg.impl)
-    data = data.replace(qpos=qpos, mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu))
+    data = data.replace(qpos=qpos.astype(ftype), mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu, ftype))
     # Kinematics is all the observation needs; mjx.step runs the full forward pass before integrating.
     data = mjx.kinematics(self._model(scene_params), data)
     zero = jnp.zeros(())
@@ -238,7 +239,7 @@ class DeclutterEnv:
     grip_cmd = action[3] if cfg.task == "declutter" else 0.0  # Fetch blocks the gripper for reach/push
     fingers = data.qpos[self._finger_qpos]
     ctrl = jnp.clip(fingers + grip_cmd * 0.05, *scene.FINGER_RANGE)
-    data = data.replace(mocap_pos=target[None], ctrl=ctrl)
+    data = data.replace(mocap_pos=target[None].astype(data.mocap_pos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
     model = self._model(state.info["scene"])
     data = jax.lax.fori_loop(0, cfg.substeps, lambda _, d: mjx.step(model, d), data)
 
@@ -387,6 +388,20 @@ class DeclutterEnv:
       mj_model.geom_rbound[g] = np.where(self._shape == 0, np.linalg.norm(sp["size"], axis=-1),
                                          aabb[:, 2])
     mujoco.mj_forward(mj_model, mj_data)
+
+
+  def step_mujoco(self, mj_model: mujoco.MjModel, mj_data: mujoco.MjData, action) -> None:
+    """Host: the MuJoCo C peer of `step`'s physics (same mocap and finger rules, same substeps).
+
+    NOT a pure jittable method; no observation or reward. Used by MJX-vs-C tests and tools.
+    """
+    cfg = self.cfg
+    a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+    grip = mj_data.xpos[self._gripper].copy()
+    mj_data.mocap_pos[0] = np.clip(grip + a[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
+    grip_cmd = a[3] if cfg.task == "declutter" else 0.0
+    mj_data.ctrl[:] = np.clip(mj_data.qpos[self._finger_qpos] + grip_cmd * 0.05, *scene.FINGER_RANGE)
+    mujoco.mj_step(mj_model, mj_data, nstep=cfg.substeps)
 
 
 class AutoReset:
