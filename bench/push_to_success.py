@@ -9,6 +9,10 @@ Reference: FetchPush reaches ≈1.0 test success after ≈20 epochs of 19 worker
 1.9M env steps (Andrychowicz et al. 2017 / baselines her). The aim is ≥ 0.9 within 5 minutes on one H100 in no
 more env steps. Wall-clock counts from the start of the first epoch; compile time is reported apart.
 Every EnvConfig / TrainConfig flag of the train command is accepted too.
+
+The reference's 19 MPI workers average their gradients, so one device matches it with
+``--num-envs 38 --batch-size 4864`` (19 × 256) and the default 50 cycles × 40 batches; more envs per cycle
+buy wall-clock at the cost of updates per env step (raise --n-batches or --batch-size with them).
 """
 from __future__ import annotations
 
@@ -58,8 +62,7 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 
 def main(argv=None):
     p = cli.build_parser("push_to_success", __doc__.split("\n\n")[0], [
-        ("environment", EnvConfig, train.ENV_CHOICES, None),
-        ("learner", TrainConfig, None, None), ("benchmark", Bench, None, None)])
+        ("environment", EnvConfig, train.ENV_CHOICES, {"task": "push"}), ("learner", TrainConfig), ("benchmark", Bench)])
     flags = cli.given(p, argv)
     flags.setdefault("task", "push")
     try:

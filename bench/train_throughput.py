@@ -53,8 +53,7 @@ def measure(env, cfg: TrainConfig, repeats: int) -> dict:
 
 def main(argv=None):
     p = cli.build_parser("train_throughput", __doc__.split("\n\n")[0], [
-        ("environment", EnvConfig, train.ENV_CHOICES, None),
-        ("learner", TrainConfig, None, None), ("benchmark", Bench, None, None)])
+        ("environment", EnvConfig, train.ENV_CHOICES, {"task": "push"}), ("learner", TrainConfig), ("benchmark", Bench)])
     flags = cli.given(p, argv)
     flags.setdefault("task", "push")
     try:

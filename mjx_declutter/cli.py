@@ -83,37 +83,40 @@ def _kwargs(tp: Any, choices: Sequence | None) -> dict:
 
 def add_dataclass(parser: argparse.ArgumentParser, cls: type, title: str,
                   choices: Mapping[str, Sequence] | None = None,
-                  defaults: Mapping[str, Any] | None = None) -> None:
+                  defaults: Mapping[str, Any] | None = None,
+                  helps: Mapping[str, str] | None = None) -> None:
     """Add one argument group with a flag per field of ``cls``.
 
-    ``choices`` restricts values of plain-typed fields; ``defaults`` replaces the shown default.
+    ``choices`` restricts values of plain-typed fields; ``defaults`` replaces the shown default and
+    ``helps`` the help text, where the command gives a field a meaning of its own.
     """
-    choices, defaults = choices or {}, defaults or {}
+    choices, defaults, helps = choices or {}, defaults or {}, helps or {}
     hints = typing.get_type_hints(cls)
     comments = field_comments(cls)
     group = parser.add_argument_group(title)
     for f in dataclasses.fields(cls):
         default = defaults.get(f.name, f.default if f.default is not dataclasses.MISSING else None)
         shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
-        text = f.metadata.get("help") or comments.get(f.name, "")
+        text = helps.get(f.name) or f.metadata.get("help") or comments.get(f.name, "")
         kw = _kwargs(hints[f.name], choices.get(f.name))
         help_text = f"{text} (default: {shown})".replace("%", "%%")
         group.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=None, help=help_text, **kw)
 
 
-def build_parser(prog: str, description: str,
-                 sections: Iterable[tuple[str, type, Mapping[str, Sequence] | None,
-                                          Mapping[str, Any] | None]]) -> ArgumentParser:
-    """A parser with one group per (title, dataclass, choices, shown defaults); field names must be unique."""
+def build_parser(prog: str, description: str, sections: Iterable[tuple]) -> ArgumentParser:
+    """A parser with one group per ``(title, dataclass[, choices[, shown defaults[, helps]]])``.
+
+    Field names must be unique across the dataclasses: each is one flag.
+    """
     parser = ArgumentParser(prog=prog, description=description)
     seen: dict[str, str] = {}
-    for title, cls, choices, defaults in sections:
+    for title, cls, *options in sections:
         for f in dataclasses.fields(cls):
             if f.name in seen:
                 raise TypeError(f"field {f.name!r} of {cls.__name__} is also in {seen[f.name]}: "
                                 "a flag may be declared once only")
             seen[f.name] = cls.__name__
-        add_dataclass(parser, cls, title, choices, defaults)
+        add_dataclass(parser, cls, title, *options)
     return parser
 
 

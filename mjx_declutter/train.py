@@ -50,9 +50,11 @@ def parser() -> cli.ArgumentParser:
     """The CLI, generated from EnvConfig, TrainConfig and RunConfig."""
     return cli.build_parser(PROG, (__doc__ or "").split("\n\n")[0], [
         ("environment (EnvConfig; --preset first, the other flags override it)", EnvConfig, ENV_CHOICES,
-         {"task": f"the preset's ({DEFAULT_PRESET})", "preset": f"--task if it names one, else {DEFAULT_PRESET}"}),
-        ("learner (TrainConfig)", TrainConfig, None, None),
-        ("run", RunConfig, None, None),
+         {"task": f"the preset's ({DEFAULT_PRESET})",
+          "preset": f"--task if it names a preset, 'single' for declutter, else {DEFAULT_PRESET}"},
+         {"preset": "EnvConfig preset to start from (config.py); the other environment flags override it"}),
+        ("learner (TrainConfig)", TrainConfig),
+        ("run", RunConfig),
     ])
 
 

@@ -218,6 +218,30 @@ def test_noisynet_learns_and_evaluates_without_noise(noise):
     np.testing.assert_allclose(a["success_rate"], metrics["success_rate"], atol=0.5)  # same policy, other goals
 
 
+class FrozenPoint(PointReach):
+    """Actions have no effect, so the observation stays constant over an episode."""
+
+    def step(self, s, a):
+        return super().step(s, 0.0 * a)
+
+
+@pytest.mark.parametrize("noise", ["noisy-independent", "gaussian"])
+def test_noisynet_noise_fixed_while_acting(noise):
+    """§6.2.3: between optimisation steps the agent acts with one fixed draw of the noisy weights."""
+    cfg = dataclasses.replace(TINY, noise=noise, n_cycles=2, n_batches=3)
+    trainer = make_train(FrozenPoint(), cfg)
+    ts, _ = trainer.epoch(trainer.init(jax.random.PRNGKey(3)))
+    u = np.asarray(ts.replay.episodes.u[:cfg.n_cycles * cfg.num_envs])   # (episodes, T, action)
+    same_over_t = np.all(np.abs(u - u[:, :1]) < 1e-6, axis=(1, 2))
+    if noise == "gaussian":
+        assert not same_over_t.any()          # action noise changes every step
+    else:
+        assert same_over_t.all()              # constant obs + fixed ε: the same action all episode
+        first, second = u[:cfg.num_envs, 0], u[cfg.num_envs:, 0]
+        assert np.unique(first.round(5), axis=0).shape[0] == cfg.num_envs  # one ε per env
+        assert not np.allclose(first, second)  # next cycle: new ε and new weights after the updates
+
+
 def test_blowups_stay_out_of_buffer_and_normaliser():
     env = PointReach(blowup_every=3)
     cfg = dataclasses.replace(TINY, n_cycles=3, n_batches=2, buffer_size=2400)

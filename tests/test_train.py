@@ -47,6 +47,7 @@ def test_every_field_is_a_flag_once():
                  "--noise", "--num-envs", "--logdir", "--resume"):
         assert flag in text
     assert "target ← polyak·target" in text           # the field comment is the help text
+    assert "preset to start from" in text              # the command's own help for --preset
     assert "{future,episode,random,final}" in text     # Literal fields become choices
 
 
@@ -55,7 +56,7 @@ def test_duplicate_field_names_are_refused():
     class Other:
         seed: int = 1  # clashes with TrainConfig.seed
     with pytest.raises(TypeError, match="declared once"):
-        cli.build_parser("p", "", [("a", TrainConfig, None, None), ("b", Other, None, None)])
+        cli.build_parser("p", "", [("a", TrainConfig), ("b", Other)])
 
 
 def test_field_comments():
