@@ -1,0 +1,186 @@
+"""Every preset and task under jit: reset and step shapes, 200 random steps without NaN, AutoReset,
+known-answer task semantics, registered objects, scene randomisation, collision filtering and config errors.
+
+The `single` preset's jit/NaN checks live in test_physics.py, which compiles that scene anyway. Each case
+here compiles one function: vmapped AutoReset reset + lax.scan of 200 vmapped AutoReset steps.
+"""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco.mjx._src import collision_driver
+
+from mjx_declutter import config, scene
+from mjx_declutter.env import AutoReset, DeclutterEnv
+
+B, T = 2, 200
+CASES = ("multi", "dense", "reach", "push")
+
+
+def _rollout(env):
+  def run(keys, actions):
+    s0 = jax.vmap(env.reset)(keys)
+
+    def body(s, a):
+      s = jax.vmap(env.step)(s, a)
+      out = {"obs": s.obs, "final_obs": s.info["final_obs"], "reward": s.reward, "done": s.done,
+             "t": s.info["t"], "blowup": s.info["blowup"], "finite": jnp.isfinite(s.data.qpos).all(-1),
+             "metrics": s.metrics}
+      return s, out
+    sT, traj = jax.lax.scan(body, s0, jnp.swapaxes(actions, 0, 1))
+    return s0, sT, traj
+  return jax.jit(run)
+
+
+@pytest.fixture(scope="module", params=CASES)
+def case(request):
+  env = AutoReset(DeclutterEnv(config.preset(request.param)))
+  keys = jax.random.split(jax.random.PRNGKey(7), B)
+  actions = jax.random.uniform(jax.random.PRNGKey(8), (B, T, 4), minval=-1, maxval=1)
+  s0, sT, traj = _rollout(env)(keys, actions)
+  return request.param, env, s0, sT, jax.tree_util.tree_map(np.asarray, traj)
+
+
+def test_shapes_and_no_nan(case):
+  name, env, s0, sT, traj = case
+  assert s0.obs["observation"].shape == (B, env.obs_size)
+  assert s0.obs["achieved_goal"].shape == (B, env.goal_size)
+  assert s0.obs["desired_goal"].shape == (B, env.goal_size)
+  assert traj["obs"]["observation"].shape == (T, B, env.obs_size)
+  assert traj["reward"].shape == (T, B) and traj["done"].shape == (T, B)
+  assert traj["finite"].all(), f"{name}: non-finite qpos"
+  for k, v in traj["obs"].items():
+    assert np.isfinite(v).all(), f"{name}: non-finite {k}"
+  assert np.isfinite(traj["reward"]).all()
+  expected = {"reach": (10, 3), "push": (25, 3)}.get(name, (10 + 6 * 3 + 1, 3 * 3 + 1))
+  assert (env.obs_size, env.goal_size) == expected
+
+
+def test_autoreset(case):
+  name, env, s0, sT, traj = case
+  done = traj["done"] > 0
+  for b in range(B):
+    ends = np.nonzero(done[:, b])[0]
+    if not traj["blowup"][:, b].any():  # time limits only: every 50 steps
+      np.testing.assert_array_equal(ends, np.arange(env.episode_length - 1, T, env.episode_length))
+    assert (traj["t"][ends, b] == 0).all(), "the env after a done step is a fresh episode"
+    grip0 = np.asarray(scene.GRIPPER_INIT[env.cfg.task])
+    np.testing.assert_allclose(traj["obs"]["observation"][ends, b, :3], np.tile(grip0, (len(ends), 1)),
+                               atol=1e-4)
+    # final_obs is the pre-reset observation at done steps, and the observation itself otherwise.
+    live = ~done[:, b]
+    np.testing.assert_array_equal(traj["final_obs"]["observation"][live, b], traj["obs"]["observation"][live, b])
+    assert not np.allclose(traj["final_obs"]["observation"][ends, b], traj["obs"]["observation"][ends, b])
+
+
+def test_known_answer_tasks(case):
+  name, env, s0, sT, traj = case
+  if name not in ("reach", "push"):
+    pytest.skip("reach/push only")
+  cfg = env.cfg
+  grip0 = np.asarray(scene.GRIPPER_INIT[cfg.task])
+  dg = np.asarray(s0.obs["desired_goal"])
+  assert (np.abs(dg[:, :2] - grip0[:2]) <= cfg.target_range + 1e-6).all()
+  if name == "reach":
+    assert (np.abs(dg - grip0) <= cfg.target_range + 1e-6).all()
+  else:
+    obj = np.asarray(s0.obs["achieved_goal"])
+    d = np.linalg.norm(obj[:, :2] - grip0[:2], axis=-1)
+    assert (d >= cfg.min_obj_gripper_dist).all() and (np.abs(obj[:, :2] - grip0[:2]) <= cfg.obj_range).all()
+    np.testing.assert_allclose(dg[:, 2], obj[:, 2], atol=1e-6)  # goal on the table, as FetchPush
+  # Rewards are -(d > 0.05) and agree with compute_reward on the logged goals.
+  ag, g = traj["obs"]["achieved_goal"], traj["obs"]["desired_goal"]
+  live = traj["done"] == 0
+  d = np.linalg.norm(ag - g, axis=-1)
+  np.testing.assert_array_equal(traj["reward"][live], -(d[live] > 0.05).astype(np.float32))
+  np.testing.assert_array_equal(np.asarray(env.compute_reward(ag, g, {}))[live], traj["reward"][live])
+
+
+def test_registered_objects(case):
+  name, env, s0, sT, traj = case
+  if env.cfg.task != "declutter":
+    pytest.skip("declutter only")
+  cfg, r = env.cfg, env.n_registered
+  pos = np.asarray(s0.data.xpos[:, env._obj_body])
+  for b in range(B):
+    for i, slot in enumerate(env.slots[:cfg.n_registered_occluded]):
+      assert slot.role == "lower"
+      above = [j for j, s in enumerate(env.slots) if s.stack == slot.stack and s.level > slot.level]
+      assert above and all(np.linalg.norm(pos[b, j, :2] - pos[b, i, :2]) < 0.01 for j in above)
+      assert all(pos[b, j, 2] > pos[b, i, 2] for j in above)
+    assert all(s.role != "lower" for s in env.slots[cfg.n_registered_occluded:r])
+  np.testing.assert_allclose(np.asarray(s0.obs["achieved_goal"])[:, :3 * r], pos[:, :r].reshape(B, -1), atol=1e-6)
+  grip = np.asarray(s0.obs["observation"])[:, :3]
+  np.testing.assert_allclose(np.asarray(s0.obs["desired_goal"])[:, :3 * r], np.tile(grip, r), atol=1e-6)
+  # Objects do not start interpenetrating: stacks and cells are laid out by height and footprint.
+  assert np.abs(traj["obs"]["achieved_goal"][0] - np.asarray(s0.obs["achieved_goal"])).max() < 0.05
+
+
+def test_scene_randomisation(case):
+  name, env, s0, sT, traj = case
+  if name != "multi":
+    pytest.skip("multi only")
+  sc = jax.tree_util.tree_map(np.asarray, s0.info["scene"])
+  cfg = env.cfg
+  boxes = np.array([s.shape == "box" for s in env.slots])
+  size = sc["size"][:, boxes]
+  assert ((size >= cfg.size_min - 1e-7) & (size <= cfg.size_max + 1e-7)).all()
+  assert not np.allclose(sc["size"][0], sc["size"][1]) and not np.allclose(sc["rgba"][0], sc["rgba"][1])
+  np.testing.assert_allclose(sc["mass"][:, boxes], cfg.density * 8 * size.prod(-1), rtol=1e-5)
+  assert len({s.shape for s in env.slots}) > 1
+
+
+def test_presets_meet_the_issue():
+  multi, dense = config.preset("multi"), config.preset("dense")
+  assert multi.n_objects >= 12 and multi.n_stacks >= 2
+  assert dense.n_objects >= 30
+  single = config.preset("single")
+  assert (single.n_objects, single.n_stacks, single.stack_height) == (3, 1, 2)
+  assert config.EnvConfig().reward == "exp6" and config.EnvConfig().obs_goal == 3
+  assert config.EnvConfig().n_registered == 3
+
+
+def test_collision_filtering():
+  env = DeclutterEnv(config.preset("single"))
+  m = env.mj_model
+  name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
+  robot = {g for g in range(m.ngeom) if m.geom_group[g] == 1}
+  objects = set(env._obj_geom.tolist())
+  table = {m.geom("table_top").id}
+  pairs = {tuple(sorted((g1, g2))) for g1, g2, _ in collision_driver.geom_pairs(m)}
+  for g1, g2 in pairs:
+    assert not (g1 in robot and g2 in robot), (name(g1), name(g2))
+    assert not ({g1, g2} & robot and {g1, g2} & table), (name(g1), name(g2))
+    assert {g1, g2} & objects, (name(g1), name(g2))
+  colliders = {m.geom(n).id for n in ("forearm", "palm", "left_finger_geom", "right_finger_geom")}
+  for o in objects:
+    assert all(tuple(sorted((c, o))) in pairs for c in colliders | table)
+  assert all(m.geom_group[g] == 0 for g in objects | table)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (dict(task="grasp"), "task must be one of"),
+    (dict(reward="exp7"), "reward must be one of"),
+    (dict(obs_goal=4), "obs_goal must be 1, 2 or 3"),
+    (dict(n_registered=5), "n_registered must be in [1, n_objects=3]"),
+    (dict(n_registered_occluded=2), "exceeds the stacked lower objects (1)"),
+    (dict(n_stacks=2), "n_stacks * stack_height (4) exceeds n_objects (3)"),
+    (dict(size_min=0.05, size_max=0.03), "need 0 < size_min <= size_max"),
+    (dict(shapes=("cylinder",)), "shapes must be a non-empty subset"),
+    (dict(impl="warp"), "impl must be one of"),
+    (dict(substeps=0), "need timestep > 0 and substeps >= 1"),
+])
+def test_config_validation(overrides, message):
+  with pytest.raises(ValueError) as err:
+    config.preset("single", **overrides)
+  assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_config_unknown_preset_and_field():
+  with pytest.raises(ValueError, match="preset must be one of"):
+    config.preset("huge")
+  with pytest.raises(ValueError, match="unknown EnvConfig field"):
+    config.preset("single", n_objcts=4)
+  with pytest.raises(ValueError, match="task 'push' needs n_objects == 1"):
+    config.preset("push", n_objects=2)

@@ -1,0 +1,116 @@
+"""compute_reward, each of exp1..exp6 (thesis Table 7.1), is_success and set_contours, against hand-computed
+values. Only the contour test compiles MJX (a reset of `single`)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_declutter import config
+from mjx_declutter.env import REWARD_SCALES, DeclutterEnv
+
+GRIP = np.array([1.3, 0.75, 0.5])
+# Three registered objects at 0.05 (near), 0.2 (far) and 0.099 (near) m from the gripper: 2 are near.
+OBJS = GRIP + np.array([[0.05, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, -0.099]])
+
+
+def _goals(current, target):
+  ag = np.r_[OBJS.ravel(), current].astype(np.float32)
+  dg = np.r_[np.tile(GRIP, 3), target].astype(np.float32)
+  return ag, dg
+
+
+@pytest.fixture(scope="module")
+def envs():
+  return {(r, s): DeclutterEnv(config.preset("single", reward=r, obs_goal=s))
+          for r in REWARD_SCALES for s in (1, 2, 3)}
+
+
+# current 12, previous 10, starting 7: vs_prev 2, vs_start 5, increase +1, near 2.
+# current 8, previous 10, starting 7: vs_prev -2, vs_start 1, increase -1, near 2.
+HAND = {
+    "exp1": (2.0, -2.0),
+    "exp2": (2.0 + 2, -2.0 + 2),
+    "exp3": (5.0 + 5 * 2, 1.0 + 5 * 2),
+    "exp4": (2.0 + 10 * 2, -2.0 + 10 * 2),
+    "exp5": (0.5 * 5 + 0.2 * 2 + 0.3 * 1, 0.5 * 1 + 0.2 * 2 - 0.3),
+    "exp6": (5 * 5 + 10 * 2 + 15 * 1, 5 * 1 + 10 * 2 - 15),
+}
+
+
+@pytest.mark.parametrize("reward", sorted(HAND))
+@pytest.mark.parametrize("structure", [1, 2, 3])
+def test_reward_functions(envs, reward, structure):
+  env = envs[(reward, structure)]
+  currents = np.array([12.0, 8.0], np.float32)
+  goals = [_goals(c, 99.0) for c in currents]
+  ag = np.stack([g[0] for g in goals])
+  dg = np.stack([g[1] for g in goals])
+  if structure == 1:
+    ag, dg = ag[:, :9], dg[:, :9]
+  info = {"contours": jnp.asarray(currents), "contours_prev": jnp.full(2, 10.0),
+          "contours_start": jnp.full(2, 7.0)}
+  r = np.asarray(jax.jit(env.compute_reward)(ag, dg, info))
+  np.testing.assert_allclose(r, HAND[reward], rtol=1e-6)
+  assert env.goal_size == ag.shape[-1]
+
+
+def test_near_term_uses_the_goals_for_her(envs):
+  """Relabelling the desired goal to the objects themselves makes every registered object 'near'."""
+  env = envs[("exp6", 3)]
+  ag, dg = _goals(10.0, 10.0)
+  info = {"contours": 10.0, "contours_prev": 10.0, "contours_start": 10.0}
+  assert float(env.compute_reward(ag, dg, info)) == 10 * 2
+  assert float(env.compute_reward(ag, ag, info)) == 10 * 3
+
+
+def test_reward_broadcasts_over_leading_axes(envs):
+  env = envs[("exp6", 3)]
+  ag, dg = _goals(12.0, 12.0)
+  info = {"contours": jnp.full((4, 5), 12.0), "contours_prev": jnp.full((4, 5), 10.0),
+          "contours_start": jnp.full((4, 5), 7.0)}
+  r = env.compute_reward(np.broadcast_to(ag, (4, 5, 10)), np.broadcast_to(dg, (4, 5, 10)), info)
+  assert r.shape == (4, 5)
+  np.testing.assert_allclose(r, 60.0)
+
+
+def test_is_success_declutter(envs):
+  s3, s1 = envs[("exp6", 3)], envs[("exp6", 1)]
+  ag, dg = _goals(12.0, 12.0)
+  assert bool(s3.is_success(ag, dg))
+  ag2, dg2 = _goals(11.0, 12.0)
+  assert not bool(s3.is_success(ag2, dg2))
+  assert not bool(s1.is_success(ag[:9], dg[:9]))  # one registered object is 0.2 m away
+  assert bool(s1.is_success(ag[:9], ag[:9]))
+
+
+@pytest.mark.parametrize("task", ["reach", "push"])
+def test_fetch_reward_and_success(task):
+  env = DeclutterEnv(config.preset(task))
+  goal = np.array([1.3, 0.75, 0.45], np.float32)
+  ag = goal + np.array([[0.049, 0, 0], [0.051, 0, 0], [0.03, 0.03, 0.03], [0, 0, 0]], np.float32)
+  dg = np.tile(goal, (4, 1))
+  np.testing.assert_array_equal(env.compute_reward(ag, dg, {}), [0.0, -1.0, -1.0, 0.0])
+  np.testing.assert_array_equal(env.is_success(ag, dg), [True, False, False, True])
+
+
+def test_set_contours_semantics():
+  env = DeclutterEnv(config.preset("single", obs_goal=3))
+  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  set_c = jax.jit(env.set_contours)
+  keys = ("contours", "contours_prev", "contours_start", "contours_max")
+  seen = []
+  for c in (20.0, 25.0, 22.0):
+    state = set_c(state, c)
+    seen.append([float(state.info[k]) for k in keys])
+  # first measurement sets all four; later ones shift current -> previous and raise max.
+  assert seen == [[20, 20, 20, 20], [25, 20, 20, 25], [22, 25, 20, 25]]
+  assert float(state.obs["achieved_goal"][-1]) == 22 and float(state.obs["desired_goal"][-1]) == 25
+  assert float(state.obs["observation"][-1]) == 22
+  env2 = DeclutterEnv(config.preset("single", obs_goal=2))
+  assert env2.goal_size == env.goal_size
+  # The step reward uses the injected counts: exp6 with current 22, previous 25, starting 20.
+  info = state.info
+  r = env.compute_reward(state.obs["achieved_goal"], state.obs["desired_goal"], info)
+  near = float(np.sum(np.linalg.norm(np.asarray(state.obs["achieved_goal"][:9]).reshape(3, 3)
+                                     - np.asarray(state.obs["desired_goal"][:9]).reshape(3, 3), axis=-1) < 0.1))
+  assert float(r) == pytest.approx(5 * 2 + 10 * near - 15)
