@@ -189,7 +189,8 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     return records
 
 
-def main(argv: Sequence[str] | None = None) -> list[dict]:
+def command(argv: Sequence[str] | None = None) -> list[dict]:
+    """Parse and check the flags, then train; returns the epoch records. User errors exit with status 2."""
     p = parser()
     flags = cli.given(p, argv)
     try:
@@ -205,6 +206,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     except ValueError as e:
         cli.fail(p.prog, e)
     return run(env_cfg, train_cfg, run_cfg)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Console entry point (``mjx-declutter-train``, ``python -m mjx_declutter.train``)."""
+    command(argv)
 
 
 if __name__ == "__main__":

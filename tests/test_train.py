@@ -122,7 +122,7 @@ def test_refuses_to_overwrite_and_to_resume_nothing(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def reach_run(tmp_path_factory):
     logdir = str(tmp_path_factory.mktemp("reach"))
-    records = train.main([*REACH, "--epochs", str(REACH_EPOCHS), "--logdir", logdir])
+    records = train.command([*REACH, "--epochs", str(REACH_EPOCHS), "--logdir", logdir])
     return logdir, records
 
 
@@ -157,10 +157,10 @@ def test_logs_and_checkpoints(reach_run):
 def test_resume_reproduces_the_next_epoch(reach_run, tmp_path, capsys):
     _, reference = reach_run
     logdir = str(tmp_path / "resumed")
-    first = train.main([*REACH, "--epochs", "1", "--logdir", logdir])
+    first = train.command([*REACH, "--epochs", "1", "--logdir", logdir])
     # a flag that would change the run is refused on --resume
     assert "differs from the checkpointed run" in _exit_2(capsys, ["--logdir", logdir, "--resume", "--seed", "5"])
-    second = train.main(["--logdir", logdir, "--resume", "--epochs", "2", "--no-progress"])
+    second = train.command(["--logdir", logdir, "--resume", "--epochs", "2", "--no-progress"])
     strip = lambda r: {k: v for k, v in r.items() if k not in TIMING}
     assert strip(first[0]) == strip(reference[0])
     assert len(second) == 1 and strip(second[0]) == strip(reference[1])
