@@ -8,11 +8,13 @@ The flags are generated from ``EnvConfig`` (config.py), ``TrainConfig`` (ddpg_he
 (here); ``--help`` lists them. ``--preset`` picks the EnvConfig preset and the other environment flags
 override it; with neither ``--preset`` nor ``--task`` the task is ``DEFAULT_PRESET``.
 
-Each epoch is one compiled call; between epochs the host evaluates, logs one JSONL line and TensorBoard
-scalars, saves an orbax checkpoint (the whole training state, replay buffer included, so that a resumed run
-behaves identically) and advances the progress bar. ``--task declutter`` trains with whatever contour counts
-the env holds (the counts of a fresh reset) until the perception loop (render → HED → contours →
-``env.set_contours``) is wired in by the integration issue; ``run`` takes an ``on_epoch_end`` hook for it.
+Each epoch is one compiled call that ends with the deterministic test rollouts; between epochs the host logs
+one JSONL line and TensorBoard scalars, saves an orbax checkpoint (the whole training state, replay buffer
+included, so that a resumed run behaves identically) and advances the progress bar.
+
+``--task declutter`` trains with whatever contour counts the env holds (the counts of a fresh reset) until
+the perception loop (render → HED → contours → ``env.set_contours``) is wired in by the integration issue;
+``run`` takes an ``on_epoch_end`` hook for it.
 """
 from __future__ import annotations
 
@@ -116,18 +118,24 @@ def resume_configs(flags: dict, logdir: str) -> tuple[EnvConfig, TrainConfig]:
 
 
 # ------------------------------------------------------------------ the loop
-def epoch_record(ts: TrainingState, train: dict, test: dict, seconds: float, cfg: TrainConfig,
-                 horizon: int) -> dict:
-    """One JSONL line: test success/return, losses, throughput and the env metrics."""
+LOSSES = ("q_mean", "target_mean", "actor_loss", "critic_loss")
+
+
+def epoch_record(ts: TrainingState, metrics: dict, seconds: float, cfg: TrainConfig, horizon: int) -> dict:
+    """One JSONL line: test success/return, losses, throughput, and the train/ and test/ env metrics.
+
+    env_steps_per_s counts the training env steps per second of the whole compiled epoch, so the updates and
+    the test rollouts are included in the time.
+    """
     steps = cfg.n_cycles * cfg.num_envs * horizon
     rec = {"epoch": int(ts.epoch), "env_steps": int(ts.env_steps),
-           "success_rate": float(test["success_rate"]), "return": float(test["return"]),
-           "q_mean": float(train["q_mean"]), "actor_loss": float(train["actor_loss"]),
-           "critic_loss": float(train["critic_loss"]),
+           "success_rate": float(metrics["success_rate"]), "return": float(metrics["return"]),
+           **{k: float(metrics[k]) for k in LOSSES},
            "env_steps_per_s": steps / seconds, "updates_per_s": cfg.n_cycles * cfg.n_batches / seconds,
            "epoch_s": seconds}
-    rec.update({k: float(v) for k, v in train.items() if k.startswith("train/")})
-    rec.update({f"test/{k}": float(v) for k, v in test.items() if k not in ("success_rate", "return")})
+    for k, v in metrics.items():
+        if k not in rec:
+            rec[k if k.startswith("train/") else f"test/{k}"] = float(v)
     return rec
 
 
@@ -136,7 +144,8 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
         env=None) -> list[dict]:
     """Train (or resume) and return the epoch records. NOT a pure jittable function: the host loop.
 
-    ``on_epoch_end(env, ts) -> ts`` runs on the host after each epoch's evaluation (the perception hook).
+    ``on_epoch_end(env, ts) -> ts`` runs on the host after each epoch and its test rollouts (the perception
+    hook of the integration issue).
     """
     import orbax.checkpoint as ocp
     import tqdm
@@ -160,20 +169,18 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
                               args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
         t0 = time.perf_counter()
         epoch_fn = trainer.epoch.lower(ts).compile()  # compile once, outside the timed epochs
-        evaluate = trainer.evaluate.lower(ts).compile()
         compile_s = time.perf_counter() - t0
         start = int(ts.epoch)
         bar = tqdm.tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"train {env_cfg.task}",
                         unit="epoch", disable=not run_cfg.progress, file=sys.stderr)
         for _ in bar:
             t0 = time.perf_counter()
-            ts, train = epoch_fn(ts)
-            train = jax.device_get(train)  # blocks until the epoch is done
+            ts, metrics = epoch_fn(ts)  # n_cycles of training, then the epoch's test rollouts
+            metrics = jax.device_get(metrics)  # blocks until the epoch is done
             seconds = time.perf_counter() - t0
-            test = jax.device_get(evaluate(ts))
             if on_epoch_end is not None:
                 ts = on_epoch_end(env, ts)
-            rec = epoch_record(ts, train, test, seconds, cfg, env.episode_length)
+            rec = epoch_record(ts, metrics, seconds, cfg, env.episode_length)
             if not records and start == 0:
                 rec["compile_s"] = compile_s
             log.write(json.dumps(rec) + "\n")
