@@ -18,11 +18,12 @@ from mjx_declutter import cli, train
 from mjx_declutter.config import EnvConfig
 from mjx_declutter.ddpg_her import TrainConfig
 
-# Small enough for two CPU cores: one env (batched MJX steps are slow on CPU), short episodes, 10 test
-# episodes per epoch. FetchReach needs about this many episodes with HER (Andrychowicz et al. 2017, Fig. 3).
-REACH = ("--task reach --episode-length 25 --num-envs 1 --n-cycles 10 --n-batches 40 --n-test 10 "
-         "--keep-checkpoints 2 --no-progress").split()
-REACH_EPOCHS = 3
+# Small enough for two CPU cores: one env (batched MJX steps are slow on CPU), 25-step episodes, 20 training
+# and 10 test episodes per epoch. Measured on CPU: test success 0.9-1.0 from about 1000 training env steps.
+REACH_CYCLES, REACH_T = 20, 25
+REACH = (f"--task reach --episode-length {REACH_T} --num-envs 1 --n-cycles {REACH_CYCLES} --n-batches 40 "
+         "--n-test 10 --keep-checkpoints 2 --no-progress").split()
+REACH_EPOCHS = 4
 TIMING = ("env_steps_per_s", "updates_per_s", "epoch_s", "compile_s")
 
 
@@ -141,16 +142,18 @@ def test_logs_and_checkpoints(reach_run):
         lines = [json.loads(line) for line in f]
     assert lines == records
     for key in ("epoch", "env_steps", "success_rate", "return", "q_mean", "actor_loss", "critic_loss",
-                "env_steps_per_s", "updates_per_s", "train/env/is_success", "train/success_rate"):
+                "env_steps_per_s", "updates_per_s", "train/env/is_success", "train/success_rate",
+                "test/env/is_success", "test/blowup_rate"):
         assert key in lines[-1], key
     assert [r["epoch"] for r in lines] == list(range(1, REACH_EPOCHS + 1))
-    assert lines[-1]["env_steps"] == REACH_EPOCHS * 10 * 1 * 25
+    assert all(r["test/env/is_success"] <= 1.0 and r["train/blowup_rate"] == 0.0 for r in lines)
+    assert lines[-1]["env_steps"] == REACH_EPOCHS * REACH_CYCLES * 1 * REACH_T
     assert any(name.startswith("events.out.tfevents") for name in os.listdir(os.path.join(logdir, "tb")))
     assert train.latest_epoch(logdir) == REACH_EPOCHS
     steps = sorted(int(d) for d in os.listdir(os.path.join(logdir, "checkpoints")) if d.isdigit())
     assert steps == [REACH_EPOCHS - 1, REACH_EPOCHS]  # --keep-checkpoints 2: older ones are deleted
     env_cfg, train_cfg = train.saved_configs(logdir)
-    assert env_cfg.task == "reach" and env_cfg.episode_length == 25 and train_cfg.n_test == 10
+    assert env_cfg.task == "reach" and env_cfg.episode_length == REACH_T and train_cfg.n_test == 10
 
 
 @pytest.mark.slow
