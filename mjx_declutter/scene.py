@@ -8,8 +8,8 @@ Scene randomisation (what MJX allows; see docs/design.md "Scene randomisation").
 collision function per pair of geom *types*, so geom types are fixed at compile time: each object slot
 gets one shape from `cfg.shapes`, drawn on the host with `cfg.scene_seed` (stack bases are always boxes,
 so that stacks can stand). Everything else is drawn per episode inside `reset` and kept in the env state:
-the geom size, the rgba, the mass and the diagonal inertia of every object (per-env model fields that
-`step` writes into the MJX model under vmap), plus the poses. MJX builds box collision geometry from
+the geom size, the rgba, the mass and the diagonal inertia of every object, with the constraint weights
+derived from them (per-env model fields that `step` writes into the MJX model under vmap), plus the poses. MJX builds box collision geometry from
 `geom_size` at run time, so per-env sizes collide correctly. The compiled model holds the largest sizes,
 so `geom_rbound` (the MJX broad phase and MuJoCo C's) is conservative.
 
