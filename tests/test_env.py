@@ -2,7 +2,7 @@
 known-answer task semantics, registered objects, scene randomisation, collision filtering and config errors.
 
 The `single` preset's jit/NaN checks live in test_physics.py, which compiles that scene anyway. Each case
-here compiles one function: vmapped AutoReset reset + lax.scan of 200 vmapped AutoReset steps.
+here compiles one function: AutoReset reset + lax.scan of 200 AutoReset steps, batched with lax.map.
 """
 import jax
 import jax.numpy as jnp
@@ -19,11 +19,13 @@ CASES = ("multi", "dense", "reach", "push")
 
 
 def _rollout(env):
+  # lax.map, not vmap, over the batch: MJX under vmap runs ~25x slower than sequential on XLA:CPU.
+  # test_physics.py checks that vmap and lax.map agree.
   def run(keys, actions):
-    s0 = jax.vmap(env.reset)(keys)
+    s0 = jax.lax.map(env.reset, keys)
 
     def body(s, a):
-      s = jax.vmap(env.step)(s, a)
+      s = jax.lax.map(lambda sa: env.step(*sa), (s, a))
       out = {"obs": s.obs, "final_obs": s.info["final_obs"], "reward": s.reward, "done": s.done,
              "t": s.info["t"], "blowup": s.info["blowup"], "finite": jnp.isfinite(s.data.qpos).all(-1),
              "metrics": s.metrics}

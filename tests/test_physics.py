@@ -1,7 +1,7 @@
 """Physics sanity on the `single` scene, and MJX against MuJoCo C.
 
 Every test drives the same compiled function, a batch of B=2 envs stepped T=50 control steps (2 s) under
-open-loop action sequences, so the suite compiles one MJX rollout and one reset.
+scripted or open-loop actions, so the suite compiles one MJX rollout, one reset and one vmapped step.
 """
 import jax
 import jax.numpy as jnp
@@ -31,8 +31,10 @@ def sim():
       return s, out
     return jax.lax.scan(body, state, plan)
 
-  reset = jax.jit(jax.vmap(env.reset))
-  run = jax.jit(jax.vmap(rollout))
+  # lax.map over the batch: MJX under vmap runs ~25x slower than sequential on XLA:CPU (see
+  # test_vmap_matches_map for the equivalence).
+  reset = jax.jit(lambda keys: jax.lax.map(env.reset, keys))
+  run = jax.jit(lambda states, plans: jax.lax.map(lambda sp: rollout(*sp), (states, plans)))
   state0 = reset(jax.random.split(jax.random.PRNGKey(0), B))
   return env, run, state0
 
@@ -208,3 +210,13 @@ def test_camera_sees_table_top(sim):
       x, y, z = rot.T @ (corner - pos)
       assert z < 0
       assert abs(y / -z) < tan_v and abs(x / -z) < tan_v * 4 / 3, corner
+
+
+def test_vmap_matches_map(sim):
+  """jit(vmap(step)), the batching the learner uses, equals the lax.map batching of these tests."""
+  env, _, state0 = sim
+  actions = jax.random.uniform(jax.random.PRNGKey(3), (B, 4), minval=-1, maxval=1)
+  by_vmap = jax.jit(jax.vmap(env.step))(state0, actions)
+  by_map = jax.jit(lambda s, a: jax.lax.map(lambda sa: env.step(*sa), (s, a)))(state0, actions)
+  for x, y in zip(jax.tree_util.tree_leaves(by_vmap), jax.tree_util.tree_leaves(by_map)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
