@@ -109,8 +109,8 @@ def main():
       c_env, c_phys = row.get("c_env_steps_per_s", np.nan), row.get("c_physics_steps_per_s", np.nan)
       print(f"{name:<8}{n:>6}{sub:>9}{row['mjx_env_steps_per_s']:>14.0f}{row['mjx_physics_steps_per_s']:>15.0f}"
             f"{c_env:>12.0f}{c_phys:>13.0f}{row['mjx_env_steps_per_s'] / c_env:>7.2f}", flush=True)
-  with open(args.out, "w") as f:
-    json.dump({"meta": meta, "results": rows}, f, indent=1)
+      with open(args.out, "w") as f:  # after every row, so a cut-off run keeps what it measured
+        json.dump({"meta": meta, "results": rows}, f, indent=1)
   print(f"wrote {args.out}")
 
 
