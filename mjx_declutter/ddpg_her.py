@@ -9,6 +9,10 @@
 
 Everything inside an epoch is ``lax.scan``; the host only runs between epochs. Defaults mirror the
 reference DDPG+HER of Andrychowicz et al. (2017) (baselines ``her``).
+
+Devices: ``make_train(env, cfg, mesh)`` runs the same program on a data mesh (sharding.py, docs/sharding.md):
+envs, their episodes, the replay episode arrays and each minibatch are split over the devices, everything else
+is replicated; ``num_envs`` and ``batch_size`` are global.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mjx_declutter import noisy, replay
+from mjx_declutter import noisy, replay, sharding
 from mjx_declutter.networks import Actor, Critic, Normaliser
 
 Noise = Literal["gaussian", "noisy-independent", "noisy-factorised", "none"]
@@ -104,6 +108,10 @@ class Trainer(NamedTuple):
     update: Callable[[TrainingState], tuple[TrainingState, dict]]  # one optimisation step, not jitted
     trace_counts: collections.Counter  # Python-side traces per function, for tests
     capacity: int  # replay capacity in episodes
+    mesh: jax.sharding.Mesh  # the data mesh the state lives on
+    layout: replay.Layout  # where each device's episodes sit in the replay arrays
+    relayout: Callable[[TrainingState, int], TrainingState]  # (ts, shards it was saved with) -> ts in `layout`
+    shardings: dict  # shardings the partitioner chose inside the epoch (env_state, batch), for tests
 
 
 def _wmean(x: jax.Array, w: jax.Array) -> jax.Array:
@@ -157,9 +165,12 @@ def _tree_mean_finite(tree: Any) -> Any:
     return jax.tree.map(mean, tree)
 
 
-def make_train(env, cfg: TrainConfig) -> Trainer:
-    """Build the compiled DDPG+HER learner for ``env`` (the DeclutterEnv contract of docs/design.md)."""
+def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) -> Trainer:
+    """Build the compiled DDPG+HER learner for ``env`` (the DeclutterEnv contract of docs/design.md) on ``mesh``
+    (default: all devices)."""
     cfg.validate()
+    mesh = sharding.make_mesh() if mesh is None else mesh
+    sharding.check_divisible(cfg.num_envs, cfg.batch_size, mesh.size)
     horizon, n_envs = env.episode_length, cfg.num_envs
     gamma = cfg.gamma if cfg.gamma is not None else 1.0 - 1.0 / horizon
     capacity = max(cfg.buffer_size // horizon // n_envs, 1) * n_envs
@@ -172,6 +183,12 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
     actor_noise0 = noisy.zeros(jax.eval_shape(actor.init, jax.random.PRNGKey(0), og0).get("noise", {}))
     critic_noise0 = noisy.zeros(jax.eval_shape(critic.init, jax.random.PRNGKey(0), og0, u0).get("noise", {}))
     trace_counts = collections.Counter()
+    layout = replay.Layout(mesh.size, n_envs)
+    split = lambda tree: sharding.constrain(tree, mesh)  # axis 0 over the devices
+    seen_shardings = {}
+
+    def inspect(name, x):  # records, at compile time, how the partitioner split x
+        jax.debug.inspect_array_sharding(x, callback=lambda s: seen_shardings.__setitem__(name, s))
 
     def reward_info(info):
         """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER."""
@@ -223,25 +240,26 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
     def rollout(ts, key, n, explore):
         """One episode in each of n envs: (Episodes, blowup (n, T), stats)."""
         k_reset, k_steps = jax.random.split(key)
-        states = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+        states = split(jax.vmap(env.reset)(split(jax.random.split(k_reset, n))))
         noise = None
         if noise_kind:  # one ε per env, held fixed over the episode (§6.2.3)
-            noise = jax.vmap(lambda k: noisy.resample(actor_noise0, k, noise_kind))(
-                jax.random.split(jax.random.fold_in(ts.noise_key, 1), n))
+            noise = split(jax.vmap(lambda k: noisy.resample(actor_noise0, k, noise_kind))(
+                jax.random.split(jax.random.fold_in(ts.noise_key, 1), n)))
 
         def step(states, k):
-            u = act(ts, states.obs, noise, k, explore)
-            nxt = jax.vmap(env.step)(states, u / cfg.max_u)
+            u = split(act(ts, states.obs, noise, k, explore))
+            nxt = split(jax.vmap(env.step)(states, u / cfg.max_u))
+            inspect("env_state", jax.tree.leaves(nxt.data)[0])
             return nxt, (states.obs, u, nxt.info, nxt.reward, nxt.metrics)
 
         final, (obs, u, info, reward, metrics) = jax.lax.scan(step, states, jax.random.split(k_steps, horizon))
         bt = lambda x: jnp.swapaxes(x, 0, 1)  # (T, n, …) -> (n, T, …)
         with_final = lambda seq, last: jnp.concatenate([bt(seq), last[:, None]], axis=1)
-        episodes = replay.Episodes(
+        episodes = split(replay.Episodes(
             obs=with_final(obs["observation"], final.obs["observation"]),
             ag=with_final(obs["achieved_goal"], final.obs["achieved_goal"]),
-            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, reward_info(info)))
-        blowup = bt(info["blowup"]) if "blowup" in info else jnp.zeros((n, horizon), bool)
+            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, reward_info(info))))
+        blowup = split(bt(info["blowup"]) if "blowup" in info else jnp.zeros((n, horizon), bool))
         valid = replay.episode_valid(episodes, blowup).astype(jnp.float32)
         success = env.is_success(final.obs["achieved_goal"], final.obs["desired_goal"])
         stats = {"success_rate": _wmean(jnp.asarray(success, jnp.float32), valid),
@@ -251,7 +269,9 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         return episodes, blowup, stats
 
     def update_step(ts, _):
-        buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward)
+        buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward, layout)
+        tr = split(tr)  # data parallel: each device takes batch_size / D rows; the loss means sum over devices
+        inspect("batch", tr.o)
         batch = {"og": normalise(ts, tr.o, tr.g), "og2": normalise(ts, tr.o2, tr.g), "u": tr.u,
                  "r": tr.r, "w": tr.w}
         noise_key, k = jax.random.split(ts.noise_key)
@@ -278,7 +298,7 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         mask = jnp.broadcast_to(valid[:, None], (n_envs, horizon))
         goals = replay.relabel_all(key, clean, valid, cfg.her, cfg.replay_k)
         clip = lambda x: jnp.clip(x, -cfg.clip_obs, cfg.clip_obs)
-        return ts.replace(replay=replay.insert(ts.replay, episodes, blowup),
+        return ts.replace(replay=replay.insert(ts.replay, episodes, blowup, layout),
                           obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
                           goal_norm=ts.goal_norm.update(clip(goals), mask))
 
@@ -342,5 +362,21 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
             env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32),
             epoch=jnp.zeros((), jnp.int32))
 
-    return Trainer(init=jax.jit(init), epoch=jax.jit(epoch, donate_argnums=0), evaluate=jax.jit(evaluate),
-                   update=lambda ts: update_step(ts, None), trace_counts=trace_counts, capacity=capacity)
+    state_sh = sharding.state_shardings(jax.eval_shape(init, jax.random.PRNGKey(0)), mesh,
+                                        lambda ts: ts.replay.episodes)
+    rep = sharding.replicated(mesh)
+
+    def relayout(ts, saved_shards):
+        """A restored state from a run on ``saved_shards`` devices, with its replay arrays in this layout."""
+        src = replay.Layout(saved_shards, n_envs)
+        if src == layout:
+            return ts
+        move = jax.jit(lambda ts: ts.replace(replay=replay.relayout(ts.replay, src, layout)),
+                       out_shardings=state_sh, donate_argnums=0)
+        return move(ts)
+
+    return Trainer(init=jax.jit(init, out_shardings=state_sh),
+                   epoch=jax.jit(epoch, donate_argnums=0, out_shardings=(state_sh, rep)),
+                   evaluate=jax.jit(evaluate, out_shardings=rep),
+                   update=lambda ts: update_step(ts, None), trace_counts=trace_counts, capacity=capacity,
+                   mesh=mesh, layout=layout, relayout=relayout, shardings=seen_shardings)

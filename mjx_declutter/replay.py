@@ -12,13 +12,18 @@ batch (replay_k = 4: 80%):
 - ``random``:  the achieved goal at a uniform index of a uniformly drawn stored episode;
 - ``final``:   the achieved goal at T, the episode's last state.
 
+Sharding (sharding.py, docs/sharding.md): ``valid`` and ``insert_at`` count in insertion order, the *logical*
+episode index. The episode arrays may be split over D devices; a ``Layout`` then stores each device's envs in
+that device's block of the episode axis, so that inserts never cross devices, and maps logical indices to
+those slots when sampling. With D = 1 the two orders coincide.
+
 Safety: an episode that contains a blowup (``info['blowup']``) or any non-finite value is stored with its
 non-finite entries replaced by zeros and ``valid`` false; invalid episodes are never sampled, neither as
 transitions nor as ``random`` goal sources.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Literal
+from typing import Any, Callable, Literal, NamedTuple
 
 import flax.struct
 import jax
@@ -49,6 +54,46 @@ class ReplayState:
     valid: jax.Array     # (C,) bool: stored, finite and without blowup
     insert_at: jax.Array  # int32: next slot to write
     key: jax.Array       # sampling key
+
+
+class Layout(NamedTuple):
+    """Where the episode with logical index l = j·n + e (insert j, env e) sits on the episode axis.
+
+    The axis is cut in ``shards`` equal blocks, one per device; the n = ``insert_size`` envs of an insert are
+    cut the same way, and env e = d·(n/D) + r of insert j goes to slot d·(C/D) + j·(n/D) + r, inside the block
+    of the device that stepped it. ``Layout()`` (one shard) is plain insertion order.
+    """
+    shards: int = 1
+    insert_size: int = 1
+
+    def physical(self, ep: jax.Array, capacity: int) -> jax.Array:
+        """Slots of logical episode indices."""
+        if self.shards == 1:
+            return ep
+        per = self.insert_size // self.shards
+        j, e = ep // self.insert_size, ep % self.insert_size
+        return (e // per) * (capacity // self.shards) + j * per + e % per
+
+    def to_logical(self, x: jax.Array) -> jax.Array:
+        """An episode-axis array in this layout, reordered to insertion order: (D, k, n/D) -> (k, D, n/D)."""
+        d, per = self.shards, self.insert_size // self.shards
+        return x.reshape(d, -1, per, *x.shape[1:]).swapaxes(0, 1).reshape(x.shape)
+
+    def from_logical(self, x: jax.Array) -> jax.Array:
+        d, per = self.shards, self.insert_size // self.shards
+        return x.reshape(-1, d, per, *x.shape[1:]).swapaxes(0, 1).reshape(x.shape)
+
+
+FLAT = Layout()
+
+
+def relayout(state: "ReplayState", src: Layout, dst: Layout) -> "ReplayState":
+    """The buffer with its episode arrays moved from layout ``src`` to ``dst`` (a checkpoint of another device
+    count); ``valid`` and ``insert_at`` are logical and stay."""
+    if src == dst:
+        return state
+    move = lambda x: dst.from_logical(src.to_logical(x))
+    return state.replace(episodes=jax.tree.map(move, state.episodes))
 
 
 @flax.struct.dataclass
@@ -89,19 +134,31 @@ def sanitise(episodes: Episodes) -> Episodes:
     return jax.tree.map(lambda x: jnp.where(_finite(x), x, jnp.zeros_like(x)), episodes)
 
 
-def insert(state: ReplayState, episodes: Episodes, blowup: jax.Array) -> ReplayState:
-    """Write E new episodes at ``insert_at`` (the capacity must be a multiple of E), overwriting the oldest."""
+def insert(state: ReplayState, episodes: Episodes, blowup: jax.Array, layout: Layout = FLAT) -> ReplayState:
+    """Write E new episodes at ``insert_at`` (the capacity must be a multiple of E), overwriting the oldest.
+
+    With ``layout.shards`` = D the write is D block-local writes of E/D episodes at slot insert_at/D of each block.
+    """
     n, capacity = episodes.u.shape[0], state.valid.shape[0]
     if capacity % n:
         raise ValueError(f"replay capacity {capacity} must be a multiple of the {n} episodes inserted at once")
+    if n % layout.shards or (layout.shards > 1 and layout.insert_size != n):
+        raise ValueError(f"layout {layout} does not fit inserts of {n} episodes")
     valid = episode_valid(episodes, blowup)
     start = state.insert_at
 
     def write(buf, new):
         return jax.lax.dynamic_update_slice_in_dim(buf, new.astype(buf.dtype), start, axis=0)
 
+    def write_blocks(buf, new):
+        if layout.shards == 1:
+            return write(buf, new)
+        blocks = buf.reshape(layout.shards, -1, *buf.shape[1:])  # (D, C/D, …): one block per device
+        new = new.astype(buf.dtype).reshape(layout.shards, -1, *new.shape[1:])
+        return jax.lax.dynamic_update_slice_in_dim(blocks, new, start // layout.shards, axis=1).reshape(buf.shape)
+
     return state.replace(
-        episodes=jax.tree.map(write, state.episodes, sanitise(episodes)),
+        episodes=jax.tree.map(write_blocks, state.episodes, sanitise(episodes)),
         valid=write(state.valid, valid),
         insert_at=(start + n) % capacity)
 
@@ -138,12 +195,15 @@ def goal_indices(key: jax.Array, t: jax.Array, horizon: int, strategy: Strategy,
 
 
 def relabel(key: jax.Array, episodes: Episodes, ep: jax.Array, t: jax.Array, strategy: Strategy,
-            her_p: float, pool_p: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Goals for transitions (ep, t): the stored desired goal, or w.p. her_p a relabelled achieved goal."""
+            her_p: float, pool_p: jax.Array, layout: Layout = FLAT) -> tuple[jax.Array, jax.Array]:
+    """Goals for transitions (ep, t): the stored desired goal, or w.p. her_p a relabelled achieved goal.
+
+    Episode indices are logical; ``layout`` maps them to slots of ``episodes``."""
     k_mask, k_idx = jax.random.split(key)
     relabelled = jax.random.uniform(k_mask, t.shape) < her_p
     g_ep, g_t = goal_indices(k_idx, t, episodes.horizon, strategy, pool_p, ep)
-    g = jnp.where(relabelled[:, None], episodes.ag[g_ep, g_t], episodes.g[ep, t])
+    slot = lambda i: layout.physical(i, pool_p.shape[0])
+    g = jnp.where(relabelled[:, None], episodes.ag[slot(g_ep), g_t], episodes.g[slot(ep), t])
     return g, relabelled
 
 
@@ -162,15 +222,17 @@ def transitions_at(episodes: Episodes, ep: jax.Array, t: jax.Array, g: jax.Array
 
 
 def sample(state: ReplayState, batch_size: int, strategy: Strategy, replay_k: float,
-           reward_fn: RewardFn) -> tuple[ReplayState, Transitions]:
-    """Draw a relabelled minibatch of transitions uniformly from the valid stored episodes."""
+           reward_fn: RewardFn, layout: Layout = FLAT) -> tuple[ReplayState, Transitions]:
+    """Draw a relabelled minibatch of transitions uniformly from the valid stored episodes.
+
+    The draws are of logical indices, so a batch does not depend on ``layout`` (nor on the device count)."""
     key, k_ep, k_t, k_her = jax.random.split(state.key, 4)
     pool_p, any_valid = _pool_probs(state.valid)
     horizon = state.episodes.horizon
     ep = jax.random.choice(k_ep, pool_p.shape[0], (batch_size,), p=pool_p)
     t = jax.random.randint(k_t, (batch_size,), 0, horizon)
-    g, relabelled = relabel(k_her, state.episodes, ep, t, strategy, her_probability(replay_k), pool_p)
-    batch = transitions_at(state.episodes, ep, t, g, reward_fn)
+    g, relabelled = relabel(k_her, state.episodes, ep, t, strategy, her_probability(replay_k), pool_p, layout)
+    batch = transitions_at(state.episodes, layout.physical(ep, pool_p.shape[0]), t, g, reward_fn)
     w = (state.valid[ep] & any_valid).astype(jnp.float32)
     return state.replace(key=key), Transitions(**batch, w=w, relabelled=relabelled)
 

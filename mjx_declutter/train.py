@@ -12,9 +12,9 @@ Each epoch is one compiled call that ends with the deterministic test rollouts; 
 one JSONL line and TensorBoard scalars, saves an orbax checkpoint (the whole training state, replay buffer
 included, so that a resumed run behaves identically) and advances the progress bar.
 
-``--task declutter`` trains with whatever contour counts the env holds (the counts of a fresh reset) until
-the perception loop (render → HED → contours → ``env.set_contours``) is wired in by the integration issue;
-``run`` takes an ``on_epoch_end`` hook for it.
+``--task declutter`` (the default, preset ``single``) runs the perception loop of perception.py at every epoch
+end (render → HED → contours → ``env.set_contours``, measured episodes into the HER buffer; docs/perception.md);
+``--no-perceive`` trains with the counts of a fresh reset (zero) instead.
 """
 from __future__ import annotations
 
@@ -31,9 +31,10 @@ import numpy as np
 from mjx_declutter import cli, config
 from mjx_declutter.config import EnvConfig
 from mjx_declutter.ddpg_her import TrainConfig, TrainingState, make_train
+from mjx_declutter.perception import PerceptionConfig
 
 PROG = "mjx_declutter.train"
-DEFAULT_PRESET = "push"  # the task trained when neither --preset nor --task is given
+DEFAULT_PRESET = "single"  # the preset (task declutter) trained when neither --preset nor --task is given
 RESUMABLE = ("epochs", "logdir", "resume", "progress", "keep_checkpoints")  # may differ on --resume
 ENV_CHOICES = {"task": config.TASKS, "preset": config.PRESETS, "reward": config.REWARDS,
                "obs_goal": (1, 2, 3), "impl": config.IMPLS, "shapes": config.SHAPES}
@@ -56,8 +57,14 @@ def parser() -> cli.ArgumentParser:
           "preset": f"--task if it names a preset, 'single' for declutter, else {DEFAULT_PRESET}"},
          {"preset": "EnvConfig preset to start from (config.py); the other environment flags override it"}),
         ("learner (TrainConfig)", TrainConfig),
+        ("perception (PerceptionConfig; declutter task, docs/perception.md)", PerceptionConfig),
         ("run", RunConfig),
     ])
+
+
+def perception_config(flags: dict) -> PerceptionConfig:
+    """The perception loop's config from explicit flags; raises ValueError with a one-line message."""
+    return PerceptionConfig(**cli.split(flags, PerceptionConfig)).validate()
 
 
 def env_config(flags: dict) -> EnvConfig:
@@ -144,8 +151,9 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
         env=None) -> list[dict]:
     """Train (or resume) and return the epoch records. NOT a pure jittable function: the host loop.
 
-    ``on_epoch_end(env, ts) -> ts`` runs on the host after each epoch and its test rollouts (the perception
-    hook of the integration issue).
+    ``on_epoch_end(env, ts) -> ts`` or ``-> (ts, metrics)`` runs on the host after each epoch and its test
+    rollouts (the perception loop); its metrics and its share of the epoch's time (``epoch_end_share``) are
+    logged with the epoch.
     """
     import orbax.checkpoint as ocp
     import tqdm
@@ -178,9 +186,15 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
             ts, metrics = epoch_fn(ts)  # n_cycles of training, then the epoch's test rollouts
             metrics = jax.device_get(metrics)  # blocks until the epoch is done
             seconds = time.perf_counter() - t0
+            extra = {}
             if on_epoch_end is not None:
+                t1 = time.perf_counter()
                 ts = on_epoch_end(env, ts)
-            rec = epoch_record(ts, metrics, seconds, cfg, env.episode_length)
+                if isinstance(ts, tuple):  # (ts, metrics to log)
+                    ts, extra = ts
+                hook_s = time.perf_counter() - t1
+                extra = {**extra, "epoch_end_s": hook_s, "epoch_end_share": hook_s / (seconds + hook_s)}
+            rec = {**epoch_record(ts, metrics, seconds, cfg, env.episode_length), **extra}
             if not records and start == 0:
                 rec["compile_s"] = compile_s
             log.write(json.dumps(rec) + "\n")
@@ -210,9 +224,23 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         elif latest is not None:
             raise ValueError(f"{run_cfg.logdir} already holds checkpoints (latest epoch {latest}); pass --resume "
                              "to continue that run or choose another --logdir")
+        perception_cfg = perception_config(flags)
     except ValueError as e:
         cli.fail(p.prog, e)
-    return run(env_cfg, train_cfg, run_cfg)
+    if env_cfg.task != "declutter" or not perception_cfg.perceive:
+        return run(env_cfg, train_cfg, run_cfg)
+    from mjx_declutter import hed_flax
+    from mjx_declutter.env import DeclutterEnv
+    from mjx_declutter.perception import PerceptionLoop
+    env = DeclutterEnv(env_cfg)
+    try:
+        loop = PerceptionLoop(env, train_cfg, perception_cfg)
+    except hed_flax.WeightsError as e:
+        cli.fail(p.prog, e)
+    try:
+        return run(env_cfg, train_cfg, run_cfg, on_epoch_end=loop, env=env)
+    finally:
+        loop.close()
 
 
 def main(argv: Sequence[str] | None = None) -> None:

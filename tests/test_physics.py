@@ -218,5 +218,8 @@ def test_vmap_matches_map(sim):
   actions = jax.random.uniform(jax.random.PRNGKey(3), (B, 4), minval=-1, maxval=1)
   by_vmap = jax.jit(jax.vmap(env.step))(state0, actions)
   by_map = jax.jit(lambda s, a: jax.lax.map(lambda sa: env.step(*sa), (s, a)))(state0, actions)
+  # float32 with a different reduction order: near-zero entries of large-magnitude leaves (qacc, constraint
+  # forces ~60) differ by ~1e-4, so the absolute tolerance scales with each leaf's magnitude.
   for x, y in zip(jax.tree_util.tree_leaves(by_vmap), jax.tree_util.tree_leaves(by_map)):
-    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(y).max(initial=0.0)))

@@ -69,8 +69,8 @@ def test_field_comments():
 
 def test_configs_from_flags():
     env_cfg, train_cfg, run_cfg = train.configs(cli.given(train.parser(), []))
-    assert env_cfg.task == train.DEFAULT_PRESET and train_cfg == TrainConfig()
-    assert run_cfg.logdir == f"runs/{train.DEFAULT_PRESET}-seed0"
+    assert (env_cfg.task, env_cfg.preset) == ("declutter", train.DEFAULT_PRESET) and train_cfg == TrainConfig()
+    assert run_cfg.logdir == "runs/declutter-seed0"
     flags = cli.given(train.parser(), "--task reach --seed 3 --gamma none --noise noisy-factorised "
                                       "--noisy-critic --her final --replay-k 2".split())
     env_cfg, train_cfg, run_cfg = train.configs(flags)
