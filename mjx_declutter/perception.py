@@ -1,0 +1,266 @@
+"""The perception loop of thesis §6.3 / Algorithm 3: render -> HED (device, one batch) -> OpenCV counts ->
+``env.set_contours``, run on the host between compiled training epochs.
+
+NOT a jittable module. The compiled epoch (ddpg_her.py) resets its envs at the start of every cycle and
+returns no env state, so the loop measures scenes it rolls out itself: at each epoch end, every env slot
+plays ``perceived_episodes`` episodes of the behaviour policy on fresh scenes. Each is rendered after its
+reset (the starting count) and after its last step (or after every step, ``measure="step"``); the counts go
+into the env state with ``env.set_contours``, and the measured episodes go into the HER buffer, where
+``compute_reward`` sees the same quantities. docs/perception.md gives the episode semantics, what HER does
+with the contour part of the goal, and the cost and reward density of each setting.
+
+    loop = PerceptionLoop(env, train_cfg, PerceptionConfig())
+    ts, metrics = loop(env, ts)          # the ``on_epoch_end`` hook of train.run
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import time
+from typing import Any, Literal, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_declutter import contours, hed_flax, noisy, replay
+from mjx_declutter.networks import Actor
+from mjx_declutter.render import BatchRenderer, RenderConfig
+
+Measure = Literal["episode", "step"]
+HedDtype = Literal["bfloat16", "float32"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PerceptionConfig:
+    """The perception loop of the declutter task; train.py builds the CLI from these fields."""
+    perceive: bool = True  # run the perception loop at every epoch end (declutter task); off: counts stay 0
+    render_height: int = 240  # rows of the perception render (Table 7.3 sizes are HxW, e.g. 360x420)
+    render_width: int = 320  # columns of the perception render
+    hed_dtype: HedDtype = "bfloat16"  # HED backbone precision (docs/hed.md: same counts as float32)
+    hed_batch: int = 256  # images per HED call; larger batches are split (device memory)
+    contour_threshold: float = 0.5  # HED probability counted as edge (docs/hed.md, "Threshold")
+    contour_min_area: float = 20.0  # smallest contour area counted, px^2 at 240x320 (scaled with the size)
+    measure: Measure = "episode"  # episode: render after reset and after the last step; step: after every step
+    perceived_episodes: int = 1  # measured episodes per env slot per epoch, inserted into the HER buffer
+    perceive_explore: bool = True  # measured episodes use the training exploration (else the mean policy)
+
+    def validate(self) -> "PerceptionConfig":
+        RenderConfig(self.render_height, self.render_width).validate()
+        self.contour_config().validate()
+        if self.hed_batch < 1 or self.perceived_episodes < 1:
+            raise ValueError(f"hed_batch and perceived_episodes must be >= 1, got {self.hed_batch}, "
+                             f"{self.perceived_episodes}")
+        if self.measure not in ("episode", "step"):
+            raise ValueError(f"measure must be 'episode' or 'step', got {self.measure!r}")
+        if self.hed_dtype not in ("bfloat16", "float32"):
+            raise ValueError(f"hed_dtype must be bfloat16 or float32, got {self.hed_dtype!r}")
+        return self
+
+    def contour_config(self) -> contours.ContourConfig:
+        return contours.ContourConfig(threshold=self.contour_threshold, min_area=self.contour_min_area)
+
+
+class Measurement(NamedTuple):
+    counts: np.ndarray   # (N,) int32 HED contour counts
+    visible: np.ndarray  # (N,) ground-truth visible objects (segmentation render)
+    rgb: Optional[np.ndarray] = None   # (N, H, W, 3) uint8, when asked for
+    prob: Optional[np.ndarray] = None  # (N, H, W) float32 HED maps, when asked for
+
+
+class Perception:
+    """render (robot hidden) -> HED on the device -> contour counts, for a batch of env states.
+
+    NOT a jittable class: it owns an OpenGL context. ``seconds`` accumulates render/hed/count time.
+    """
+
+    def __init__(self, env, cfg: PerceptionConfig = PerceptionConfig(), params=None, hide_robot: bool = True):
+        self.cfg = cfg.validate()
+        self.renderer = BatchRenderer(env, RenderConfig(cfg.render_height, cfg.render_width,
+                                                        hide_robot=hide_robot))
+        params = hed_flax.load_params() if params is None else params
+        self.hed = hed_flax.make_hed_fn(params, jnp.dtype(cfg.hed_dtype))
+        self.contour_cfg = cfg.contour_config()
+        self.seconds = collections.Counter()
+
+    def close(self):
+        self.renderer.close()
+
+    def edges(self, rgb: np.ndarray) -> np.ndarray:
+        """HED maps (N, H, W) for uint8 RGB (N, H, W, 3), in chunks of hed_batch (the last one padded, so
+        one batch shape compiles)."""
+        n = rgb.shape[0]
+        chunk = min(self.cfg.hed_batch, n)
+        out = []
+        for i in range(0, n, chunk):
+            part = rgb[i:i + chunk]
+            pad = chunk - part.shape[0]
+            if pad:
+                part = np.concatenate([part, np.repeat(part[-1:], pad, 0)])
+            out.append(np.asarray(self.hed(part))[:chunk - pad])
+        return np.concatenate(out)
+
+    def measure(self, states, keep_images: bool = False) -> Measurement:
+        """Counts and ground-truth visibility for a batch of env states (leading axis N)."""
+        t0 = time.perf_counter()
+        rgb, seg = self.renderer.render(states)
+        t1 = time.perf_counter()
+        prob = self.edges(rgb)
+        t2 = time.perf_counter()
+        counts = contours.count_contours(prob, self.contour_cfg)
+        t3 = time.perf_counter()
+        self.seconds.update(render=t1 - t0, hed=t2 - t1, count=t3 - t2)
+        visible = self.renderer.visible_objects(seg)
+        return Measurement(counts, visible, rgb if keep_images else None, prob if keep_images else None)
+
+
+# ---------------------------------------------------------------------------------- behaviour policy
+class Policy(NamedTuple):
+    act: Any         # act(ts, obs, noise, key, explore) -> (n, action_size), in [-max_u, max_u]
+    new_noise: Any   # new_noise(ts, key, n) -> per-env NoisyNet ε (None without NoisyNet)
+    max_u: float
+
+
+def make_policy(env, cfg) -> Policy:
+    """The learner's behaviour policy, from a TrainConfig: the rules of ddpg_her's ``act`` (Gaussian +
+    random actions, or NoisyNet ε held fixed per env and episode; ``explore=False`` is the mean policy)."""
+    noise_kind = {"noisy-independent": "independent", "noisy-factorised": "factorised"}.get(cfg.noise)
+    actor = Actor(env.action_size, (cfg.hidden,) * cfg.layers, cfg.max_u, noise_kind)
+    og0 = jnp.zeros((env.obs_size + env.goal_size,))
+    noise0 = noisy.zeros(jax.eval_shape(actor.init, jax.random.PRNGKey(0), og0).get("noise", {}))
+
+    def pi(params, noise, og):
+        return actor.apply({"params": params, "noise": noise}, og)
+
+    def act(ts, obs, noise, key, explore):
+        o = ts.obs_norm.normalise(jnp.clip(obs["observation"], -cfg.clip_obs, cfg.clip_obs), cfg.norm_eps,
+                                  cfg.norm_clip)
+        g = ts.goal_norm.normalise(jnp.clip(obs["desired_goal"], -cfg.clip_obs, cfg.clip_obs), cfg.norm_eps,
+                                   cfg.norm_clip)
+        og = jnp.concatenate([o, g], axis=-1)
+        if noise_kind:
+            noise = jax.tree.map(lambda e: jnp.where(explore, e, 0.0), noise)
+            return jax.vmap(pi, in_axes=(None, 0, 0))(ts.actor_params, noise, og)
+        u = pi(ts.actor_params, noise0, og)
+        if cfg.noise == "gaussian":
+            k_n, k_r, k_p = jax.random.split(key, 3)
+            noisy_u = jnp.clip(u + cfg.noise_eps * cfg.max_u * jax.random.normal(k_n, u.shape), -cfg.max_u,
+                               cfg.max_u)
+            rand = jax.random.uniform(k_r, u.shape, minval=-cfg.max_u, maxval=cfg.max_u)
+            noisy_u = jnp.where(jax.random.bernoulli(k_p, cfg.random_eps, (u.shape[0], 1)), rand, noisy_u)
+            u = jnp.where(explore, noisy_u, u)
+        return u
+
+    def new_noise(ts, key, n):
+        if not noise_kind:
+            return None
+        return jax.vmap(lambda k: noisy.resample(noise0, k, noise_kind))(jax.random.split(key, n))
+
+    return Policy(act, new_noise, cfg.max_u)
+
+
+# ---------------------------------------------------------------------------------- the loop
+class PerceptionLoop:
+    """The ``on_epoch_end(env, ts) -> (ts, metrics)`` hook of train.run for the declutter task.
+
+    NOT a pure jittable class: the host loop over the T steps of a measured episode, with a render -> HED ->
+    count at the measurement points, then one jitted insert of the measured episodes into the HER buffer.
+    """
+
+    def __init__(self, env, train_cfg, cfg: PerceptionConfig = PerceptionConfig(), params=None,
+                 perception: Perception | None = None):
+        self.env, self.train_cfg, self.cfg = env, train_cfg, cfg.validate()
+        self.perception = perception or Perception(env, cfg, params)
+        self.policy = make_policy(env, train_cfg)
+        tc, policy = train_cfg, self.policy
+        n, horizon = train_cfg.num_envs, env.episode_length
+        self.n, self.horizon = n, horizon
+        keys = getattr(env, "reward_info_keys", None)
+        self._reward_info = (lambda info: dict(info)) if keys is None else (lambda info: {k: info[k] for k in keys})
+
+        def step(ts, states, noise, key, explore):
+            u = policy.act(ts, states.obs, noise, key, explore)
+            return jax.vmap(env.step)(states, u / policy.max_u), u
+
+        def store(ts, episodes, blowup, key):
+            """ddpg_her's store: insert, and update the normalisers with valid (HER-relabelled) samples."""
+            valid = replay.episode_valid(episodes, blowup)
+            clean = replay.sanitise(episodes)
+            mask = jnp.broadcast_to(valid[:, None], (n, horizon))
+            goals = replay.relabel_all(key, clean, valid, tc.her, tc.replay_k)
+            clip = lambda x: jnp.clip(x, -tc.clip_obs, tc.clip_obs)
+            return ts.replace(replay=replay.insert(ts.replay, episodes, blowup),
+                              obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
+                              goal_norm=ts.goal_norm.update(clip(goals), mask),
+                              env_steps=ts.env_steps + n * horizon)
+
+        self._reset = jax.jit(lambda keys: jax.vmap(env.reset)(keys))
+        self._step = jax.jit(step)
+        self._set = jax.jit(jax.vmap(env.set_contours))
+        self._noise = jax.jit(policy.new_noise, static_argnums=2)
+        self._store = jax.jit(store, donate_argnums=0)
+        self._stats = jax.jit(self._episode_stats)
+
+    def close(self):
+        self.perception.close()
+
+    def __call__(self, env, ts):
+        t0 = time.perf_counter()
+        self.perception.seconds.clear()
+        stats = []
+        for k in range(self.cfg.perceived_episodes):
+            key = jax.random.fold_in(ts.key, 0x9E5CE + k)  # ts.key advances every epoch
+            ts, s = self.episode(ts, key)
+            stats.append(s)
+        out = {f"perception/{k}": float(np.mean([s[k] for s in stats])) for k in stats[0] if k != "contours_max"}
+        out["perception/contours_max"] = float(max(s["contours_max"] for s in stats))
+        sec = self.perception.seconds
+        out.update({f"perception/{k}_s": float(sec[k]) for k in ("render", "hed", "count")})
+        out["perception/total_s"] = time.perf_counter() - t0
+        return ts, out
+
+    def episode(self, ts, key, explore: bool | None = None):
+        """One measured episode in every env slot; returns (ts with the episodes stored, stats)."""
+        explore = self.cfg.perceive_explore if explore is None else explore
+        k_reset, k_noise, k_steps, k_her = jax.random.split(key, 4)
+        states = self._reset(jax.random.split(k_reset, self.n))
+        start = self.perception.measure(states)
+        states = self._set(states, jnp.asarray(start.counts))
+        noise = self._noise(ts, k_noise, self.n)
+        obs, us, infos = [states.obs], [], []
+        end = start
+        for t, k in enumerate(jax.random.split(k_steps, self.horizon)):
+            states, u = self._step(ts, states, noise, k, jnp.asarray(explore))
+            if self.cfg.measure == "step" or t == self.horizon - 1:
+                end = self.perception.measure(states)
+                states = self._set(states, jnp.asarray(end.counts))
+            obs.append(states.obs)
+            us.append(u)
+            infos.append({**self._reward_info(states.info), "blowup": states.info.get("blowup", jnp.zeros(self.n, bool))})
+        stack = lambda xs, axis=1: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)
+        o, info = stack(obs), stack(infos)
+        episodes = replay.Episodes(obs=o["observation"], ag=o["achieved_goal"], g=o["desired_goal"][:, :-1],
+                                   u=stack(us), info={k: v for k, v in info.items() if k != "blowup"})
+        blowup = info["blowup"]
+        stats = jax.device_get(self._stats(episodes, blowup))
+        ts = self._store(ts, episodes, blowup, k_her)
+        stats.update(contours_start=float(start.counts.mean()), contours=float(end.counts.mean()),
+                     contours_max=float(end.counts.max()), contour_gain=float((end.counts - start.counts).mean()),
+                     visible_start=float(start.visible.mean()), visible_end=float(end.visible.mean()),
+                     revealed=float((end.visible - start.visible).mean()))
+        return ts, stats
+
+    def _episode_stats(self, episodes, blowup):
+        """Return, success and reward terms of the measured episodes, as the learner's reward sees them
+        (compute_reward(ag_{t+1}, g_t, info_t), before HER relabelling)."""
+        env = self.env
+        valid = replay.episode_valid(episodes, blowup).astype(jnp.float32)
+        w = jnp.maximum(valid.sum(), 1.0)
+        ag2 = episodes.ag[:, 1:]
+        r = env.compute_reward(ag2, episodes.g, episodes.info)
+        out = {"return": (r.sum(1) * valid).sum() / w, "blowup_rate": 1.0 - valid.mean(),
+               "success_rate": (env.is_success(episodes.ag[:, -1], episodes.g[:, -1]) * valid).sum() / w}
+        if hasattr(env, "_reward_terms") and env.cfg.task == "declutter":
+            for name, v in env._reward_terms(ag2, episodes.g, episodes.info).items():
+                out[f"reward/{name}"] = (v.mean(1) * valid).sum() / w
+        return out
