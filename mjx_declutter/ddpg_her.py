@@ -37,11 +37,11 @@ class TrainConfig:
     """Learner hyper-parameters; train.py builds the CLI from these fields."""
     epochs: int = 50  # training epochs; each is n_cycles × (one episode in every env, then n_batches updates)
     seed: int = 0  # seed of network init, exploration, env resets and replay sampling
-    num_envs: int = 64  # parallel environments; every cycle rolls out one episode in each
+    num_envs: int = 64  # parallel environments in all (split over the devices); each cycle runs one episode in each
     n_cycles: int = 50  # rollout/update cycles per epoch
     n_batches: int = 40  # optimisation steps per cycle
     n_test: int = 1  # deterministic test rollouts (of num_envs episodes each) at the end of every epoch
-    batch_size: int = 256  # transitions per optimisation step
+    batch_size: int = 256  # transitions per optimisation step, in all (split evenly over the devices)
     buffer_size: int = 1_000_000  # replay capacity in transitions (whole episodes, a multiple of num_envs)
     layers: int = 3  # hidden layers of actor and critic
     hidden: int = 256  # units per hidden layer
@@ -111,7 +111,7 @@ class Trainer(NamedTuple):
     mesh: jax.sharding.Mesh  # the data mesh the state lives on
     layout: replay.Layout  # where each device's episodes sit in the replay arrays
     relayout: Callable[[TrainingState, int], TrainingState]  # (ts, shards it was saved with) -> ts in `layout`
-    shardings: dict  # shardings the partitioner chose inside the epoch (env_state, batch), for tests
+    reset: Callable[[jax.Array], Any]  # key -> num_envs fresh env states, split over the devices as in rollouts
 
 
 def _wmean(x: jax.Array, w: jax.Array) -> jax.Array:
@@ -185,10 +185,6 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
     trace_counts = collections.Counter()
     layout = replay.Layout(mesh.size, n_envs)
     split = lambda tree: sharding.constrain(tree, mesh)  # axis 0 over the devices
-    seen_shardings = {}
-
-    def inspect(name, x):  # records, at compile time, how the partitioner split x
-        jax.debug.inspect_array_sharding(x, callback=lambda s: seen_shardings.__setitem__(name, s))
 
     def reward_info(info):
         """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER."""
@@ -237,10 +233,14 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
             u = jnp.where(explore, noisy_u, u)
         return u
 
+    def reset_envs(key, n):
+        """n fresh env states, each device holding the envs it steps."""
+        return split(jax.vmap(env.reset)(split(jax.random.split(key, n))))
+
     def rollout(ts, key, n, explore):
         """One episode in each of n envs: (Episodes, blowup (n, T), stats)."""
         k_reset, k_steps = jax.random.split(key)
-        states = split(jax.vmap(env.reset)(split(jax.random.split(k_reset, n))))
+        states = reset_envs(k_reset, n)
         noise = None
         if noise_kind:  # one ε per env, held fixed over the episode (§6.2.3)
             noise = split(jax.vmap(lambda k: noisy.resample(actor_noise0, k, noise_kind))(
@@ -249,7 +249,6 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         def step(states, k):
             u = split(act(ts, states.obs, noise, k, explore))
             nxt = split(jax.vmap(env.step)(states, u / cfg.max_u))
-            inspect("env_state", jax.tree.leaves(nxt.data)[0])
             return nxt, (states.obs, u, nxt.info, nxt.reward, nxt.metrics)
 
         final, (obs, u, info, reward, metrics) = jax.lax.scan(step, states, jax.random.split(k_steps, horizon))
@@ -271,7 +270,6 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
     def update_step(ts, _):
         buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward, layout)
         tr = split(tr)  # data parallel: each device takes batch_size / D rows; the loss means sum over devices
-        inspect("batch", tr.o)
         batch = {"og": normalise(ts, tr.o, tr.g), "og2": normalise(ts, tr.o2, tr.g), "u": tr.u,
                  "r": tr.r, "w": tr.w}
         noise_key, k = jax.random.split(ts.noise_key)
@@ -379,4 +377,5 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
                    epoch=jax.jit(epoch, donate_argnums=0, out_shardings=(state_sh, rep)),
                    evaluate=jax.jit(evaluate, out_shardings=rep),
                    update=lambda ts: update_step(ts, None), trace_counts=trace_counts, capacity=capacity,
-                   mesh=mesh, layout=layout, relayout=relayout, shardings=seen_shardings)
+                   mesh=mesh, layout=layout, relayout=relayout,
+                   reset=jax.jit(lambda key: reset_envs(key, n_envs)))
