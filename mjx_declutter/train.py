@@ -18,6 +18,7 @@ end (render → HED → contours → ``env.set_contours``, measured episodes int
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -28,7 +29,7 @@ from typing import Any, Callable, Optional, Sequence
 import jax
 import numpy as np
 
-from mjx_declutter import cli, config
+from mjx_declutter import cli, config, sharding
 from mjx_declutter.config import EnvConfig
 from mjx_declutter.ddpg_her import TrainConfig, TrainingState, make_train
 from mjx_declutter.perception import PerceptionConfig
@@ -135,7 +136,7 @@ def epoch_record(ts: TrainingState, metrics: dict, seconds: float, cfg: TrainCon
     the test rollouts are included in the time.
     """
     steps = cfg.n_cycles * cfg.num_envs * horizon
-    rec = {"epoch": int(ts.epoch), "env_steps": int(ts.env_steps),
+    rec = {"epoch": int(sharding.fetch(ts.epoch)), "env_steps": int(sharding.fetch(ts.env_steps)),
            "success_rate": float(metrics["success_rate"]), "return": float(metrics["return"]),
            **{k: float(metrics[k]) for k in LOSSES},
            "env_steps_per_s": steps / seconds, "updates_per_s": cfg.n_cycles * cfg.n_batches / seconds,
@@ -148,8 +149,11 @@ def epoch_record(ts: TrainingState, metrics: dict, seconds: float, cfg: TrainCon
 
 def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
         on_epoch_end: Callable[[Any, TrainingState], TrainingState] | None = None,
-        env=None) -> list[dict]:
+        env=None, mesh=None) -> list[dict]:
     """Train (or resume) and return the epoch records. NOT a pure jittable function: the host loop.
+
+    ``mesh`` (default: all devices) is the data mesh of sharding.py. With several processes every one runs this
+    loop and takes part in the checkpoints; only process 0 writes the logs (JSONL, TensorBoard, progress).
 
     ``on_epoch_end(env, ts) -> ts`` or ``-> (ts, metrics)`` runs on the host after each epoch and its test
     rollouts (the perception loop); its metrics and its share of the epoch's time (``epoch_end_share``) are
@@ -162,29 +166,32 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     if env is None:
         from mjx_declutter.env import DeclutterEnv
         env = DeclutterEnv(env_cfg)
-    trainer = make_train(env, cfg)
+    trainer = make_train(env, cfg, mesh)
     logdir = run_cfg.logdir
     os.makedirs(logdir, exist_ok=True)
-    saved_config = {"env": dataclasses.asdict(env_cfg), "train": dataclasses.asdict(cfg)}
+    # replay_shards: the device count the buffer's episode arrays are laid out for (replay.Layout)
+    saved_config = {"env": dataclasses.asdict(env_cfg), "train": dataclasses.asdict(cfg),
+                    "replay_shards": trainer.layout.shards}
     records = []
+    main = sharding.is_main()
     with _manager(logdir, run_cfg.keep_checkpoints) as mngr, \
-            SummaryWriter(os.path.join(logdir, "tb")) as writer, \
-            open(os.path.join(logdir, "metrics.jsonl"), "a") as log:
+            (SummaryWriter(os.path.join(logdir, "tb")) if main else contextlib.nullcontext()) as writer, \
+            (open(os.path.join(logdir, "metrics.jsonl"), "a") if main else contextlib.nullcontext()) as log:
         ts = trainer.init(jax.random.PRNGKey(cfg.seed))
-        if run_cfg.resume:
-            abstract = jax.eval_shape(lambda: ts)
-            ts = mngr.restore(mngr.latest_step(),
-                              args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
+        if run_cfg.resume:  # restored straight onto this run's shardings, then laid out for its device count
+            saved = mngr.restore(mngr.latest_step(), args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(sharding.abstract(ts)), config=ocp.args.JsonRestore()))
+            ts = trainer.relayout(saved["state"], saved["config"].get("replay_shards", 1))
         t0 = time.perf_counter()
         epoch_fn = trainer.epoch.lower(ts).compile()  # compile once, outside the timed epochs
         compile_s = time.perf_counter() - t0
         start = int(ts.epoch)
         bar = tqdm.tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"train {env_cfg.task}",
-                        unit="epoch", disable=not run_cfg.progress, file=sys.stderr)
+                        unit="epoch", disable=not (run_cfg.progress and main), file=sys.stderr)
         for _ in bar:
             t0 = time.perf_counter()
             ts, metrics = epoch_fn(ts)  # n_cycles of training, then the epoch's test rollouts
-            metrics = jax.device_get(metrics)  # blocks until the epoch is done
+            metrics = sharding.fetch(metrics)  # blocks until the epoch is done
             seconds = time.perf_counter() - t0
             extra = {}
             if on_epoch_end is not None:
@@ -197,11 +204,12 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
             rec = {**epoch_record(ts, metrics, seconds, cfg, env.episode_length), **extra}
             if not records and start == 0:
                 rec["compile_s"] = compile_s
-            log.write(json.dumps(rec) + "\n")
-            log.flush()
-            for k, v in rec.items():
-                if k != "epoch" and np.isfinite(v):
-                    writer.add_scalar(k, v, rec["env_steps"])
+            if main:
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+                for k, v in rec.items():
+                    if k != "epoch" and np.isfinite(v):
+                        writer.add_scalar(k, v, rec["env_steps"])
             mngr.save(rec["epoch"], args=ocp.args.Composite(state=ocp.args.StandardSave(ts),
                                                             config=ocp.args.JsonSave(saved_config)))
             bar.set_postfix(success=f"{rec['success_rate']:.2f}", ret=f"{rec['return']:.1f}")
@@ -214,6 +222,7 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     """Parse and check the flags, then train; returns the epoch records. User errors exit with status 2."""
     p = parser()
     flags = cli.given(p, argv)
+    sharding.initialize()  # jax.distributed, when launched as one of several processes
     try:
         env_cfg, train_cfg, run_cfg = configs(flags)
         latest = latest_epoch(run_cfg.logdir)
@@ -224,6 +233,7 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         elif latest is not None:
             raise ValueError(f"{run_cfg.logdir} already holds checkpoints (latest epoch {latest}); pass --resume "
                              "to continue that run or choose another --logdir")
+        sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
         perception_cfg = perception_config(flags)
     except ValueError as e:
         cli.fail(p.prog, e)
