@@ -38,8 +38,12 @@ ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "upperarm_roll", "elbow_flex", "f
               "wrist_flex", "wrist_roll")
 # An elbow-up configuration near the declutter start; the env settles the arm onto the mocap from here.
 ARM_QPOS_GUESS = (0.0, -0.62, 0.0, 1.88, 0.0, 0.31, 0.0)
-CAMERA_DISTANCE = 1.15  # scene_cam distance from the table centre along the 45° line (m)
-CAMERA_FOVY = 45.0  # degrees; covers the table top with margin at 4:3 (tests/test_env.py checks it)
+# scene_cam sits on the 45° line through the table centre, on the side opposite the arm. At 4:3 the table
+# top's width binds: 1.04 m and 35° put the near corners at 97% of the half-width (tests/test_physics.py
+# checks all four corners are in view). Vertically the top spans 56% of the image, centred, which leaves
+# room above the far edge for stacks. (Was 1.15 m / 45°: the top filled 65% of the width.)
+CAMERA_DISTANCE = 1.04  # scene_cam distance from the table centre along the 45° line (m)
+CAMERA_FOVY = 35.0  # degrees
 
 
 @dataclasses.dataclass(frozen=True)
