@@ -29,6 +29,7 @@ from mjx_declutter.render import BatchRenderer, RenderConfig
 
 Measure = Literal["episode", "step"]
 HedDtype = Literal["bfloat16", "float32"]
+ContourMode = Literal["external", "list", "ccomp", "tree"]  # contours.MODES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,8 @@ class PerceptionConfig:
     hed_batch: int = 256  # images per HED call; larger batches are split (device memory)
     contour_threshold: float = 0.5  # HED probability counted as edge (docs/hed.md, "Threshold")
     contour_min_area: float = 20.0  # smallest contour area counted, px^2 at 240x320 (scaled with the size)
+    contour_mode: ContourMode = "external"  # cv2 retrieval; docs/perception.md: external is blind to objects
+                                              # inside the table's outline, tree counts them
     measure: Measure = "episode"  # episode: render after reset and after the last step; step: after every step
     perceived_episodes: int = 1  # measured episodes per env slot per epoch, inserted into the HER buffer
     perceive_explore: bool = True  # measured episodes use the training exploration (else the mean policy)
@@ -58,7 +61,8 @@ class PerceptionConfig:
         return self
 
     def contour_config(self) -> contours.ContourConfig:
-        return contours.ContourConfig(threshold=self.contour_threshold, min_area=self.contour_min_area)
+        return contours.ContourConfig(threshold=self.contour_threshold, min_area=self.contour_min_area,
+                                      mode=self.contour_mode)
 
 
 class Measurement(NamedTuple):
@@ -182,6 +186,9 @@ class PerceptionLoop:
             u = policy.act(ts, states.obs, noise, key, explore)
             return jax.vmap(env.step)(states, u / policy.max_u), u
 
+        # The trainer's replay layout: make_train's default mesh spans every device (sharding.py).
+        layout = (replay.Layout(jax.device_count(), n),) if hasattr(replay, "Layout") else ()
+
         def store(ts, episodes, blowup, key):
             """ddpg_her's store: insert, and update the normalisers with valid (HER-relabelled) samples."""
             valid = replay.episode_valid(episodes, blowup)
@@ -189,7 +196,7 @@ class PerceptionLoop:
             mask = jnp.broadcast_to(valid[:, None], (n, horizon))
             goals = replay.relabel_all(key, clean, valid, tc.her, tc.replay_k)
             clip = lambda x: jnp.clip(x, -tc.clip_obs, tc.clip_obs)
-            return ts.replace(replay=replay.insert(ts.replay, episodes, blowup),
+            return ts.replace(replay=replay.insert(ts.replay, episodes, blowup, *layout),
                               obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
                               goal_norm=ts.goal_norm.update(clip(goals), mask),
                               env_steps=ts.env_steps + n * horizon)
@@ -236,14 +243,16 @@ class PerceptionLoop:
                 states = self._set(states, jnp.asarray(end.counts))
             obs.append(states.obs)
             us.append(u)
-            infos.append({**self._reward_info(states.info), "blowup": states.info.get("blowup", jnp.zeros(self.n, bool))})
+            no_blowup = jnp.zeros(self.n, bool)
+            infos.append({**self._reward_info(states.info), "blowup": states.info.get("blowup", no_blowup)})
         stack = lambda xs, axis=1: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)
         o, info = stack(obs), stack(infos)
         episodes = replay.Episodes(obs=o["observation"], ag=o["achieved_goal"], g=o["desired_goal"][:, :-1],
                                    u=stack(us), info={k: v for k, v in info.items() if k != "blowup"})
         blowup = info["blowup"]
         stats = jax.device_get(self._stats(episodes, blowup))
-        ts = self._store(ts, episodes, blowup, k_her)
+        shardings = jax.tree.map(lambda x: x.sharding, ts)
+        ts = jax.device_put(self._store(ts, episodes, blowup, k_her), shardings)  # as the compiled epoch expects
         stats.update(contours_start=float(start.counts.mean()), contours=float(end.counts.mean()),
                      contours_max=float(end.counts.max()), contour_gain=float((end.counts - start.counts).mean()),
                      visible_start=float(start.visible.mean()), visible_end=float(end.visible.mean()),

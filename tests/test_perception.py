@@ -1,0 +1,207 @@
+"""The perception loop on the real renderer, the real HED weights and OpenCV (tiny scenes, 60x80 renders).
+
+What is checked: the pipeline equals its parts composed by hand; counts follow the scene; the episode
+semantics of docs/perception.md hold in what the loop stores in the HER buffer (starting count from the reset
+render, the end count on the last transition only, or a new count after every step); HER relabelling leaves
+the contour terms alone; and `python -m mjx_declutter.train` runs the loop by default and logs it.
+"""
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_declutter import config, contours, hed_flax, train
+from mjx_declutter.ddpg_her import TrainConfig, make_train
+from mjx_declutter.env import DeclutterEnv
+from mjx_declutter.perception import Perception, PerceptionConfig, PerceptionLoop
+
+H, W, T, N = 60, 80, 4, 2
+PCFG = PerceptionConfig(render_height=H, render_width=W)
+TCFG = TrainConfig(num_envs=N, layers=1, hidden=16, batch_size=8, buffer_size=N * T * 8, n_cycles=1,
+                   n_batches=1)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return DeclutterEnv(config.preset("single", episode_length=T))
+
+
+@pytest.fixture(scope="module")
+def params():
+    return hed_flax.load_params()
+
+
+@pytest.fixture(scope="module")
+def states(env):
+    return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), N))
+
+
+class Recording(Perception):
+    """The real pipeline, keeping each measurement so that tests can compare what the loop stored."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.log = []
+
+    def measure(self, states, keep_images=False):
+        m = super().measure(states, keep_images)
+        self.log.append(m)
+        return m
+
+
+@pytest.fixture(scope="module")
+def perception(env, params):
+    p = Recording(env, PCFG, params)
+    yield p
+    p.close()
+
+
+def test_pipeline_is_render_hed_count(perception, states, params):
+    m = perception.measure(states, keep_images=True)
+    rgb, seg = perception.renderer.render(states)
+    np.testing.assert_array_equal(m.rgb, rgb)
+    prob = np.asarray(hed_flax.make_hed_fn(params, jnp.bfloat16)(rgb))
+    np.testing.assert_allclose(m.prob, prob, atol=1e-6)
+    np.testing.assert_array_equal(m.counts, contours.count_contours(prob, PCFG.contour_config()))
+    np.testing.assert_array_equal(m.visible, perception.renderer.visible_objects(seg))
+    assert m.counts.shape == (N,) and (m.counts >= 1).all()  # the table's edge and the objects give contours
+    assert (m.visible >= 1).all() and (m.visible <= 3).all()
+    assert perception.seconds["render"] > 0 and perception.seconds["hed"] > 0
+
+
+def test_hed_chunks_equal_one_batch(env, params, states):
+    one = Perception(env, PerceptionConfig(render_height=H, render_width=W, hed_batch=3), params)
+    try:
+        rgb, _ = one.renderer.render(states)
+        rgb3 = np.concatenate([rgb, rgb[:1]])  # 3 images: one chunk of 3, or chunks of 2 (last one padded)
+        chunked = Perception.edges(one, rgb3)
+        one.cfg = PerceptionConfig(render_height=H, render_width=W, hed_batch=2)
+        np.testing.assert_allclose(Perception.edges(one, rgb3), chunked, atol=1e-6)
+        assert chunked.shape == (3, H, W)
+    finally:
+        one.close()
+
+
+def test_counts_follow_the_scene(states, env, params):
+    """Objects parked under the floor: no object is visible and the count falls. At 120x160 HED resolves the
+    objects (at 60x80 they are a few pixels); "tree" counts the outlines inside the table's, "external" only
+    the table's and the floor's (docs/perception.md), so it may stay put but must not rise."""
+    qpos = states.data.qpos
+    for adr in env._obj_qpos:
+        qpos = qpos.at[:, adr:adr + 3].set(jnp.array([0.0, 0.0, -5.0]))
+    gone = states.replace(data=states.data.replace(qpos=qpos))
+    p = Perception(env, PerceptionConfig(render_height=120, render_width=160, contour_mode="tree"), params)
+    try:
+        full, empty = p.measure(states, keep_images=True), p.measure(gone, keep_images=True)
+    finally:
+        p.close()
+    assert (empty.visible == 0).all() and (full.visible > 0).all()
+    assert (empty.counts < full.counts).all(), (empty.counts, full.counts)
+    external = lambda m: contours.count_contours(m.prob, contours.ContourConfig(mode="external"))
+    assert (external(empty) <= external(full)).all()
+
+
+@pytest.fixture(scope="module")
+def trainer_state(env):
+    trainer = make_train(env, TCFG)
+    return trainer, trainer.init(jax.random.PRNGKey(0))
+
+
+def _stored(ts, i0):
+    """The N episodes inserted at replay slot i0, as NumPy."""
+    return jax.tree.map(lambda x: np.asarray(x[i0:i0 + N]), ts.replay.episodes)
+
+
+@pytest.mark.parametrize("measure", ["episode", "step"])
+def test_episode_semantics(env, trainer_state, perception, measure):
+    trainer, ts = trainer_state
+    loop = PerceptionLoop(env, TCFG, PerceptionConfig(render_height=H, render_width=W, measure=measure),
+                          perception=perception)
+    ts = jax.tree.map(jnp.copy, ts)  # the loop donates its input
+    at = int(ts.replay.insert_at)
+    perception.log.clear()
+    ts, stats = loop.episode(ts, jax.random.PRNGKey(11))
+    log = perception.log
+    assert len(log) == (2 if measure == "episode" else T + 1)  # reset render, then end or every step
+    ep = _stored(ts, at)
+    assert np.asarray(ts.replay.valid[at:at + N]).all() and int(ts.replay.insert_at) == (at + N)
+    assert int(ts.env_steps) == N * T
+    start = log[0].counts.astype(np.float32)
+    info = ep.info
+    # starting count: the reset render, on every transition
+    np.testing.assert_array_equal(info["contours_start"], np.repeat(start[:, None], T, 1))
+    # the count after step t is the latest measurement; the previous is the one before it
+    measured = [m.counts.astype(np.float32) for m in log]
+    after = ([start] * (T - 1) + [measured[-1]]) if measure == "episode" else measured[1:]
+    before = [start] + after[:-1] if measure == "step" else [start] * T
+    np.testing.assert_array_equal(info["contours"], np.stack(after, 1))
+    np.testing.assert_array_equal(info["contours_prev"], np.stack(before, 1))
+    # obs / goals (structure 3): the contour entry of the achieved goal is the current count, the desired
+    # goal's is the maximum so far
+    r = env.n_registered
+    np.testing.assert_array_equal(ep.ag[:, :, 3 * r], np.stack([start] + after, 1))
+    np.testing.assert_array_equal(ep.obs[:, :, -1], np.stack([start] + after, 1))
+    running_max = np.maximum.accumulate(np.stack([start] + after, 1), axis=1)
+    np.testing.assert_array_equal(ep.g[:, :, 3 * r], running_max[:, :T])
+    # the logged stats are those of the stored episodes
+    assert stats["contours_start"] == pytest.approx(start.mean())
+    assert stats["contours"] == pytest.approx(measured[-1].mean())
+    assert stats["revealed"] == pytest.approx((log[-1].visible - log[0].visible).mean())
+    rew = np.asarray(env.compute_reward(ep.ag[:, 1:], ep.g, info))
+    assert stats["return"] == pytest.approx(rew.sum(1).mean(), rel=1e-5, abs=1e-5)
+
+
+def test_her_relabelling_leaves_the_contour_terms(env, trainer_state, perception):
+    """compute_reward reads the current count from the achieved goal and previous/start from info: a
+    relabelled desired goal changes the near term only (docs/perception.md)."""
+    trainer, ts = trainer_state
+    loop = PerceptionLoop(env, TCFG, PCFG, perception=perception)
+    ts, _ = loop.episode(jax.tree.map(jnp.copy, ts), jax.random.PRNGKey(12))
+    ep = _stored(ts, 0)
+    ag2, g = ep.ag[:, 1:], ep.g
+    relabelled = np.repeat(ep.ag[:, -1:], T, 1)  # HER "final"
+    a, b = env._reward_terms(ag2, g, ep.info), env._reward_terms(ag2, relabelled, ep.info)
+    for k in ("contours_vs_prev", "contours_vs_start", "increase"):
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+    # relabelling to the final achieved goal puts the registered objects at "the gripper": all near at T-1
+    assert (np.asarray(b["near_registered"])[:, -1] == env.n_registered).all()
+
+
+@pytest.mark.parametrize("argv,message", [
+    ("--render-height 4", "render size"),
+    ("--perceived-episodes 0", "perceived_episodes"),
+    ("--contour-threshold 1.5", "threshold"),
+    ("--measure sometimes", "invalid choice"),
+])
+def test_bad_perception_flags_are_one_line(capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        train.main(argv.split())
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and message in err and "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_train_runs_the_loop_by_default(tmp_path):
+    logdir = str(tmp_path / "run")
+    records = train.command(
+        f"--episode-length {T} --num-envs {N} --n-cycles 1 --n-batches 1 --layers 1 --hidden 16 --batch-size 8 "
+        f"--buffer-size 64 --epochs 2 --render-height {H} --render-width {W} --no-progress "
+        f"--logdir {logdir}".split())
+    with open(os.path.join(logdir, "metrics.jsonl")) as f:
+        lines = [json.loads(line) for line in f]
+    assert lines == records and len(lines) == 2
+    last = lines[-1]
+    for key in ("perception/contours", "perception/contours_max", "perception/contours_start",
+                "perception/visible_start", "perception/visible_end", "perception/revealed", "perception/return",
+                "perception/reward/contours_vs_start", "perception/reward/near_registered",
+                "perception/hed_s", "perception/render_s", "epoch_end_share"):
+        assert key in last, key
+    assert 0.0 < last["epoch_end_share"] < 1.0
+    assert last["perception/contours_max"] >= last["perception/contours"] >= 1
+    # env steps: one training and one test rollout are compiled; the training one and the measured one count
+    assert last["env_steps"] == 2 * (N * T + N * T)
+    env_cfg, _ = train.saved_configs(logdir)
+    assert env_cfg.task == "declutter" and env_cfg.preset == "single"
