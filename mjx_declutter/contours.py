@@ -88,10 +88,19 @@ def thin(mask: np.ndarray) -> np.ndarray:
             return img[1:-1, 1:-1]
 
 
-def edge_masks(prob, cfg: ContourConfig = ContourConfig()) -> np.ndarray:
-    """Edge maps (N, H, W) or (H, W) -> uint8 masks (0/255) after threshold, close and thinning."""
+def edge_masks(prob, cfg: ContourConfig = ContourConfig(), roi=None) -> np.ndarray:
+    """Edge maps (N, H, W) or (H, W) -> uint8 masks (0/255) after threshold, close and thinning.
+
+    roi: optional bool (H, W) region of interest (render.BatchRenderer.table_roi); edges outside it are dropped
+    before the contours are traced.
+    """
     cfg.validate()
     batch, added = _as_batch(prob)
+    if roi is not None:
+        roi = np.asarray(roi, bool)
+        if roi.shape != batch.shape[1:]:
+            raise ValueError(f"roi shape {roi.shape} does not match the edge maps' {batch.shape[1:]}")
+        batch = np.where(roi, batch, 0.0)
     kernel = (cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.close, cfg.close)) if cfg.close else None)
     masks = np.empty(batch.shape, np.uint8)
     for i, p in enumerate(batch):
@@ -105,12 +114,12 @@ def edge_masks(prob, cfg: ContourConfig = ContourConfig()) -> np.ndarray:
     return masks[0] if added else masks
 
 
-def find_contours(prob, cfg: ContourConfig = ContourConfig()) -> list[list[np.ndarray]]:
+def find_contours(prob, cfg: ContourConfig = ContourConfig(), roi=None) -> list[list[np.ndarray]]:
     """Edge maps (N, H, W) or (H, W) -> per image, the contours (cv2 point arrays) with area >= min_area.
 
     A (H, W) map returns the one image's list directly.
     """
-    masks = edge_masks(prob, cfg)
+    masks = edge_masks(prob, cfg, roi)
     added = masks.ndim == 2
     masks = masks[None] if added else masks
     min_area = cfg.min_area * masks.shape[1] * masks.shape[2] / _REF_AREA
@@ -121,9 +130,9 @@ def find_contours(prob, cfg: ContourConfig = ContourConfig()) -> list[list[np.nd
     return out[0] if added else out
 
 
-def count_contours(prob, cfg: ContourConfig = ContourConfig()) -> np.ndarray:
-    """Edge maps (N, H, W) -> int32 counts (N,); a (H, W) map gives a 0-d count."""
-    found = find_contours(prob, cfg)
+def count_contours(prob, cfg: ContourConfig = ContourConfig(), roi=None) -> np.ndarray:
+    """Edge maps (N, H, W) -> int32 counts (N,); a (H, W) map gives a 0-d count. roi: see edge_masks."""
+    found = find_contours(prob, cfg, roi)
     if np.ndim(prob) == 2:
         return np.asarray(len(found), np.int32)
     return np.asarray([len(c) for c in found], np.int32)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 
+import cv2
 import jax
 import mujoco
 import numpy as np
@@ -31,6 +32,7 @@ class RenderConfig:
     camera: str = "scene_cam"  # the static camera opposite the arm, pitched 45°
     hide_robot: bool = True  # hide geom group ROBOT_GROUP (the arm "moves away" for the view)
     min_pixels: float = 10.0  # pixels an object must show at 240x320 to count as visible (scaled by area)
+    roi_margin: float = 6.0  # pixels at 240 rows (scaled) the table-top region of interest stays inside its edge
 
     def validate(self):
         if self.height < 8 or self.width < 8:
@@ -118,6 +120,32 @@ class BatchRenderer:
                 geom = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
                 seg[i] = self.geom_to_object[geom]
         return rgb, seg
+
+    def table_roi(self) -> np.ndarray:
+        """bool (H, W): the table top's image, shrunk by `roi_margin`, where contours are counted.
+
+        Without it the table's own outline encloses every object, so an external-contour count sees one
+        table and the floor tiles whatever the clutter (docs/perception.md). The camera is static, so the
+        region is the projection of the four table-top corners through the pinhole of `camera`.
+        """
+        from mjx_declutter import scene
+        d = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, d)
+        pos, rot = d.cam_xpos[self.camera], d.cam_xmat[self.camera].reshape(3, 3)
+        h, w = self.cfg.height, self.cfg.width
+        f = 0.5 * h / np.tan(np.radians(self.model.cam_fovy[self.camera]) / 2)
+        corners = []
+        for sx, sy in ((-1, -1), (-1, 1), (1, 1), (1, -1)):
+            world = np.array([scene.TABLE_POS[0] + sx * scene.TABLE_HALF[0],
+                              scene.TABLE_POS[1] + sy * scene.TABLE_HALF[1], scene.TABLE_TOP])
+            x, y, z = rot.T @ (world - pos)  # camera frame: x right, y up, looking along -z
+            corners.append((w / 2 + f * x / -z, h / 2 - f * y / -z))
+        mask = np.zeros((h, w), np.uint8)
+        cv2.fillConvexPoly(mask, np.round(np.array(corners) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
+        margin = int(round(self.cfg.roi_margin * h / 240))
+        if margin > 0:
+            mask = cv2.erode(mask, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8), borderValue=0)
+        return mask.astype(bool)
 
     def visible_pixels(self, seg: np.ndarray) -> np.ndarray:
         """Pixels each object shows: int (N, n_objects)."""

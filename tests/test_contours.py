@@ -163,3 +163,16 @@ def test_bad_config(cfg, words):
 def test_bad_maps(bad, words):
     with pytest.raises(ValueError, match=words):
         C.count_contours(bad)
+
+
+def test_roi_drops_the_enclosing_outline():
+    """A table outline around the objects hides them from an external count until the ROI cuts it away."""
+    m = separated()
+    cv2.rectangle(m, (10, 10), (W - 10, H - 10), EDGE, 3)  # the table's own edge
+    assert C.count_contours(m) == 1
+    roi = np.zeros((H, W), bool)
+    roi[20:H - 20, 20:W - 20] = True
+    assert C.count_contours(m, roi=roi) == 3
+    np.testing.assert_array_equal(C.count_contours(np.stack([m, separated()]), roi=roi), [3, 3])
+    with pytest.raises(ValueError, match="roi shape"):
+        C.count_contours(m, roi=roi[:-1])

@@ -92,3 +92,24 @@ def test_min_pixels_scales_with_area(env):
 def test_bad_camera_is_named(env):
     with pytest.raises(ValueError, match="no camera named 'nope'"):
         BatchRenderer(env, RenderConfig(camera="nope"))
+
+
+def test_table_roi_is_the_table_top(env, renderer):
+    """The ROI from the camera's pinhole lies on the table top's own pixels (MuJoCo's segmentation render)."""
+    import mujoco
+    roi = renderer.table_roi()
+    assert roi.shape == (H, W) and roi.dtype == bool
+    m = renderer.model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    with mujoco.Renderer(m, H, W) as r:
+        r.enable_segmentation_rendering()
+        opt = mujoco.MjvOption()
+        opt.geomgroup[:] = 0
+        opt.geomgroup[0] = 1  # the table (objects are parked below it in a fresh MjData)
+        r.update_scene(d, camera=renderer.camera, scene_option=opt)
+        ids = r.render()[..., 0]
+    top = ids == m.geom("table_top").id
+    assert roi.sum() > 0.2 * H * W  # the table fills a good part of the view
+    assert top[roi].mean() > 0.99  # the ROI is on the table top
+    assert roi.sum() > 0.6 * top.sum()  # and covers most of it, less the margin
