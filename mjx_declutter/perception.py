@@ -42,8 +42,7 @@ class PerceptionConfig:
     hed_batch: int = 256  # images per HED call; larger batches are split (device memory)
     contour_threshold: float = 0.5  # HED probability counted as edge (docs/hed.md, "Threshold")
     contour_min_area: float = 20.0  # smallest contour area counted, px^2 at 240x320 (scaled with the size)
-    contour_mode: ContourMode = "external"  # cv2 retrieval; docs/perception.md: external is blind to objects
-                                              # inside the table's outline, tree counts them
+    contour_mode: ContourMode = "external"  # cv2 retrieval, counted inside the table-top ROI (render.table_roi)
     measure: Measure = "episode"  # episode: render after reset and after the last step; step: after every step
     perceived_episodes: int = 1  # measured episodes per env slot per epoch, inserted into the HER buffer
     perceive_explore: bool = True  # measured episodes use the training exploration (else the mean policy)
@@ -85,6 +84,8 @@ class Perception:
         params = hed_flax.load_params() if params is None else params
         self.hed = hed_flax.make_hed_fn(params, jnp.dtype(cfg.hed_dtype))
         self.contour_cfg = cfg.contour_config()
+        # Counted inside the table top only: the table's outline would otherwise enclose every object.
+        self.roi = self.renderer.table_roi()
         self.seconds = collections.Counter()
 
     def close(self):
@@ -111,7 +112,7 @@ class Perception:
         t1 = time.perf_counter()
         prob = self.edges(rgb)
         t2 = time.perf_counter()
-        counts = contours.count_contours(prob, self.contour_cfg)
+        counts = contours.count_contours(prob, self.contour_cfg, self.roi)
         t3 = time.perf_counter()
         self.seconds.update(render=t1 - t0, hed=t2 - t1, count=t3 - t2)
         visible = self.renderer.visible_objects(seg)
