@@ -1,0 +1,163 @@
+"""Shared runner of the experiment scripts: train each variant with mjx_declutter.train, then write a CSV and a
+PNG of the reward per epoch and the cumulative reward over epochs (the thesis's figures, chapter 8).
+
+NOT a library module: the scripts import it from this folder. Every script takes:
+
+    --quick           toy size on CPU (CI smoke test): 2 epochs, 2 envs, 4-step episodes, 60x80 renders
+    --out DIR         where the CSV, PNG, card.json and the runs go (default docs/results/<exp>, or
+                      runs/experiments-quick/<exp> with --quick)
+    --seeds N         seeds per variant (default 3; 1 with --quick)
+    --only LABEL ...  run only these variants
+    -- FLAGS          anything after -- goes to every `python -m mjx_declutter.train` run
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import datetime
+import json
+import os
+import sys
+from typing import Callable, Sequence
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _ROOT not in sys.path:
+    sys.path.insert(0, _ROOT)
+
+from mjx_declutter import cli  # noqa: E402
+
+QUICK = ("--episode-length 4 --num-envs 2 --n-cycles 1 --n-batches 1 --n-test 1 --layers 1 --hidden 16 "
+         "--batch-size 8 --buffer-size 64 --epochs 2 --render-height 60 --render-width 80").split()
+# The thesis's schedule (§7.1): 100 epochs of 50-step episodes. 256 envs x 50 cycles = 12800 episodes/epoch.
+FULL = "--num-envs 256 --epochs 100".split()
+REWARD = "perception/return"  # the measured episodes' return: the reward signal with the contour terms
+
+
+@dataclasses.dataclass
+class Args:
+    quick: bool
+    out: str
+    seeds: int
+    only: tuple
+    extra: list
+    prog: str
+
+
+def parse(name: str, doc: str, labels: Sequence[str], argv=None) -> Args:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1:]
+    prog = f"experiments/{name}.py"
+    p = cli.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
+    p.add_argument("--out", default=None, help=f"output folder (default docs/results/{name})")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per variant (default 3, quick 1)")
+    p.add_argument("--only", nargs="+", default=(), choices=list(labels), help="run only these variants")
+    a = p.parse_args(argv)
+    seeds = a.seeds if a.seeds is not None else (1 if a.quick else 3)
+    if seeds < 1:
+        cli.fail(prog, f"--seeds must be >= 1, got {seeds}")
+    out = a.out or (os.path.join("runs", "experiments-quick", name) if a.quick else os.path.join("docs", "results",
+                                                                                                  name))
+    return Args(a.quick, out, seeds, tuple(a.only), extra, prog)
+
+
+def card() -> dict:
+    """Where the numbers came from: device kind, jax version, date."""
+    import jax
+    return {"device": jax.devices()[0].device_kind, "platform": jax.devices()[0].platform,
+            "device_count": jax.device_count(), "jax": jax.__version__,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> list[dict]:
+    """Train each variant x seed; returns one row per (variant, seed, epoch) with every logged metric."""
+    from mjx_declutter import train
+    rows = []
+    size = QUICK if args.quick else FULL
+    for label, flags in variants.items():
+        if args.only and label not in args.only:
+            continue
+        for seed in range(args.seeds):
+            logdir = os.path.join(args.out, "runs", f"{label}-seed{seed}")
+            if train.latest_epoch(logdir) is not None:
+                cli.fail(args.prog, f"{logdir} already holds a run; remove it or pass another --out")
+            argv = [*size, *base, *flags, "--seed", str(seed), "--logdir", logdir, "--no-progress", *args.extra]
+            print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
+                  file=sys.stderr, flush=True)
+            for rec in train.command(argv):
+                rows.append({"variant": label, "seed": seed, **rec})
+    return rows
+
+
+def write_csv(path: str, rows: list[dict]) -> None:
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def summarise(rows: list[dict], metric: str = REWARD) -> dict[str, dict]:
+    """Per variant: epochs, mean and std over seeds of `metric` per epoch, and of its cumulative sum."""
+    import numpy as np
+    out = {}
+    for label in dict.fromkeys(r["variant"] for r in rows):
+        by_seed = {}
+        for r in rows:
+            if r["variant"] == label:
+                by_seed.setdefault(r["seed"], []).append(r.get(metric, float("nan")))
+        n = min(len(v) for v in by_seed.values())
+        x = np.array([v[:n] for v in by_seed.values()], float)
+        cum = np.cumsum(x, axis=1)
+        out[label] = {"epochs": list(range(1, n + 1)), "mean": x.mean(0).tolist(), "std": x.std(0).tolist(),
+                      "cum_mean": cum.mean(0).tolist(), "cum_std": cum.std(0).tolist(), "seeds": len(by_seed)}
+    return out
+
+
+def plot_rewards(path: str, summary: dict, title: str, metric: str = REWARD) -> None:
+    """Two panels, like the thesis's figures: reward per epoch, and cumulative reward over epochs."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for label, s in summary.items():
+        e = np.array(s["epochs"])
+        for ax, m, sd in ((axes[0], "mean", "std"), (axes[1], "cum_mean", "cum_std")):
+            mu, sig = np.array(s[m]), np.array(s[sd])
+            ax.plot(e, mu, label=f"{label} (n={s['seeds']})")
+            ax.fill_between(e, mu - sig, mu + sig, alpha=0.2)
+    axes[0].set(xlabel="epoch", ylabel=f"{metric} per epoch", title="reward per epoch")
+    axes[1].set(xlabel="epoch", ylabel=f"cumulative {metric}", title="cumulative reward")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def finish(args: Args, name: str, title: str, rows: list[dict], extra_plot: Callable | None = None) -> None:
+    """CSV of every epoch, summary JSON, PNG and card.json in args.out."""
+    os.makedirs(args.out, exist_ok=True)
+    write_csv(os.path.join(args.out, f"{name}.csv"), rows)
+    summary = summarise(rows)
+    plot_rewards(os.path.join(args.out, f"{name}.png"), summary, title)
+    if extra_plot is not None:
+        extra_plot(rows)
+    with open(os.path.join(args.out, "card.json"), "w") as f:
+        json.dump({**card(), "quick": args.quick, "seeds": args.seeds, "extra_flags": args.extra,
+                   "summary": summary}, f, indent=1)
+    print(f"{args.prog}: wrote {args.out}/{name}.csv, {name}.png, card.json", file=sys.stderr)
+
+
+def sweep(name: str, doc: str, title: str, base: Sequence[str], variants: dict[str, Sequence[str]],
+          argv=None, extra_plot: Callable | None = None) -> list[dict]:
+    """The whole script for a one-flag comparison."""
+    args = parse(name, doc, list(variants), argv)
+    rows = train_variants(args, base, variants)
+    finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
+    return rows

@@ -1,0 +1,12 @@
+"""Experiment 2: the observation/goal structures 1-3 of thesis Table 7.2 on the `single` preset (§8.1.2).
+
+    python experiments/exp2_obs_goal.py --quick
+    python experiments/exp2_obs_goal.py                   # -> docs/results/exp2_obs_goal
+"""
+import common
+
+VARIANTS = {f"structure{i}": ["--obs-goal", str(i)] for i in (1, 2, 3)}
+
+if __name__ == "__main__":
+    common.sweep("exp2_obs_goal", __doc__, "Observation/goal structures (Table 7.2), single",
+                 ["--preset", "single"], VARIANTS)

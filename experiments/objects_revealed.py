@@ -1,0 +1,194 @@
+"""Ground truth for the thesis's question: does the learned policy make hidden objects visible?
+
+Metric: ground-truth visible objects (segmentation render, render.py; arm hidden) at episode end minus at
+episode start, on held-out `multi` scenes (keys from HELD_OUT_KEY; train runs draw theirs from
+PRNGKey(--seed), seeds 0-2 in experiments/, so no scene is shared). Four policies play the same scenes: the
+trained declutter policy (--checkpoint), a uniformly random policy, a scripted sweep across the table
+(play.sweep_policy) and no-op. Reports a table with 95% bootstrap confidence intervals, the paired
+differences against the trained policy, and a plot.
+
+    python experiments/objects_revealed.py --quick --checkpoint DIR   # toy: 4 scenes, 4 steps, 60x80, CPU
+    python experiments/objects_revealed.py --checkpoint runs/declutter-multi-seed0   # 128 scenes x 50 steps
+                                                                      # -> docs/results/objects_revealed
+
+Without --checkpoint only the three baselines run. The aim (issue 5): trained >= 2x random, and > sweep.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+
+import common
+from mjx_declutter import cli
+
+PROG = "experiments/objects_revealed.py"
+HELD_OUT_KEY = 0x5EED_0B5  # root of the evaluation scenes; never a training --seed
+POLICIES = ("trained", "random", "sweep", "noop")
+
+
+def parser():
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", metavar="DIR", help="logdir of the trained declutter run")
+    p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
+    p.add_argument("--out", default=None, help="output folder (default docs/results/objects_revealed)")
+    p.add_argument("--scenes", type=int, default=None, help="held-out scenes (default 128, quick 4)")
+    p.add_argument("--policies", nargs="+", choices=POLICIES, default=POLICIES,
+                   help="policies to compare (trained needs --checkpoint)")
+    p.add_argument("--batch", type=int, default=128, help="scenes rolled out at once (vmapped)")
+    p.add_argument("--preset", default="multi", help="EnvConfig preset of the scenes")
+    p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: the preset's, "
+                                                                     "quick 4)")
+    p.add_argument("--render-height", type=int, default=None, help="render rows (default 240, quick 60)")
+    p.add_argument("--render-width", type=int, default=None, help="render columns (default 320, quick 80)")
+    return p
+
+
+def bootstrap_ci(x, n_boot: int = 10000, seed: int = 0):
+    """Mean and 95% percentile-bootstrap interval of the mean."""
+    import numpy as np
+    x = np.asarray(x, float)
+    idx = np.random.default_rng(seed).integers(0, len(x), (n_boot, len(x)))
+    means = x[idx].mean(1)
+    return float(x.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def evaluate(env, act, perception, n: int, batch: int):
+    """Per scene: visible objects and contour counts at start and end, and whether the episode blew up."""
+    import jax
+    import numpy as np
+    from mjx_declutter import play
+    keys = jax.random.split(jax.random.PRNGKey(HELD_OUT_KEY), (n + batch - 1) // batch)
+    out = {k: [] for k in ("visible_start", "visible_end", "contours_start", "contours_end", "blowup")}
+    for i, key in enumerate(keys):
+        m = min(batch, n - i * batch)
+        blown = np.zeros(m, bool)
+
+        def on_step(t, states):
+            if t:
+                blown[:] |= np.asarray(states.info["blowup"])
+
+        start, end = play.run_episode(env, act, key, m, on_step)
+        a, b = perception.measure(start), perception.measure(end)
+        out["visible_start"] += a.visible.tolist()
+        out["visible_end"] += b.visible.tolist()
+        out["contours_start"] += a.counts.tolist()
+        out["contours_end"] += b.counts.tolist()
+        out["blowup"] += blown.tolist()
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def main(argv=None):
+    p = parser()
+    a = p.parse_args(argv)
+    from mjx_declutter import config, hed_flax, play
+    from mjx_declutter.env import DeclutterEnv
+    from mjx_declutter.perception import Perception, PerceptionConfig
+    n = a.scenes or (4 if a.quick else 128)
+    h, w = a.render_height or (60 if a.quick else 240), a.render_width or (80 if a.quick else 320)
+    out = a.out or os.path.join("docs", "results", "objects_revealed")
+    try:
+        if n < 2 or a.batch < 1:
+            raise ValueError(f"--scenes must be >= 2 and --batch >= 1, got {n}, {a.batch}")
+        length = {"episode_length": a.episode_length or 4} if a.quick or a.episode_length else {}
+        env = DeclutterEnv(config.preset(a.preset, **length))
+        policies = {"random": play.random_policy(env), "sweep": play.sweep_policy(env), "noop": play.noop_policy(env)}
+        if a.checkpoint:
+            if not os.path.isdir(a.checkpoint):
+                raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
+            trained_env, train_cfg, ts = play.load_checkpoint(a.checkpoint)
+            if (trained_env.obs_size, trained_env.goal_size) != (env.obs_size, env.goal_size):
+                raise ValueError(f"the checkpoint's policy takes obs/goal sizes {trained_env.obs_size}/"
+                                 f"{trained_env.goal_size}, the {a.preset} scenes give {env.obs_size}/{env.goal_size}")
+            policies = {"trained": play.trained_policy(env, train_cfg, ts), **policies}
+        elif "trained" in a.policies and a.policies != POLICIES:
+            raise ValueError("--policies trained needs --checkpoint DIR")
+        policies = {k: v for k, v in policies.items() if k in a.policies}
+        perception = Perception(env, PerceptionConfig(render_height=h, render_width=w))
+    except (ValueError, hed_flax.WeightsError) as e:
+        cli.fail(PROG, e)
+    results = {}
+    try:
+        for name, act in policies.items():
+            results[name] = evaluate(env, act, perception, n, min(a.batch, n))
+            r = results[name]
+            print(f"{PROG}: {name}: revealed {(r['visible_end'] - r['visible_start']).mean():+.3f} "
+                  f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}",
+                  file=sys.stderr, flush=True)
+    finally:
+        perception.close()
+    report(out, results, a, n, (h, w), env)
+
+
+def report(out, results, a, n, size, env):
+    import numpy as np
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "objects_revealed.csv"), "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["policy", "scene", "visible_start", "visible_end", "revealed", "contours_start",
+                     "contours_end", "blowup"])
+        for name, r in results.items():
+            for i in range(n):
+                wr.writerow([name, i, int(r["visible_start"][i]), int(r["visible_end"][i]),
+                             int(r["visible_end"][i] - r["visible_start"][i]), int(r["contours_start"][i]),
+                             int(r["contours_end"][i]), bool(r["blowup"][i])])
+    rev = {k: r["visible_end"] - r["visible_start"] for k, r in results.items()}
+    table = {k: {"revealed": bootstrap_ci(v),
+                 "contour_gain": bootstrap_ci(results[k]["contours_end"] - results[k]["contours_start"]),
+                 "visible_start": float(results[k]["visible_start"].mean()),
+                 "blowup_rate": float(results[k]["blowup"].mean())} for k, v in rev.items()}
+    paired = {}
+    if "trained" in rev:
+        for k in rev:
+            if k != "trained":
+                paired[f"trained - {k}"] = bootstrap_ci(rev["trained"] - rev[k])
+    verdict = None
+    if {"trained", "random", "sweep"} <= set(rev):
+        t, r, s = rev["trained"].mean(), rev["random"].mean(), rev["sweep"].mean()
+        verdict = {"trained_over_random": float(t / r) if r > 0 else None, "aim_2x_random": bool(t >= 2 * r and t > 0),
+                   "aim_beats_sweep": bool(t > s)}
+    lines = [f"# Objects revealed: {n} held-out `{a.preset}` scenes, {env.episode_length} steps, "
+             f"{size[0]}x{size[1]}", "",
+             "Revealed = ground-truth visible objects (segmentation) at episode end minus at start; "
+             "mean [95% bootstrap CI].", "",
+             "| policy | revealed | contour gain | visible at start | blowup rate |", "|---|---|---|---|---|"]
+    fmt = lambda c: f"{c[0]:+.3f} [{c[1]:+.3f}, {c[2]:+.3f}]"
+    for k, v in table.items():
+        lines.append(f"| {k} | {fmt(v['revealed'])} | {fmt(v['contour_gain'])} | {v['visible_start']:.2f} | "
+                     f"{v['blowup_rate']:.2f} |")
+    if paired:
+        lines += ["", "| paired difference (same scenes) | revealed |", "|---|---|"]
+        lines += [f"| {k} | {fmt(c)} |" for k, c in paired.items()]
+    if verdict:
+        lines += ["", f"Aim: trained >= 2x random: **{verdict['aim_2x_random']}** "
+                      f"(ratio {verdict['trained_over_random']}); beats the sweep: **{verdict['aim_beats_sweep']}**."]
+    card = {**common.card(), "quick": a.quick, "scenes": n, "preset": a.preset, "checkpoint": a.checkpoint,
+            "episode_length": env.episode_length, "render": size, "held_out_key": HELD_OUT_KEY}
+    lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]
+    with open(os.path.join(out, "objects_revealed.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(out, "card.json"), "w") as f:
+        json.dump({**card, "table": table, "paired": paired, "verdict": verdict}, f, indent=1)
+    plot(os.path.join(out, "objects_revealed.png"), table, n, a.preset)
+    print("\n".join(lines))
+
+
+def plot(path, table, n, preset):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = list(table)
+    mu = [table[k]["revealed"][0] for k in names]
+    err = [[m - table[k]["revealed"][1] for k, m in zip(names, mu)], [table[k]["revealed"][2] - m for k, m in zip(names, mu)]]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.bar(names, mu, yerr=err, capsize=4, color=["C0", "C1", "C2", "C7"][:len(names)])
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set(ylabel="objects revealed (end - start)", title=f"{n} held-out {preset} scenes, 95% CI")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
