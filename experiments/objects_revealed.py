@@ -91,19 +91,19 @@ def main(argv=None):
     try:
         if n < 2 or a.batch < 1:
             raise ValueError(f"--scenes must be >= 2 and --batch >= 1, got {n}, {a.batch}")
+        if a.checkpoint and not os.path.isdir(a.checkpoint):
+            raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
+        if "trained" in a.policies and a.policies != POLICIES and not a.checkpoint:
+            raise ValueError("--policies trained needs --checkpoint DIR")
         length = {"episode_length": a.episode_length or 4} if a.quick or a.episode_length else {}
         env = DeclutterEnv(config.preset(a.preset, **length))
         policies = {"random": play.random_policy(env), "sweep": play.sweep_policy(env), "noop": play.noop_policy(env)}
         if a.checkpoint:
-            if not os.path.isdir(a.checkpoint):
-                raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
             trained_env, train_cfg, ts = play.load_checkpoint(a.checkpoint)
             if (trained_env.obs_size, trained_env.goal_size) != (env.obs_size, env.goal_size):
                 raise ValueError(f"the checkpoint's policy takes obs/goal sizes {trained_env.obs_size}/"
                                  f"{trained_env.goal_size}, the {a.preset} scenes give {env.obs_size}/{env.goal_size}")
             policies = {"trained": play.trained_policy(env, train_cfg, ts), **policies}
-        elif "trained" in a.policies and a.policies != POLICIES:
-            raise ValueError("--policies trained needs --checkpoint DIR")
         policies = {k: v for k, v in policies.items() if k in a.policies}
         perception = Perception(env, PerceptionConfig(render_height=h, render_width=w))
     except (ValueError, hed_flax.WeightsError) as e:

@@ -1,0 +1,91 @@
+"""Smoke tests of the experiment scripts at --quick size: each writes its CSV, PNG and card, with numbers that
+make sense, and answers bad flags with one line. One variant each, to keep CPU compile time down: exp1's
+quick run has the same flags as test_perception's end-to-end run, so its compiled epoch comes from JAX's cache.
+"""
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "experiments"))
+
+import common  # noqa: E402
+import exp1_rewards  # noqa: E402
+import exp6_static_counting  # noqa: E402
+import objects_revealed  # noqa: E402
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.slow
+def test_exp1_quick_writes_csv_png_card(tmp_path):
+    out = str(tmp_path / "exp1")
+    rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
+                        argv=["--quick", "--only", "exp6", "--out", out])
+    csv_rows = _rows(os.path.join(out, "exp1_rewards.csv"))
+    assert [int(r["epoch"]) for r in csv_rows] == [1, 2] and {r["variant"] for r in csv_rows} == {"exp6"}
+    assert len(rows) == 2 and "perception/return" in csv_rows[0] and "perception/contours" in csv_rows[0]
+    assert os.path.getsize(os.path.join(out, "exp1_rewards.png")) > 10_000
+    with open(os.path.join(out, "card.json")) as f:
+        card = json.load(f)
+    assert card["device"] and card["quick"] is True
+    s = card["summary"]["exp6"]
+    assert s["cum_mean"][1] == pytest.approx(s["mean"][0] + s["mean"][1])  # cumulative is the running sum
+    assert s["mean"] == pytest.approx([r["perception/return"] for r in rows])
+    assert os.path.isdir(os.path.join(out, "runs", "exp6-seed0", "checkpoints"))
+
+
+def test_exp6_quick_counts(tmp_path):
+    out = str(tmp_path / "exp6")
+    table = exp6_static_counting.main(["--quick", "--only", "3", "--out", out])
+    scenes = _rows(os.path.join(out, "exp6_static_counting.csv"))
+    assert len(scenes) == 2 and len(table) == 1
+    for r in scenes:
+        # one view never shows more objects than the table holds; tree retrieval counts at least external's
+        assert 0 <= int(r["visible"]) <= 3
+        assert int(r["contours_tree"]) >= int(r["contours_external"]) >= 1
+    assert os.path.getsize(os.path.join(out, "exp6_static_counting.png")) > 10_000
+
+
+@pytest.mark.slow
+def test_objects_revealed_quick_noop(tmp_path, capsys):
+    out = str(tmp_path / "rev")
+    objects_revealed.main(["--quick", "--preset", "single", "--policies", "noop", "--scenes", "2", "--out", out])
+    rows = _rows(os.path.join(out, "objects_revealed.csv"))
+    assert [r["policy"] for r in rows] == ["noop", "noop"]
+    for r in rows:
+        assert int(r["revealed"]) == int(r["visible_end"]) - int(r["visible_start"])
+        assert r["blowup"] == "False"
+    # doing nothing for 4 steps reveals nothing: the objects rest where the reset put them
+    assert all(int(r["revealed"]) == 0 for r in rows)
+    text = open(os.path.join(out, "objects_revealed.md")).read()
+    assert "| noop | +0.000 [+0.000, +0.000]" in text
+    assert os.path.getsize(os.path.join(out, "objects_revealed.png")) > 5_000
+
+
+def test_bootstrap_ci():
+    mean, lo, hi = objects_revealed.bootstrap_ci([0, 1, 2, 3, 4, 5, 6, 7, 8, 9])
+    assert mean == 4.5 and 2.5 < lo < 4.5 < hi < 6.5
+    assert objects_revealed.bootstrap_ci([2, 2, 2]) == (2.0, 2.0, 2.0)
+
+
+@pytest.mark.parametrize("script,argv,message", [
+    ("exp1_rewards.py", ["--seeds", "0"], "--seeds must be >= 1"),
+    ("exp1_rewards.py", ["--only", "exp9"], "invalid choice"),
+    ("objects_revealed.py", ["--checkpoint", "/nonexistent/run"], "no such directory"),
+    ("objects_revealed.py", ["--policies", "trained", "noop"], "needs --checkpoint"),
+    ("objects_revealed.py", ["--scenes", "1"], "--scenes must be >= 2"),
+])
+def test_user_errors_are_one_line(tmp_path, script, argv, message):
+    env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", script), *argv, "--out",
+                        str(tmp_path / "o")], capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    err = [line for line in p.stderr.splitlines() if "warp" not in line]
+    assert p.returncode == 2 and len(err) == 1 and message in err[0] and "Traceback" not in p.stderr, p.stderr
