@@ -39,14 +39,23 @@ def noop_policy(env) -> Act:
     return lambda states, key: jnp.zeros((states.obs["observation"].shape[0], env.action_size))
 
 
+def sweep_height(cfg) -> float:
+    """Grip-point height of the sweep: fingertips at the middle of the object on a stack's bottom box."""
+    if hasattr(cfg, "base_half_height"):  # flat bottom boxes under a covering box (scene occlusion)
+        middle = scene.TABLE_TOP + 2 * cfg.base_half_height[1] + cfg.free_size[0]
+    else:  # equal stacked objects of half-size up to size_max
+        middle = scene.TABLE_TOP + 3 * cfg.size_max
+    return middle + scene.FINGER_HALF_LENGTH
+
+
 def sweep_policy(env) -> Act:
     """A scripted sweep: two lateral passes across the spawn area (y, across the camera's view) at the height
-    of the stack tops, the first on the arm's side, the second nearer the camera. A P-controller follows
-    waypoints on a schedule in fractions of the episode."""
+    of the objects stacked on a bottom box, the first on the arm's side, the second nearer the camera. A P-controller follows
+    waypoints on a schedule in fractions of the episode (sweep_height gives the pass height)."""
     cfg = env.cfg
     cx, cy = scene.TABLE_POS
     hx, hy = cfg.spawn_half_extent
-    z_top = scene.TABLE_TOP + 3 * cfg.size_max + scene.FINGER_HALF_LENGTH  # fingertips at a stack top's middle
+    z_top = sweep_height(cfg)
     z_up = z_top + 0.12
     x1, x2, y0, y1 = cx - 0.5 * hx, cx + 0.5 * hx, cy - hy - 0.04, cy + hy + 0.04
     wp = np.array([[x1, y0, z_up], [x1, y0, z_top], [x1, y1, z_top], [x1, y1, z_up],

@@ -1,0 +1,85 @@
+"""The play command: a trained checkpoint rolled out to GIF/MP4 (real renderer, real HED), and its user errors."""
+import imageio.v2 as imageio
+import imageio_ffmpeg
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_declutter import config, play, scene, train
+from mjx_declutter.env import DeclutterEnv
+
+H, W, T, N = 60, 80, 4, 2
+# The same flags as test_perception's end-to-end run, so that the compiled epoch comes from JAX's disk cache.
+TRAIN = (f"--episode-length {T} --num-envs {N} --n-cycles 1 --n-batches 1 --layers 1 --hidden 16 --batch-size 8 "
+         f"--buffer-size 64 --epochs 1 --render-height {H} --render-width {W} --no-progress --no-perceive").split()
+
+
+def _exit_2(capsys, argv):
+    with pytest.raises(SystemExit) as e:
+        play.main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and err.startswith("mjx_declutter.play: error: "), err
+    return err
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    logdir = str(tmp_path_factory.mktemp("run"))
+    train.command([*TRAIN, "--logdir", logdir])
+    return logdir
+
+
+@pytest.mark.slow
+def test_side_by_side_gif_and_mp4(checkpoint, tmp_path):
+    gif = play.command(["--checkpoint", checkpoint, "--side-by-side", "--height", str(H), "--width", str(W),
+                        "--out", str(tmp_path / "play.gif")])
+    frames = np.stack(imageio.mimread(gif))[..., :3]
+    assert frames.shape == (T + 1, H, 3 * W, 3)  # reset frame + one per step; three panels
+    camera, hed, overlay = frames[..., :W, :], frames[..., W:2 * W, :], frames[..., 2 * W:, :]
+    assert camera.std() > 5 and hed.std() > 5
+    # the HED panel is a grey map; the overlay draws the contours in red
+    assert np.abs(hed[..., 0].astype(int) - hed[..., 1]).max() <= 8
+    red = (overlay[..., 0] > 180) & (overlay[..., 1] < 90) & (overlay[..., 2] < 90)
+    assert red.sum() > 20
+    mp4 = play.command(["--checkpoint", checkpoint, "--height", str(H), "--width", str(W)])
+    assert mp4.endswith("play.mp4")
+    reader = imageio_ffmpeg.read_frames(mp4)
+    meta = next(reader)
+    video = [np.frombuffer(f, np.uint8).reshape(H, W, 3) for f in reader]
+    assert meta["codec"] == "h264" and meta["size"] == (W, H) and len(video) == T + 1
+    assert np.std(video[0]) > 5
+
+
+def test_sweep_targets_cross_the_table():
+    """The scripted sweep heads for its waypoints: first to the arm's side, down, then across in +y."""
+    env = DeclutterEnv(config.preset("single"))
+    act = play.sweep_policy(env)
+
+    class S:  # the fields the policy reads, at a gripper position and step
+        def __init__(self, grip, t):
+            self.obs = {"observation": jnp.concatenate([jnp.asarray(grip, jnp.float32), jnp.zeros(26)])[None]}
+            self.info = {"t": jnp.asarray(t)}
+
+    u0 = np.asarray(act(S(scene.GRIPPER_INIT["declutter"], 0), None))[0]
+    assert u0[0] < 0 and u0[1] < 0 and u0[2] < 0 and u0[3] == -1  # towards (x1, y0, z_up), fingers closed
+    cx, cy = scene.TABLE_POS
+    z_top = play.sweep_height(env.cfg)
+    assert scene.TABLE_TOP + scene.FINGER_HALF_LENGTH + 0.01 < z_top < scene.TABLE_TOP + 0.15
+    mid = np.asarray(act(S((cx - 0.1, cy - 0.3, z_top - 0.02), int(0.3 * env.episode_length)), None))[0]
+    assert mid[1] == 1.0 and abs(mid[0]) < 1 and 0 < mid[2] < 1  # sweeping across at full speed, at z_top
+
+
+@pytest.mark.parametrize("argv,message", [
+    ([], "--checkpoint"),
+    (["--checkpoint", "/nonexistent/run"], "no such directory"),
+    (["--policy", "sweep", "--out", "x.avi"], ".mp4 or .gif"),
+    (["--policy", "trained"], "needs --checkpoint"),
+    (["--policy", "sweep", "--preset", "huge"], "preset must be one of"),
+    (["--policy", "dance"], "invalid choice"),
+])
+def test_user_errors(capsys, argv, message):
+    assert message in _exit_2(capsys, argv)
+
+
+def test_empty_logdir_is_a_user_error(capsys, tmp_path):
+    assert "no checkpoint" in _exit_2(capsys, ["--checkpoint", str(tmp_path)])
