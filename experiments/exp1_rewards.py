@@ -1,7 +1,8 @@
 """Experiment 1: the reward functions exp1 ... exp6 of thesis Table 7.1 on the `single` preset (§8.1.1).
 
     python experiments/exp1_rewards.py --quick            # CPU smoke test
-    python experiments/exp1_rewards.py                    # full: 6 rewards x 3 seeds x 100 epochs -> docs/results/exp1_rewards
+    python experiments/exp1_rewards.py                    # 6 rewards x 3 seeds x 100 epochs
+                                                          # -> docs/results/exp1_rewards
 """
 import common
 

@@ -3,7 +3,8 @@ ground-truth number of objects, the objects a single static view shows (segmenta
 contour counts (external and tree retrieval). No training: it shows how much one fixed view misses.
 
     python experiments/exp6_static_counting.py --quick    # 2 clutter levels x 2 scenes at 60x80, CPU
-    python experiments/exp6_static_counting.py            # 10 levels x 64 scenes at 240x320 -> docs/results/exp6_static_counting
+    python experiments/exp6_static_counting.py            # 10 levels x 64 scenes at 240x320
+                                                          # -> docs/results/exp6_static_counting
 
 Writes exp6_static_counting.csv (one row per scene), exp6_levels.csv (means and std per level),
 exp6_static_counting.png and card.json.

@@ -180,7 +180,8 @@ def plot(path, table, n, preset):
     import matplotlib.pyplot as plt
     names = list(table)
     mu = [table[k]["revealed"][0] for k in names]
-    err = [[m - table[k]["revealed"][1] for k, m in zip(names, mu)], [table[k]["revealed"][2] - m for k, m in zip(names, mu)]]
+    err = [[m - table[k]["revealed"][1] for k, m in zip(names, mu)],
+           [table[k]["revealed"][2] - m for k, m in zip(names, mu)]]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.bar(names, mu, yerr=err, capsize=4, color=["C0", "C1", "C2", "C7"][:len(names)])
     ax.axhline(0, color="k", lw=0.8)

@@ -254,10 +254,13 @@ class PerceptionLoop:
         stats = jax.device_get(self._stats(episodes, blowup))
         shardings = jax.tree.map(lambda x: x.sharding, ts)
         ts = jax.device_put(self._store(ts, episodes, blowup, k_her), shardings)  # as the compiled epoch expects
-        stats.update(contours_start=float(start.counts.mean()), contours=float(end.counts.mean()),
-                     contours_max=float(end.counts.max()), contour_gain=float((end.counts - start.counts).mean()),
-                     visible_start=float(start.visible.mean()), visible_end=float(end.visible.mean()),
-                     revealed=float((end.visible - start.visible).mean()))
+        ok = ~np.asarray(blowup).any(1)  # a blown-up scene's render says nothing about decluttering
+        ok = ok if ok.any() else np.ones_like(ok)
+        mean = lambda x: float(np.mean(x[ok]))
+        stats.update(contours_start=mean(start.counts), contours=mean(end.counts),
+                     contours_max=float(end.counts[ok].max()), contour_gain=mean(end.counts - start.counts),
+                     visible_start=mean(start.visible), visible_end=mean(end.visible),
+                     revealed=mean(end.visible - start.visible))
         return ts, stats
 
     def _episode_stats(self, episodes, blowup):

@@ -50,8 +50,8 @@ def sweep_height(cfg) -> float:
 
 def sweep_policy(env) -> Act:
     """A scripted sweep: two lateral passes across the spawn area (y, across the camera's view) at the height
-    of the objects stacked on a bottom box, the first on the arm's side, the second nearer the camera. A P-controller follows
-    waypoints on a schedule in fractions of the episode (sweep_height gives the pass height)."""
+    of the objects stacked on a bottom box, the first on the arm's side, the second nearer the camera. A
+    P-controller follows waypoints on a schedule in fractions of the episode (sweep_height gives the pass height)."""
     cfg = env.cfg
     cx, cy = scene.TABLE_POS
     hx, hy = cfg.spawn_half_extent
