@@ -231,7 +231,9 @@ class DeclutterEnv:
   def step(self, state: State, action: jax.Array) -> State:
     """One control step: move the mocap by action[:3] * action_scale, command the fingers, substep."""
     cfg = self.cfg
-    action = jnp.clip(action, -1.0, 1.0)
+    self._check_action(action)
+    finite = jnp.isfinite(action).all()  # under jit a NaN/inf action cannot raise: it ends the episode as a blowup
+    action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
     data = state.data
     grip = data.xpos[self._gripper]
     # Fetch re-anchors the mocap on the gripper each step, so the command never winds up.
@@ -243,7 +245,7 @@ class DeclutterEnv:
     model = self._model(state.info["scene"])
     data = jax.lax.fori_loop(0, cfg.substeps, lambda _, d: mjx.step(model, d), data)
 
-    blowup = self._blowup(data)
+    blowup = self._blowup(data) | ~finite
     t = state.info["t"] + 1
     truncated = t >= cfg.episode_length
     info = {**state.info, "t": t, "blowup": blowup, "truncated": truncated, "prev_grip": grip}
@@ -255,6 +257,16 @@ class DeclutterEnv:
     metrics = {"blowup": blowup.astype(jnp.float32), "is_success": success.astype(jnp.float32),
                "reward": reward, **{f"reward/{k}": v for k, v in terms.items()}}
     return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+
+  def _check_action(self, action) -> None:
+    """Host-side check of an action given through the API: its shape always, its values when concrete.
+
+    Under jit or vmap the values are traced and cannot raise; `step` then treats a non-finite action as a blowup.
+    """
+    if jnp.shape(action) != (self.action_size,):
+      raise ValueError(f"action must have shape ({self.action_size},), got {jnp.shape(action)}")
+    if not isinstance(action, jax.core.Tracer) and not np.isfinite(np.asarray(action, np.float64)).all():
+      raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
 
   def _blowup(self, data: mjx.Data) -> jax.Array:
     """Non-finite state, or an object centre outside the table top (+ margin) or its height band."""
@@ -396,6 +408,7 @@ class DeclutterEnv:
     NOT a pure jittable method; no observation or reward. Used by MJX-vs-C tests and tools.
     """
     cfg = self.cfg
+    self._check_action(action)
     a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
     grip = mj_data.xpos[self._gripper].copy()
     mj_data.mocap_pos[0] = np.clip(grip + a[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
