@@ -15,7 +15,9 @@ import argparse
 import dataclasses
 import inspect
 import io
+import os
 import sys
+import tempfile
 import tokenize
 import typing
 from typing import Any, Iterable, Mapping, NoReturn, Sequence
@@ -33,6 +35,25 @@ def fail(prog: str, message: Any) -> NoReturn:
     text = " ".join(str(message).split())
     sys.stderr.write(f"{prog}: error: {text}\n")
     sys.exit(2)
+
+
+def check_logdir(path: str) -> None:
+    """Raise a one-line ValueError unless ``path`` is, or can be created as, a writable directory.
+
+    Probes the directory (or its nearest existing parent) with a temporary directory that it removes again, so
+    that nothing is created or changed; unlike ``os.access`` this also answers right for root and read-only mounts.
+    """
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"--logdir {path} is a file, not a directory")
+    parent = os.path.abspath(path)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ValueError(f"--logdir {path}: {parent} is a file, not a directory")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".probe-", dir=parent))
+    except OSError as e:
+        raise ValueError(f"--logdir {path} is not writable: {e.strerror} in {parent}") from None
 
 
 def field_comments(cls: type) -> dict[str, str]:

@@ -85,16 +85,60 @@ def configs(flags: dict) -> tuple[EnvConfig, TrainConfig, RunConfig]:
     run_cfg = RunConfig(**cli.split(flags, RunConfig))
     if run_cfg.keep_checkpoints < 1:
         raise ValueError(f"keep_checkpoints must be >= 1, got {run_cfg.keep_checkpoints}")
+    if train_cfg.batch_size > train_cfg.buffer_size:
+        raise ValueError(f"batch_size {train_cfg.batch_size} exceeds buffer_size {train_cfg.buffer_size} (transitions)")
     logdir = run_cfg.logdir.format(task=env_cfg.task, seed=train_cfg.seed)
     return env_cfg, train_cfg, dataclasses.replace(run_cfg, logdir=logdir)
 
 
 # ------------------------------------------------------------------ checkpoints
+TRASH = "deleted"  # checkpoints/deleted: old steps are renamed here (atomic), then removed (docs/reliability.md)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that this code cannot restore (another version or config, or damaged); one-line message."""
+
+
 def _manager(logdir: str, keep: int, read_only: bool = False):
+    """Orbax writes each step into ``<step>.orbax-checkpoint-tmp`` and renames it when complete, so a killed save
+    leaves no step behind; cleanup_tmp_directories removes such leftovers. Old steps are renamed into TRASH
+    rather than deleted file by file, so a kill during the deletion never leaves a half-deleted step either."""
     import orbax.checkpoint as ocp
+    writable = {} if read_only else {"cleanup_tmp_directories": True, "todelete_subdir": TRASH}
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only, read_only=read_only,
-                                           enable_async_checkpointing=False)
+                                           enable_async_checkpointing=False, **writable)
     return ocp.CheckpointManager(os.path.abspath(os.path.join(logdir, "checkpoints")), options=options)
+
+
+def _empty_trash(logdir: str) -> None:
+    import shutil
+    shutil.rmtree(os.path.join(logdir, "checkpoints", TRASH), ignore_errors=True)
+
+
+def trim_log(path: str, epoch: int) -> None:
+    """Keep the JSONL lines of epochs 1..``epoch`` (the restored checkpoint's) and drop the rest.
+
+    A line is written before its epoch's checkpoint, so a kill between the two leaves one line too many, and a
+    kill inside the write a torn last line; both are dropped here and written again by the resumed run.
+    """
+    if not os.path.exists(path):
+        return
+    kept = []
+    with open(path) as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                break  # a torn line: only the last one can be
+            if not line.endswith("\n") or rec.get("epoch", epoch + 1) > epoch:
+                break
+            kept.append(line)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(kept)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def latest_epoch(logdir: str) -> Optional[int]:
@@ -106,10 +150,18 @@ def latest_epoch(logdir: str) -> Optional[int]:
 
 
 def saved_configs(logdir: str) -> tuple[EnvConfig, TrainConfig]:
+    """The configs of the newest checkpoint; CheckpointError if this version cannot read or accept them."""
     import orbax.checkpoint as ocp
     with _manager(logdir, 1, read_only=True) as mngr:
-        saved = mngr.restore(mngr.latest_step(), args=ocp.args.Composite(config=ocp.args.JsonRestore()))
-    return cli.from_dict(EnvConfig, saved["config"]["env"]), cli.from_dict(TrainConfig, saved["config"]["train"])
+        step = mngr.latest_step()
+        try:
+            saved = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+            return (cli.from_dict(EnvConfig, saved["env"]).validate(),
+                    cli.from_dict(TrainConfig, saved["train"]).validate())
+        except Exception as e:  # whatever orbax or the dataclasses raise: one line, no traceback
+            raise CheckpointError(f"checkpoint {step} in {logdir}/checkpoints has a config this version cannot use "
+                                  f"({type(e).__name__}: {e}); resume it with the version that wrote it or "
+                                  "choose another --logdir") from None
 
 
 def resume_configs(flags: dict, logdir: str) -> tuple[EnvConfig, TrainConfig]:
@@ -174,18 +226,30 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
                     "replay_shards": trainer.layout.shards}
     records = []
     main = sharding.is_main()
-    with _manager(logdir, run_cfg.keep_checkpoints) as mngr, \
-            (SummaryWriter(os.path.join(logdir, "tb")) if main else contextlib.nullcontext()) as writer, \
-            (open(os.path.join(logdir, "metrics.jsonl"), "a") if main else contextlib.nullcontext()) as log:
+    with contextlib.ExitStack() as stack:
+        mngr = stack.enter_context(_manager(logdir, run_cfg.keep_checkpoints))
         ts = trainer.init(jax.random.PRNGKey(cfg.seed))
         if run_cfg.resume:  # restored straight onto this run's shardings, then laid out for its device count
-            saved = mngr.restore(mngr.latest_step(), args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(sharding.abstract(ts)), config=ocp.args.JsonRestore()))
+            step = mngr.latest_step()
+            try:
+                saved = mngr.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(sharding.abstract(ts)), config=ocp.args.JsonRestore()))
+            except Exception as e:  # a tree or shapes of another version, or a damaged step: one line
+                raise CheckpointError(f"cannot restore checkpoint {step} in {logdir}/checkpoints into this run's "
+                                      f"training state ({type(e).__name__}: {e})") from None
             ts = trainer.relayout(saved["state"], saved["config"].get("replay_shards", 1))
+        start = int(ts.epoch)
+        writer = log = None
+        if main:  # the log restarts after the restored epoch: no gaps, no duplicates (trim_log)
+            log_path = os.path.join(logdir, "metrics.jsonl")
+            trim_log(log_path, start)
+            log = stack.enter_context(open(log_path, "a"))
+            # TensorBoard hides the events logged after the checkpoint (steps are env steps)
+            purge = int(sharding.fetch(ts.env_steps)) + 1 if start else None
+            writer = stack.enter_context(SummaryWriter(os.path.join(logdir, "tb"), purge_step=purge))
         t0 = time.perf_counter()
         epoch_fn = trainer.epoch.lower(ts).compile()  # compile once, outside the timed epochs
         compile_s = time.perf_counter() - t0
-        start = int(ts.epoch)
         bar = tqdm.tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"train {env_cfg.task}",
                         unit="epoch", disable=not (run_cfg.progress and main), file=sys.stderr)
         for _ in bar:
@@ -204,14 +268,17 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
             rec = {**epoch_record(ts, metrics, seconds, cfg, env.episode_length), **extra}
             if not records and start == 0:
                 rec["compile_s"] = compile_s
-            if main:
+            if main:  # the line goes first: a kill before the checkpoint completes leaves a line that trim_log drops
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
+                os.fsync(log.fileno())
                 for k, v in rec.items():
                     if k != "epoch" and np.isfinite(v):
                         writer.add_scalar(k, v, rec["env_steps"])
             mngr.save(rec["epoch"], args=ocp.args.Composite(state=ocp.args.StandardSave(ts),
                                                             config=ocp.args.JsonSave(saved_config)))
+            if main:
+                _empty_trash(logdir)
             bar.set_postfix(success=f"{rec['success_rate']:.2f}", ret=f"{rec['return']:.1f}")
             records.append(rec)
         mngr.wait_until_finished()
@@ -225,6 +292,7 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     sharding.initialize()  # jax.distributed, when launched as one of several processes
     try:
         env_cfg, train_cfg, run_cfg = configs(flags)
+        cli.check_logdir(run_cfg.logdir)
         latest = latest_epoch(run_cfg.logdir)
         if run_cfg.resume:
             if latest is None:
@@ -238,7 +306,7 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     except ValueError as e:
         cli.fail(p.prog, e)
     if env_cfg.task != "declutter" or not perception_cfg.perceive:
-        return run(env_cfg, train_cfg, run_cfg)
+        return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg)
     from mjx_declutter import hed_flax
     from mjx_declutter.env import DeclutterEnv
     from mjx_declutter.perception import PerceptionLoop
@@ -248,9 +316,16 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     except hed_flax.WeightsError as e:
         cli.fail(p.prog, e)
     try:
-        return run(env_cfg, train_cfg, run_cfg, on_epoch_end=loop, env=env)
+        return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg, on_epoch_end=loop, env=env)
     finally:
         loop.close()
+
+
+def _run_or_fail(prog: str, *args, **kwargs) -> list[dict]:
+    try:
+        return run(*args, **kwargs)
+    except CheckpointError as e:
+        cli.fail(prog, e)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
