@@ -310,11 +310,12 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     from mjx_declutter import hed_flax
     from mjx_declutter.env import DeclutterEnv
     from mjx_declutter.perception import PerceptionLoop
-    env = DeclutterEnv(env_cfg)
-    try:
-        loop = PerceptionLoop(env, train_cfg, perception_cfg)
+    try:  # before the env is built: a missing, corrupt or unverifiable weight cache fails in one line, at once
+        params = hed_flax.load_params()
     except hed_flax.WeightsError as e:
         cli.fail(p.prog, e)
+    env = DeclutterEnv(env_cfg)
+    loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params)
     try:
         return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg, on_epoch_end=loop, env=env)
     finally:
