@@ -60,7 +60,7 @@ def check_divisible(num_envs: int, batch_size: int, n_devices: int) -> None:
     for flag, value in (("num-envs", num_envs), ("batch-size", batch_size)):
         if value % n_devices:
             raise ValueError(f"--{flag} {value} must be divisible by the device count {n_devices} "
-                             f"(it is global: each device takes {flag.split('-')[0]} / {n_devices})")
+                             "(it counts all devices together)")
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
