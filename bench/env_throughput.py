@@ -1,11 +1,13 @@
 """Environment throughput: MJX (jit(vmap(step)) inside lax.scan) against MuJoCo C through mujoco.rollout.
 
-For each preset and num_envs it prints env steps/s (control steps) and physics steps/s (x substeps), and
-writes them to JSON with the device and CPU count. MJX is timed after a warm-up call, with
-block_until_ready. The MuJoCo C peer steps the same compiled model (the object sizes of env 0) from env
-0's reset state, under random finger and mocap controls, on all CPU cores.
+For each preset, num_envs and MJX backend (--impl jax warp) it prints env steps/s (control steps) and physics
+steps/s (x substeps), and writes them to JSON with the device and CPU count. MJX is timed after a warm-up
+call, with block_until_ready; a row also counts the envs whose Warp budget overflowed (a fast but wrong run
+shows there, not silently). The MuJoCo C peer steps the same compiled model (the object sizes of env 0) from
+env 0's reset state, under random finger and mocap controls, on all CPU cores; it runs once per preset and
+num_envs, beside every backend.
 
-  python bench/env_throughput.py --out /tmp/env_throughput.json
+  python bench/env_throughput.py --impl jax warp --out /tmp/env_throughput.json
   python bench/env_throughput.py --presets single --num-envs 1 4 --steps 5      # a CPU smoke run
 """
 import argparse
@@ -30,14 +32,16 @@ def _args():
   p.add_argument("--num-envs", nargs="+", type=int, default=[1, 64, 256, 1024, 4096])
   p.add_argument("--steps", type=int, default=50, help="control steps per timed call (one episode)")
   p.add_argument("--repeats", type=int, default=3, help="timed calls per point; the best is reported")
+  p.add_argument("--impl", nargs="+", default=["jax"], choices=config.IMPLS, help="MJX backends to measure")
   p.add_argument("--no-c", action="store_true", help="skip the MuJoCo C peer")
   p.add_argument("--c-threads", type=int, default=os.cpu_count(), help="threads for mujoco.rollout")
   p.add_argument("--out", default="env_throughput.json", help="JSON output path")
   return p.parse_args()
 
 
-def bench_mjx(env: DeclutterEnv, n: int, steps: int, repeats: int) -> float:
-  """Best wall time of one lax.scan over `steps` vmapped control steps of n envs."""
+def bench_mjx(env: DeclutterEnv, n: int, steps: int, repeats: int):
+  """Best wall time of one lax.scan over `steps` vmapped control steps of n envs, and the envs that
+  overflowed a Warp budget or blew up (the flags stay set: no auto-reset here)."""
   reset = jax.jit(jax.vmap(env.reset))
 
   @jax.jit
@@ -46,13 +50,13 @@ def bench_mjx(env: DeclutterEnv, n: int, steps: int, repeats: int) -> float:
 
   state = reset(jax.random.split(jax.random.PRNGKey(0), n))
   actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, n, 4), minval=-1, maxval=1)
-  jax.block_until_ready(run(state, actions))  # compile + warm-up
+  final = jax.block_until_ready(run(state, actions))  # compile + warm-up
   best = np.inf
   for _ in range(repeats):
     t0 = time.perf_counter()
     jax.block_until_ready(run(state, actions))
     best = min(best, time.perf_counter() - t0)
-  return best
+  return best, int(final.info["overflow"].sum()), int(final.info["blowup"].sum())
 
 
 def bench_c(env: DeclutterEnv, n: int, steps: int, repeats: int, threads: int) -> float:
@@ -91,26 +95,30 @@ def main():
   rows = []
   print(f"device {meta['device']} ({meta['platform']}), {meta['cpu_count']} CPUs, "
         f"C peer on {args.c_threads} threads")
-  header = (f"{'preset':<8}{'envs':>6}{'substeps':>9}{'MJX env st/s':>14}{'MJX phys st/s':>15}"
-            f"{'C env st/s':>12}{'C phys st/s':>13}{'MJX/C':>7}")
+  header = (f"{'preset':<8}{'envs':>6}{'impl':>5}{'substeps':>9}{'MJX env st/s':>14}{'MJX phys st/s':>15}"
+            f"{'C env st/s':>12}{'C phys st/s':>13}{'MJX/C':>7}{'overflow':>9}{'blowup':>7}")
   print(header)
   for name in args.presets:
-    env = DeclutterEnv(config.preset(name))
-    sub = env.cfg.substeps
     for n in args.num_envs:
-      t_mjx = bench_mjx(env, n, args.steps, args.repeats)
-      row = {"preset": name, "num_envs": n, "substeps": sub, "timestep": env.cfg.timestep,
-             "mjx_env_steps_per_s": n * args.steps / t_mjx,
-             "mjx_physics_steps_per_s": n * args.steps * sub / t_mjx}
-      if not args.no_c:
-        t_c = bench_c(env, n, args.steps, args.repeats, args.c_threads)
-        row.update(c_env_steps_per_s=n * args.steps / t_c, c_physics_steps_per_s=n * args.steps * sub / t_c)
-      rows.append(row)
-      c_env, c_phys = row.get("c_env_steps_per_s", np.nan), row.get("c_physics_steps_per_s", np.nan)
-      print(f"{name:<8}{n:>6}{sub:>9}{row['mjx_env_steps_per_s']:>14.0f}{row['mjx_physics_steps_per_s']:>15.0f}"
-            f"{c_env:>12.0f}{c_phys:>13.0f}{row['mjx_env_steps_per_s'] / c_env:>7.2f}", flush=True)
-      with open(args.out, "w") as f:  # after every row, so a cut-off run keeps what it measured
-        json.dump({"meta": meta, "results": rows}, f, indent=1)
+      c_row = {}
+      for impl in args.impl:
+        env = DeclutterEnv(config.preset(name, impl=impl), num_envs=n)  # Warp sizes its contact buffer for n
+        sub = env.cfg.substeps
+        t_mjx, overflow, blowup = bench_mjx(env, n, args.steps, args.repeats)
+        if not args.no_c and not c_row:
+          t_c = bench_c(env, n, args.steps, args.repeats, args.c_threads)
+          c_row = dict(c_env_steps_per_s=n * args.steps / t_c, c_physics_steps_per_s=n * args.steps * sub / t_c)
+        row = {"preset": name, "num_envs": n, "impl": env.impl, "substeps": sub, "timestep": env.cfg.timestep,
+               "nconmax": env.nconmax, "njmax": env.njmax, "overflow_envs": overflow, "blowup_envs": blowup,
+               "mjx_env_steps_per_s": n * args.steps / t_mjx,
+               "mjx_physics_steps_per_s": n * args.steps * sub / t_mjx, **c_row}
+        rows.append(row)
+        c_env, c_phys = row.get("c_env_steps_per_s", np.nan), row.get("c_physics_steps_per_s", np.nan)
+        print(f"{name:<8}{n:>6}{env.impl:>5}{sub:>9}{row['mjx_env_steps_per_s']:>14.0f}"
+              f"{row['mjx_physics_steps_per_s']:>15.0f}{c_env:>12.0f}{c_phys:>13.0f}"
+              f"{row['mjx_env_steps_per_s'] / c_env:>7.2f}{overflow:>9}{blowup:>7}", flush=True)
+        with open(args.out, "w") as f:  # after every row, so a cut-off run keeps what it measured
+          json.dump({"meta": meta, "results": rows}, f, indent=1)
   print(f"wrote {args.out}")
 
 

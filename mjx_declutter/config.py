@@ -4,12 +4,13 @@
 `ValueError` with a one-line message; nothing inside jit checks user input.
 """
 import dataclasses
-from typing import Tuple
+import math
+from typing import Optional, Tuple
 
 TASKS = ("reach", "push", "declutter")
 REWARDS = ("exp1", "exp2", "exp3", "exp4", "exp5", "exp6")
 SHAPES = ("box", "sphere", "capsule")
-IMPLS = ("jax",)
+IMPLS = ("auto", "jax", "warp")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,7 +45,10 @@ class EnvConfig:
   max_contact_points: int = -1  # MJX cap on emitted contacts per condim group (-1: all)
   episode_length: int = 50  # control steps per episode (thesis §7.1)
   action_scale: float = 0.05  # metres of mocap motion per unit action (Fetch)
-  impl: str = "jax"  # MJX backend passed to mjx.put_model (a later issue adds "warp")
+  impl: str = "jax"  # MJX backend: jax | warp (MuJoCo Warp, the [warp] extra) | auto (warp on a CUDA GPU if installed)
+  nconmax: Optional[int] = None  # warp: contact slots per env (None: budget() from the scene); MJX's naconmax
+  # is nconmax x the env count given to DeclutterEnv (one contact buffer is shared by all vmapped envs)
+  njmax: Optional[int] = None  # warp: constraint rows per env (None: budget() from the scene)
 
   @property
   def control_dt(self) -> float:
@@ -56,6 +60,9 @@ class EnvConfig:
     _check(self.reward in REWARDS, f"reward must be one of {REWARDS}, got {self.reward!r}")
     _check(self.obs_goal in (1, 2, 3), f"obs_goal must be 1, 2 or 3, got {self.obs_goal!r}")
     _check(self.impl in IMPLS, f"impl must be one of {IMPLS}, got {self.impl!r}")
+    for name in ("nconmax", "njmax"):
+      value = getattr(self, name)
+      _check(value is None or value >= 1, f"{name} must be >= 1 (or None: sized from the scene), got {value}")
     _check(len(self.shapes) > 0 and all(s in SHAPES for s in self.shapes),
            f"shapes must be a non-empty subset of {SHAPES}, got {self.shapes!r}")
     _check(self.n_objects >= 0, f"n_objects must be >= 0, got {self.n_objects}")
@@ -88,6 +95,20 @@ class EnvConfig:
       _check(self.n_registered_occluded <= n_lower,
              f"n_registered_occluded ({self.n_registered_occluded}) exceeds the stacked lower objects ({n_lower})")
     return self
+
+
+# Warp budgets (docs/design.md, "Warp backend"; measured by bench/contact_budget.py): peak contacts and
+# constraint rows per env ~ base + per_object * n_objects over random episodes in MuJoCo C, times BUDGET_MARGIN.
+CONTACTS_BASE, CONTACTS_PER_OBJECT = 8, 8.0
+ROWS_BASE, ROWS_PER_OBJECT = 32, 32.0
+BUDGET_MARGIN = 1.5
+
+
+def budget(cfg: EnvConfig) -> Tuple[int, int]:
+  """(nconmax, njmax) per env for the Warp backend: the config's values, else sized from the scene."""
+  def size(base, per_object):  # rounded up to a multiple of 8
+    return 8 * math.ceil(BUDGET_MARGIN * (base + per_object * cfg.n_objects) / 8)
+  return (cfg.nconmax or size(CONTACTS_BASE, CONTACTS_PER_OBJECT), cfg.njmax or size(ROWS_BASE, ROWS_PER_OBJECT))
 
 
 def _check(ok: bool, message: str) -> None:

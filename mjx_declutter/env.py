@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_declutter import scene
+from mjx_declutter import config, scene
 from mjx_declutter.config import EnvConfig
 
 # Reward scales per thesis Table 7.1 over the raw terms of `DeclutterEnv._reward_terms`.
@@ -30,6 +30,10 @@ REWARD_TERMS = ("contours_vs_prev", "contours_vs_start", "near_registered", "inc
 CONTOUR_KEYS = ("contours", "contours_prev", "contours_start", "contours_max", "contours_measured")
 WORKSPACE_MARGIN = 0.02  # an object centre this far beyond the table top's edge is out of the workspace
 FAR = 1e6
+# MuJoCo Warp's overflow bits (mujoco_warp OverflowType) that mean a budget was too small and contacts or
+# constraint rows were dropped: NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, NVMAX. Solver and line-search
+# iteration limits (bits 9, 10) are not budgets and are left out.
+WARP_BUDGET_BITS = (1 << 0) | (1 << 1) | (1 << 2) | (1 << 3) | (1 << 4) | (1 << 7)
 
 
 @flax.struct.dataclass
@@ -43,14 +47,24 @@ class State:
 
 
 class DeclutterEnv:
-  """Fetch-style arm on a cluttered table; tasks `reach`, `push` and `declutter` (cfg.task)."""
+  """Fetch-style arm on a cluttered table; tasks `reach`, `push` and `declutter` (cfg.task).
 
-  def __init__(self, cfg: EnvConfig):
+  `num_envs` matters only under the Warp backend, where all vmapped envs share one contact buffer of
+  nconmax x num_envs slots: pass the batch size that reset/step will be vmapped over.
+  """
+
+  def __init__(self, cfg: EnvConfig, num_envs: int = 1):
     self.cfg = cfg.validate()
+    self.impl = resolve_impl(cfg.impl)  # "jax" or "warp"; cfg.impl may say "auto"
+    self.num_envs = num_envs
+    self.nconmax, self.njmax = config.budget(cfg)
     self.slots = scene.slots(cfg)
     self.mjcf = scene.build_mjcf(cfg)
     self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
-    self.mx = mjx.put_model(self.mj_model, impl=cfg.impl)
+    self.mx = mjx.put_model(self.mj_model, impl=self.impl)
+    # Warp's make_data takes the MjModel and the budgets; build it once and copy it in reset.
+    self._data0 = None if self.impl == "jax" else mjx.make_data(
+        self.mj_model, impl="warp", naconmax=self.nconmax * num_envs, njmax=self.njmax)
     m = self.mj_model
     self.n_objects = cfg.n_objects
     self.n_registered = {"declutter": cfg.n_registered, "push": 1, "reach": 0}[cfg.task]
@@ -189,7 +203,7 @@ class DeclutterEnv:
     cfg = self.cfg
     k_rng, k_scene, k_place, k_goal, k_obj = jax.random.split(key, 5)
     scene_params = self._sample_scene(k_scene)
-    data = mjx.make_data(self.mx, impl=self.cfg.impl)
+    data = mjx.make_data(self.mx, impl="jax") if self._data0 is None else self._data0
     ftype = data.qpos.dtype  # float32 unless jax_enable_x64
     qpos = jnp.asarray(self._qpos0, ftype)
     grip0 = jnp.asarray(self._grip_init, ftype)
@@ -219,12 +233,12 @@ class DeclutterEnv:
     zero = jnp.zeros(())
     info = {
         "rng": k_rng, "t": jnp.zeros((), jnp.int32), "goal": goal, "scene": scene_params,
-        "prev_grip": data.xpos[self._gripper], "blowup": jnp.zeros((), bool),
+        "prev_grip": data.xpos[self._gripper], "blowup": jnp.zeros((), bool), "overflow": jnp.zeros((), bool),
         "truncated": jnp.zeros((), bool), "contours": zero, "contours_prev": zero,
         "contours_start": zero, "contours_max": zero, "contours_measured": jnp.zeros((), bool),
     }
     obs = self._obs(data, info)
-    metrics = {"blowup": zero, "is_success": zero, "reward": zero,
+    metrics = {"blowup": zero, "overflow": zero, "is_success": zero, "reward": zero,
                **{f"reward/{k}": zero for k in (REWARD_TERMS if cfg.task == "declutter" else ())}}
     return State(data=data, obs=obs, reward=zero, done=jnp.zeros(()), metrics=metrics, info=info)
 
@@ -245,17 +259,22 @@ class DeclutterEnv:
     model = self._model(state.info["scene"])
     data = jax.lax.fori_loop(0, cfg.substeps, lambda _, d: mjx.step(model, d), data)
 
-    blowup = self._blowup(data) | ~finite
+    physical = self._blowup(data) | ~finite
+    overflow = self._overflow(data)
+    # A budget overflow dropped contacts or rows: the physics is wrong, so it ends the episode like a blow-up
+    # and keeps the episode out of the replay buffer (info["blowup"] is what the learner reads).
+    blowup = physical | overflow
     t = state.info["t"] + 1
     truncated = t >= cfg.episode_length
-    info = {**state.info, "t": t, "blowup": blowup, "truncated": truncated, "prev_grip": grip}
+    info = {**state.info, "t": t, "blowup": blowup, "overflow": overflow, "truncated": truncated,
+            "prev_grip": grip}
     obs = self._obs(data, info)
     reward, terms = self._reward_and_terms(obs["achieved_goal"], obs["desired_goal"], info)
     success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
     reward = jnp.where(blowup, 0.0, reward)
     done = (truncated | blowup).astype(jnp.float32)
-    metrics = {"blowup": blowup.astype(jnp.float32), "is_success": success.astype(jnp.float32),
-               "reward": reward, **{f"reward/{k}": v for k, v in terms.items()}}
+    metrics = {"blowup": physical.astype(jnp.float32), "overflow": overflow.astype(jnp.float32),
+               "is_success": success.astype(jnp.float32), "reward": reward, **{f"reward/{k}": v for k, v in terms.items()}}
     return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
 
   def _check_action(self, action) -> None:
@@ -267,6 +286,12 @@ class DeclutterEnv:
       raise ValueError(f"action must have shape ({self.action_size},), got {jnp.shape(action)}")
     if not isinstance(action, jax.core.Tracer) and not np.isfinite(np.asarray(action, np.float64)).all():
       raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
+
+  def _overflow(self, data: mjx.Data) -> jax.Array:
+    """Warp: a contact or constraint budget overflowed in this episode (its flags are sticky until reset)."""
+    if self.impl != "warp":
+      return jnp.zeros((), bool)
+    return (data._impl.overflow & WARP_BUDGET_BITS) != 0  # pylint: disable=protected-access
 
   def _blowup(self, data: mjx.Data) -> jax.Array:
     """Non-finite state, or an object centre outside the table top (+ margin) or its height band."""
@@ -443,10 +468,26 @@ class AutoReset:
     fresh = fresh.replace(info={**fresh.info, "rng": key})
     done = cur.done > 0
     pick = lambda f, c: jnp.where(done, f, c)
-    data = jax.tree_util.tree_map(pick, fresh.data, cur.data)
+    data = cur.data.where(done, fresh.data)  # Warp's shared contact buffer is not per env: Data.where knows
     obs = jax.tree_util.tree_map(pick, fresh.obs, cur.obs)
     new_info = jax.tree_util.tree_map(pick, fresh.info, {**cur.info, "rng": key})
     return cur.replace(data=data, obs=obs, info={**new_info, "final_obs": cur.obs})
+
+
+# -------------------------------------------------------------------- backends
+def warp_installed() -> bool:
+  """MJX's Warp backend can run: warp-lang imports, and with it MJX's bundled MuJoCo Warp."""
+  from mujoco.mjx import warp as mjx_warp
+  return bool(mjx_warp.WARP_INSTALLED) and mjx_warp.mujoco_warp is not None
+
+
+def resolve_impl(impl: str) -> str:
+  """Host: "jax" or "warp" for cfg.impl; "auto" is warp when it is installed and device 0 is a CUDA GPU."""
+  if impl == "warp" and not warp_installed():
+    raise ValueError("impl 'warp' needs warp-lang: pip install 'mjx-declutter[warp]' (or use --impl jax)")
+  if impl == "auto":
+    return "warp" if warp_installed() and jax.devices()[0].platform == "gpu" else "jax"
+  return impl
 
 
 # -------------------------------------------------------------------- pure helpers

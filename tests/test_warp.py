@@ -1,0 +1,111 @@
+"""MJX's Warp backend beside its JAX backend (docs/design.md, "Warp backend").
+
+Backend choice runs everywhere. The rest needs warp-lang (`pip install -e '.[warp]'`) and is skipped without
+it: both backends agree on `single` from the same reset state, and an undersized contact or constraint budget
+is flagged, ends the episode and is reset, rather than stepping on with dropped contacts. On a CPU, MuJoCo
+Warp compiles its kernels for minutes the first time (cached in ~/.cache/warp afterwards).
+"""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_declutter import config
+from mjx_declutter import env as env_lib
+from mjx_declutter.env import AutoReset, DeclutterEnv
+
+needs_warp = pytest.mark.skipif(not env_lib.warp_installed(),
+                                reason="warp-lang not installed (pip install -e '.[warp]')")
+
+# Control steps of the agreement run: the gripper moves down and sideways while the stack and the free object
+# settle on the table (contacts from the first physics step).
+ACTIONS = np.array([[0.6, -0.4, -1.0, 0.5]] * 3 + [[-0.5, 0.6, -0.8, -0.5]] * 3, np.float32)
+# JAX and Warp: both float32 MJX, but each has its own colliders and solver kernels. Measured on `single`
+# (6 control steps, 48 physics steps; docs/design.md "Warp backend"): see the numbers there. The tolerance is
+# MJX-vs-C's gripper tolerance (tests/test_physics.py, 5 mm over 30 steps) cut to these 6 steps: 1 mm,
+# 2% of one control step's 5 cm of mocap motion and 1/50 of the 5 cm success radius.
+AGREE_TOL = 1e-3  # m
+
+
+def test_auto_is_jax_without_gpu():
+  assert jax.devices()[0].platform == "cpu"  # the suite runs on CPU (conftest)
+  assert env_lib.resolve_impl("auto") == "jax"
+  assert env_lib.resolve_impl("jax") == "jax"
+  assert DeclutterEnv(config.preset("reach", impl="auto")).impl == "jax"
+
+
+def test_warp_missing_is_one_clear_error(monkeypatch):
+  monkeypatch.setattr(env_lib, "warp_installed", lambda: False)
+  with pytest.raises(ValueError, match=r"impl 'warp' needs warp-lang: pip install 'mjx-declutter\[warp\]'"):
+    env_lib.resolve_impl("warp")
+  assert env_lib.resolve_impl("auto") == "jax"
+
+
+def test_budget_fields():
+  cfg = config.preset("multi")
+  assert config.budget(cfg) == config.budget(config.preset("multi", nconmax=None, njmax=None))
+  assert config.budget(config.preset("multi", nconmax=7, njmax=9)) == (7, 9)
+  # sized from the scene: more objects, larger budgets
+  sizes = [config.budget(config.preset(p)) for p in ("reach", "single", "multi", "dense")]
+  assert all(a[0] < b[0] and a[1] < b[1] for a, b in zip(sizes, sizes[1:]))
+  with pytest.raises(ValueError, match="njmax must be >= 1"):
+    config.preset("single", njmax=0)
+
+
+def test_jax_backend_never_overflows():
+  env = DeclutterEnv(config.preset("reach"))
+  s = env.reset(jax.random.PRNGKey(0))
+  assert "overflow" in s.metrics and "overflow" in s.info
+  assert not bool(env._overflow(s.data))
+
+
+def _rollout(env, key):
+  """Reset with `key`, then ACTIONS: per control step the gripper and object positions."""
+  def step(s, a):
+    s = env.step(s, a)
+    return s, (s.data.xpos[env._gripper], s.data.xpos[env._obj_body], s.metrics["overflow"], s.done)
+  return jax.jit(lambda k: jax.lax.scan(step, env.reset(k), jnp.asarray(ACTIONS))[1])(key)
+
+
+@needs_warp
+def test_warp_agrees_with_jax():
+  cfg = config.preset("single")
+  key = jax.random.PRNGKey(3)
+  grip_j, obj_j, _, _ = jax.device_get(_rollout(DeclutterEnv(cfg), key))
+  grip_w, obj_w, overflow, done = jax.device_get(_rollout(DeclutterEnv(dataclasses.replace(cfg, impl="warp")), key))
+  assert not overflow.any() and not done.any(), "the sized budget must hold on single"
+  assert np.abs(grip_j[-1] - grip_j[0]).max() > 0.1, "the gripper must really move"
+  d_grip, d_obj = np.abs(grip_w - grip_j).max(), np.abs(obj_w - obj_j).max()
+  print(f"warp vs jax over {len(ACTIONS)} control steps: gripper {d_grip * 1e3:.3f} mm, "
+        f"objects {d_obj * 1e3:.3f} mm")
+  assert d_grip < AGREE_TOL and d_obj < AGREE_TOL, (d_grip, d_obj)
+
+
+@needs_warp
+def test_undersized_budget_is_detected_and_reset():
+  base = config.preset("single", impl="warp")
+  rows = AutoReset(DeclutterEnv(dataclasses.replace(base, njmax=4)))  # the mocap weld alone needs 6 rows
+  contacts = AutoReset(DeclutterEnv(dataclasses.replace(base, nconmax=1)))  # a stack on the table needs 8+
+
+  @jax.jit
+  def one_step(key):
+    out = []
+    for env in (rows, contacts):
+      s = env.reset(key)
+      # the env's own step, to read Warp's bits before AutoReset replaces the data
+      raw = env.env.step(s, jnp.zeros(4))
+      nxt = env.step(s, jnp.zeros(4))
+      out.append((raw.data._impl.overflow, nxt.metrics, nxt.done, nxt.info["blowup"], nxt.info["t"],
+                  jnp.isfinite(nxt.obs["observation"]).all()))
+    return out
+
+  (bits_r, m_r, done_r, blow_r, t_r, fin_r), (bits_c, m_c, done_c, blow_c, t_c, fin_c) = jax.device_get(
+      one_step(jax.random.PRNGKey(0)))
+  assert bits_r & 1, f"NEFC bit expected, got overflow bits {bits_r:#x}"
+  assert bits_c & (4 | 8), f"BROADPHASE or NARROWPHASE bit expected, got {bits_c:#x}"
+  for m, done, blow, t, fin in ((m_r, done_r, blow_r, t_r, fin_r), (m_c, done_c, blow_c, t_c, fin_c)):
+    assert m["overflow"] == 1.0 and done == 1.0 and blow, "counted and handled like a blow-up"
+    assert t == 0, "AutoReset started a fresh episode"
+    assert fin
