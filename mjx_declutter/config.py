@@ -60,6 +60,8 @@ class EnvConfig:
     _check(self.reward in REWARDS, f"reward must be one of {REWARDS}, got {self.reward!r}")
     _check(self.obs_goal in (1, 2, 3), f"obs_goal must be 1, 2 or 3, got {self.obs_goal!r}")
     _check(self.impl in IMPLS, f"impl must be one of {IMPLS}, got {self.impl!r}")
+    _check(self.impl != "warp" or warp_installed(),
+           "impl 'warp' needs warp-lang: pip install 'mjx-declutter[warp]' (or use --impl jax)")
     for name in ("nconmax", "njmax"):
       value = getattr(self, name)
       _check(value is None or value >= 1, f"{name} must be >= 1 (or None: sized from the scene), got {value}")
@@ -102,6 +104,12 @@ class EnvConfig:
 CONTACTS_BASE, CONTACTS_PER_OBJECT = 8, 8.0
 ROWS_BASE, ROWS_PER_OBJECT = 32, 32.0
 BUDGET_MARGIN = 1.5
+
+
+def warp_installed() -> bool:
+  """MJX's Warp backend can run: warp-lang imports, and with it MJX's bundled MuJoCo Warp."""
+  from mujoco.mjx import warp as mjx_warp  # pylint: disable=import-outside-toplevel (mjx imports it anyway)
+  return bool(mjx_warp.WARP_INSTALLED) and mjx_warp.mujoco_warp is not None
 
 
 def budget(cfg: EnvConfig) -> Tuple[int, int]:

@@ -475,18 +475,11 @@ class AutoReset:
 
 
 # -------------------------------------------------------------------- backends
-def warp_installed() -> bool:
-  """MJX's Warp backend can run: warp-lang imports, and with it MJX's bundled MuJoCo Warp."""
-  from mujoco.mjx import warp as mjx_warp
-  return bool(mjx_warp.WARP_INSTALLED) and mjx_warp.mujoco_warp is not None
-
-
 def resolve_impl(impl: str) -> str:
-  """Host: "jax" or "warp" for cfg.impl; "auto" is warp when it is installed and device 0 is a CUDA GPU."""
-  if impl == "warp" and not warp_installed():
-    raise ValueError("impl 'warp' needs warp-lang: pip install 'mjx-declutter[warp]' (or use --impl jax)")
+  """Host: "jax" or "warp" for cfg.impl; "auto" is warp when it is installed and device 0 is a CUDA GPU.
+  (EnvConfig.validate already refused "warp" without warp-lang, in one line.)"""
   if impl == "auto":
-    return "warp" if warp_installed() and jax.devices()[0].platform == "gpu" else "jax"
+    return "warp" if config.warp_installed() and jax.devices()[0].platform == "gpu" else "jax"
   return impl
 
 

@@ -217,7 +217,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
 
     if env is None:
         from mjx_declutter.env import DeclutterEnv
-        env = DeclutterEnv(env_cfg)
+        env = DeclutterEnv(env_cfg, num_envs=cfg.num_envs)
     trainer = make_train(env, cfg, mesh)
     logdir = run_cfg.logdir
     os.makedirs(logdir, exist_ok=True)
@@ -280,6 +280,10 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
             if main:
                 _empty_trash(logdir)
             bar.set_postfix(success=f"{rec['success_rate']:.2f}", ret=f"{rec['return']:.1f}")
+            overflow = max(rec.get("train/env/overflow", 0.0), rec.get("test/env/overflow", 0.0))
+            if overflow > 0 and main:  # Warp dropped contacts or rows; those episodes never reached the buffer
+                tqdm.tqdm.write(f"warning: {overflow:.2%} of env steps overflowed MuJoCo Warp's budget (nconmax "
+                                f"{env.nconmax}, njmax {env.njmax} per env): raise --nconmax / --njmax", sys.stderr)
             records.append(rec)
         mngr.wait_until_finished()
     return records
@@ -314,7 +318,7 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         params = hed_flax.load_params()
     except hed_flax.WeightsError as e:
         cli.fail(p.prog, e)
-    env = DeclutterEnv(env_cfg)
+    env = DeclutterEnv(env_cfg, num_envs=train_cfg.num_envs)
     loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params)
     try:
         return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg, on_epoch_end=loop, env=env)

@@ -16,7 +16,7 @@ from mjx_declutter import config
 from mjx_declutter import env as env_lib
 from mjx_declutter.env import AutoReset, DeclutterEnv
 
-needs_warp = pytest.mark.skipif(not env_lib.warp_installed(),
+needs_warp = pytest.mark.skipif(not config.warp_installed(),
                                 reason="warp-lang not installed (pip install -e '.[warp]')")
 
 # Control steps of the agreement run: the gripper moves down and sideways while the stack and the free object
@@ -37,9 +37,9 @@ def test_auto_is_jax_without_gpu():
 
 
 def test_warp_missing_is_one_clear_error(monkeypatch):
-  monkeypatch.setattr(env_lib, "warp_installed", lambda: False)
+  monkeypatch.setattr(config, "warp_installed", lambda: False)
   with pytest.raises(ValueError, match=r"impl 'warp' needs warp-lang: pip install 'mjx-declutter\[warp\]'"):
-    env_lib.resolve_impl("warp")
+    config.preset("single", impl="warp")
   assert env_lib.resolve_impl("auto") == "jax"
 
 
