@@ -282,8 +282,9 @@ class DeclutterEnv:
 
     Under jit or vmap the values are traced and cannot raise; `step` then treats a non-finite action as a blowup.
     """
-    if jnp.shape(action) != (self.action_size,):
-      raise ValueError(f"action must have shape ({self.action_size},), got {jnp.shape(action)}")
+    shape = action.shape if hasattr(action, "shape") else np.shape(action)
+    if shape != (self.action_size,):
+      raise ValueError(f"action must have shape ({self.action_size},), got {shape}")
     if not isinstance(action, jax.core.Tracer) and not np.isfinite(np.asarray(action, np.float64)).all():
       raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
 
