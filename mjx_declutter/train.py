@@ -156,6 +156,10 @@ def saved_configs(logdir: str) -> tuple[EnvConfig, TrainConfig]:
         step = mngr.latest_step()
         try:
             saved = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+            for cls, values in ((EnvConfig, saved["env"]), (TrainConfig, saved["train"])):
+                unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+                if unknown:  # a field this version lacks would be silently dropped: refuse instead
+                    raise ValueError(f"unknown {cls.__name__} field(s) {', '.join(unknown)}")
             return (cli.from_dict(EnvConfig, saved["env"]).validate(),
                     cli.from_dict(TrainConfig, saved["train"]).validate())
         except Exception as e:  # whatever orbax or the dataclasses raise: one line, no traceback
