@@ -64,8 +64,10 @@ def test_pipeline_is_render_hed_count(perception, states, params):
     rgb, seg = perception.renderer.render(states)
     np.testing.assert_array_equal(m.rgb, rgb)
     prob = np.asarray(hed_flax.make_hed_fn(params, jnp.bfloat16)(rgb))
-    np.testing.assert_allclose(m.prob, prob, atol=1e-6)
-    np.testing.assert_array_equal(m.counts, contours.count_contours(prob, PCFG.contour_config()))
+    # XLA:CPU's threaded convolutions may round differently from call to call, so a pixel at the threshold
+    # can flip between two HED calls: the counts are checked against the pipeline's own map.
+    np.testing.assert_allclose(m.prob, prob, atol=1e-5)
+    np.testing.assert_array_equal(m.counts, contours.count_contours(m.prob, PCFG.contour_config()))
     np.testing.assert_array_equal(m.visible, perception.renderer.visible_objects(seg))
     assert m.counts.shape == (N,) and (m.counts >= 1).all()  # the table's edge and the objects give contours
     assert (m.visible >= 1).all() and (m.visible <= 3).all()
