@@ -255,7 +255,10 @@ def main(argv=None) -> int:
         print(f"kill {i + 1:2d} {mode:7s} {row['kill_at'] or '':10s} rc={row['returncode']:3d} "
               f"steps {row['steps_before']} -> {row['steps_after']}, lines {row['lines_before']} -> "
               f"{row['lines_after']}, {row['seconds']:.1f} s", flush=True)
-        problems += [f"after kill {i + 1}: {p}" for p in check_checkpoints(logdir)] if row["steps_after"] else []
+        # between kills a tmp directory or checkpoints/deleted may be left (the next start removes them); every
+        # step directory must restore
+        problems += [f"after kill {i + 1}: {p}" for p in check_checkpoints(logdir)
+                     if not p.startswith("leftover")] if row["steps_after"] else []
         if row["returncode"] == 0:
             break  # finished before the kill came (a kill planned past the last epoch)
     final = subprocess.run(train_cmd(logdir, args.epochs, bool(steps_on_disk(logdir))), cwd=REPO, env=child_env(),

@@ -286,8 +286,10 @@ def test_same_seed_same_metrics_and_state(runs):
     assert [x["epoch"] for x in a] == list(range(1, EPOCHS + 1))
     assert [kill_resume.strip(x) for x in a] == [kill_resume.strip(x) for x in b]
     assert len({json.dumps(kill_resume.strip(x)) for x in a}) == EPOCHS  # the epochs differ: a real comparison
-    restore = lambda d: ocp.CheckpointManager(os.path.join(d, "checkpoints")).restore(
-        EPOCHS, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    def restore(logdir):
+        with train._manager(str(logdir), 1, read_only=True) as mngr:
+            return mngr.restore(EPOCHS, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+
     sa, sb, sc = restore(runs["a"]), restore(runs["b"]), restore(runs["c"])
     for other in (sb, sc):  # bit-identical training state, replay buffer included, also after three kills
         leaves = jax.tree_util.tree_leaves_with_path(sa)
