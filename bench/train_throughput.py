@@ -30,8 +30,9 @@ class Bench:
     out: str = "bench/train_throughput.json"  # JSON output path
 
 
-def measure(env, cfg: TrainConfig, repeats: int) -> dict:
-    trainer = make_train(env, cfg)
+def measure(env, cfg: TrainConfig, repeats: int, mesh=None) -> dict:
+    """Compile one epoch, run it once, then time ``repeats`` epochs on ``mesh`` (default: all devices)."""
+    trainer = make_train(env, cfg, mesh)
     ts = trainer.init(jax.random.PRNGKey(cfg.seed))
     t0 = time.perf_counter()
     epoch = trainer.epoch.lower(ts).compile()

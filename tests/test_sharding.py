@@ -185,6 +185,66 @@ def test_cli_refuses_num_envs_not_divisible_by_devices(four):
     assert err.startswith("mjx_declutter.train: error: --num-envs 6 must be divisible by the device count 4"), err
 
 
+# ------------------------------------------------------------------ two processes (jax.distributed, gloo on CPU)
+def _launch_two(logdir, epochs, resume):
+    """Two processes of 2 CPU devices each, joined by sharding.initialize() from the JAX_* variables."""
+    import socket
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        port = sock.getsockname()[1]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    procs = []
+    for i in range(2):
+        env = {**os.environ, "PYTHONPATH": root, "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+               "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i)}
+        env.pop("XLA_FLAGS", None)
+        procs.append(subprocess.Popen([sys.executable, __file__, "--process", str(logdir), str(epochs), str(resume)],
+                                      env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-4000:]
+    return [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+
+
+def test_two_processes_train_like_one_and_only_process_0_logs(four, tmp_path):
+    res, _ = four
+    logdir = tmp_path / "two"
+    first = _launch_two(logdir, 2, False)
+    rest = _launch_two(logdir, 3, True)  # resumed by two new processes
+    for i, (a, b) in enumerate(zip(first, rest)):
+        assert a["process"] == i and a["devices"] == 4 and a["local_devices"] == 2
+        assert [r["epoch"] for r in a["records"]] == [1, 2] and [r["epoch"] for r in b["records"]] == [3]
+    strip = lambda recs: [{k: v for k, v in r.items() if k not in TIMING} for r in recs]
+    assert strip(first[0]["records"]) == strip(first[1]["records"])                # one program, one result
+    ref = res["metrics"]["toy"]["4"]  # the one-process, four-device run
+    for rec, m in zip(first[0]["records"] + rest[0]["records"], ref):
+        for k in m:
+            np.testing.assert_allclose(rec[_record_key(rec, k)], m[k], rtol=RTOL, atol=ATOL, err_msg=k)
+    with open(logdir / "metrics.jsonl") as f:
+        lines = [json.loads(line) for line in f]
+    assert [r["epoch"] for r in lines] == [1, 2, 3]                               # written once, by process 0
+    assert sorted(int(d) for d in os.listdir(logdir / "checkpoints") if d.isdigit()) == [2, 3]
+
+
+def _process_worker(logdir: str, epochs: int, resume: bool) -> None:
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from mjx_declutter import sharding
+    assert sharding.initialize()  # before any other JAX use
+    import conftest  # noqa: F401
+    import jax
+    from test_ddpg import PointReach
+
+    from mjx_declutter import config, train
+    from mjx_declutter.ddpg_her import TrainConfig
+
+    cfg = TrainConfig(**{**TOY, "epochs": epochs})
+    run_cfg = train.RunConfig(logdir=logdir, progress=False, keep_checkpoints=2, resume=resume)
+    records = train.run(config.preset("reach"), cfg, run_cfg, env=PointReach())
+    print(json.dumps({"process": jax.process_index(), "devices": jax.device_count(),
+                      "local_devices": jax.local_device_count(), "records": records}))
+
+
 # ------------------------------------------------------------------ the subprocess
 def _worker(out: str) -> None:
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
@@ -274,4 +334,7 @@ def _worker(out: str) -> None:
 
 
 if __name__ == "__main__":
-    _worker(sys.argv[1])
+    if sys.argv[1] == "--process":
+        _process_worker(sys.argv[2], int(sys.argv[3]), sys.argv[4] == "True")
+    else:
+        _worker(sys.argv[1])
