@@ -99,10 +99,11 @@ class EnvConfig:
     return self
 
 
-# Warp budgets (docs/design.md, "Warp backend"; measured by bench/contact_budget.py): peak contacts and
-# constraint rows per env ~ base + per_object * n_objects over random episodes in MuJoCo C, times BUDGET_MARGIN.
-CONTACTS_BASE, CONTACTS_PER_OBJECT = 8, 8.0
-ROWS_BASE, ROWS_PER_OBJECT = 32, 32.0
+# Warp budgets (docs/design.md, "Warp backend"; bench/contact_budget.py measures them). The peak ncon / nefc of
+# any physics step over 200 random episodes per preset in MuJoCo C lie under base + per_object * n_objects
+# (reach 0/7, push 14/63, single 25/108, multi 56/231, dense 127/515); the budget is that line x BUDGET_MARGIN.
+CONTACTS_BASE, CONTACTS_PER_OBJECT = 16, 4
+ROWS_BASE, ROWS_PER_OBJECT = 64, 16
 BUDGET_MARGIN = 1.5
 
 

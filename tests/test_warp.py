@@ -9,6 +9,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -22,11 +23,13 @@ needs_warp = pytest.mark.skipif(not config.warp_installed(),
 # Control steps of the agreement run: the gripper moves down and sideways while the stack and the free object
 # settle on the table (contacts from the first physics step).
 ACTIONS = np.array([[0.6, -0.4, -1.0, 0.5]] * 3 + [[-0.5, 0.6, -0.8, -0.5]] * 3, np.float32)
-# JAX and Warp: both float32 MJX, but each has its own colliders and solver kernels. Measured on `single`
-# (6 control steps, 48 physics steps; docs/design.md "Warp backend"): see the numbers there. The tolerance is
-# MJX-vs-C's gripper tolerance (tests/test_physics.py, 5 mm over 30 steps) cut to these 6 steps: 1 mm,
-# 2% of one control step's 5 cm of mocap motion and 1/50 of the 5 cm success radius.
-AGREE_TOL = 1e-3  # m
+# Measured on `single` over these 6 control steps (14 cm of gripper travel, stack and free object at rest;
+# docs/design.md "Warp backend"): Warp follows MuJoCo C (float64) within 0.06 mm (gripper) and 0.12 mm
+# (objects, the first step's settling, the same in both backends); the JAX backend's weld rows drift from C by
+# ~0.37 mm per full-speed step (2.2 mm here; tests/test_physics.py allows it 5 mm over 30 steps). So Warp is held
+# to C tightly (2.5x the measured gap) and to the JAX backend within JAX's own drift (1.6x the measured gap).
+C_TOL = 3e-4  # m, Warp vs MuJoCo C
+AGREE_TOL = 3.5e-3  # m, Warp vs JAX
 
 
 def test_auto_is_jax_without_gpu():
@@ -70,17 +73,30 @@ def _rollout(env, key):
 
 
 @needs_warp
-def test_warp_agrees_with_jax():
+def test_warp_agrees_with_jax_and_mujoco_c():
   cfg = config.preset("single")
   key = jax.random.PRNGKey(3)
-  grip_j, obj_j, _, _ = jax.device_get(_rollout(DeclutterEnv(cfg), key))
+  env = DeclutterEnv(cfg)
+  grip_j, obj_j, _, _ = jax.device_get(_rollout(env, key))
   grip_w, obj_w, overflow, done = jax.device_get(_rollout(DeclutterEnv(dataclasses.replace(cfg, impl="warp")), key))
   assert not overflow.any() and not done.any(), "the sized budget must hold on single"
-  assert np.abs(grip_j[-1] - grip_j[0]).max() > 0.1, "the gripper must really move"
-  d_grip, d_obj = np.abs(grip_w - grip_j).max(), np.abs(obj_w - obj_j).max()
-  print(f"warp vs jax over {len(ACTIONS)} control steps: gripper {d_grip * 1e3:.3f} mm, "
-        f"objects {d_obj * 1e3:.3f} mm")
-  assert d_grip < AGREE_TOL and d_obj < AGREE_TOL, (d_grip, d_obj)
+  # MuJoCo C from the same reset state: the reference both backends answer to
+  m = mujoco.MjModel.from_xml_string(env.mjcf)
+  d = mujoco.MjData(m)
+  env.write_mujoco(jax.jit(env.reset)(key), m, d)
+  grip_c, obj_c = [], []
+  for a in ACTIONS:
+    env.step_mujoco(m, d, a)
+    grip_c.append(d.xpos[env._gripper].copy())
+    obj_c.append(d.xpos[env._obj_body].copy())
+  assert np.abs(grip_c[-1] - grip_c[0]).max() > 0.1, "the gripper must really move"
+  gap = lambda x, y: float(np.abs(np.asarray(x) - np.asarray(y)).max())
+  vs_c = gap(grip_w, grip_c), gap(obj_w, obj_c)
+  vs_jax = gap(grip_w, grip_j), gap(obj_w, obj_j)
+  print(f"over {len(ACTIONS)} control steps, gripper / objects: warp vs C {vs_c[0] * 1e3:.3f} / "
+        f"{vs_c[1] * 1e3:.3f} mm, warp vs jax {vs_jax[0] * 1e3:.3f} / {vs_jax[1] * 1e3:.3f} mm")
+  assert max(vs_c) < C_TOL, vs_c
+  assert max(vs_jax) < AGREE_TOL, vs_jax
 
 
 @needs_warp
@@ -97,7 +113,7 @@ def test_undersized_budget_is_detected_and_reset():
       # the env's own step, to read Warp's bits before AutoReset replaces the data
       raw = env.env.step(s, jnp.zeros(4))
       nxt = env.step(s, jnp.zeros(4))
-      out.append((raw.data._impl.overflow, nxt.metrics, nxt.done, nxt.info["blowup"], nxt.info["t"],
+      out.append((raw.data._impl.overflow, nxt.metrics, nxt.done, raw.info["blowup"], nxt.info["t"],
                   jnp.isfinite(nxt.obs["observation"]).all()))
     return out
 
@@ -106,6 +122,7 @@ def test_undersized_budget_is_detected_and_reset():
   assert bits_r & 1, f"NEFC bit expected, got overflow bits {bits_r:#x}"
   assert bits_c & (4 | 8), f"BROADPHASE or NARROWPHASE bit expected, got {bits_c:#x}"
   for m, done, blow, t, fin in ((m_r, done_r, blow_r, t_r, fin_r), (m_c, done_c, blow_c, t_c, fin_c)):
-    assert m["overflow"] == 1.0 and done == 1.0 and blow, "counted and handled like a blow-up"
+    assert m["overflow"] == 1.0 and done == 1.0, "counted, and the episode ends"
+    assert blow, "info['blowup'] set: the learner keeps the episode out of the replay buffer"
     assert t == 0, "AutoReset started a fresh episode"
     assert fin
