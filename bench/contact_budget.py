@@ -80,12 +80,11 @@ def measure_c(env: DeclutterEnv, episodes: int, seed: int) -> dict:
 
 def measure_warp(name: str, n: int, steps: int, seed: int) -> dict:
   """MuJoCo Warp's own peaks per env (nacon / n, ncollision / n, nefc) over n vmapped envs, random actions."""
-  from mujoco import mjx
   env = DeclutterEnv(config.preset(name, impl="warp"), num_envs=n)
   state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), n))
   actions = jax.random.uniform(jax.random.PRNGKey(seed + 1), (steps, n, 4), minval=-1, maxval=1)
 
-  def substeps(s, a):  # the env's step, but recording the counts after every physics step
+  def substeps(s, a):  # the env's step; the counts are those of its last physics step (overflow: any step)
     s2 = jax.vmap(env.step)(s, a)
     impl = s2.data._impl
     return s2, (impl.nacon[0], impl.ncollision[0], impl.nefc.max(), s2.metrics["overflow"].max())
@@ -93,7 +92,6 @@ def measure_warp(name: str, n: int, steps: int, seed: int) -> dict:
   t0 = time.perf_counter()
   _, (nacon, ncoll, nefc, ovf) = jax.jit(lambda s, a: jax.lax.scan(substeps, s, a))(state, actions)
   nacon, ncoll, nefc, ovf = jax.device_get((nacon, ncoll, nefc, ovf))
-  del mjx
   return {"envs": n, "control_steps": steps, "seconds": time.perf_counter() - t0,
           "nacon_per_env_peak": float(nacon.max() / n), "ncollision_per_env_peak": float(ncoll.max() / n),
           "nefc_peak": int(nefc.max()), "overflow_steps": int((ovf > 0).sum()),

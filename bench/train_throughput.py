@@ -64,18 +64,18 @@ def main(argv=None):
     except ValueError as e:
         cli.fail(p.prog, e)
     from mjx_declutter.env import DeclutterEnv
-    env = DeclutterEnv(env_cfg)
     device = jax.devices()[0]
     rows = []
-    print(f"task {env_cfg.task}, device {device.device_kind} ({device.platform}), T={env.episode_length}")
-    print(f"{'num_envs':>9} {'env steps/s':>12} {'updates/s':>10} {'epoch s':>9} {'compile s':>10}")
+    print(f"task {env_cfg.task}, device {device.device_kind} ({device.platform}), T={env_cfg.episode_length}")
+    print(f"{'num_envs':>9} {'impl':>5} {'env steps/s':>12} {'updates/s':>10} {'epoch s':>9} {'compile s':>10}")
     for n in bench.num_envs_list:
-        row = measure(env, dataclasses.replace(base, num_envs=n), bench.repeats)
+        env = DeclutterEnv(env_cfg, num_envs=n)  # per n: Warp sizes its shared contact buffer for n envs
+        row = {"impl": env.impl, **measure(env, dataclasses.replace(base, num_envs=n), bench.repeats)}
         rows.append(row)
-        print(f"{n:>9} {row['env_steps_per_s']:>12.0f} {row['updates_per_s']:>10.1f} {row['epoch_s']:>9.2f} "
-              f"{row['compile_s']:>10.1f}", flush=True)
+        print(f"{n:>9} {env.impl:>5} {row['env_steps_per_s']:>12.0f} {row['updates_per_s']:>10.1f} "
+              f"{row['epoch_s']:>9.2f} {row['compile_s']:>10.1f}", flush=True)
     out = {"device": device.device_kind, "platform": device.platform, "task": env_cfg.task,
-           "episode_length": env.episode_length, "env": dataclasses.asdict(env_cfg), "rows": rows}
+           "episode_length": env_cfg.episode_length, "env": dataclasses.asdict(env_cfg), "rows": rows}
     Path(bench.out).parent.mkdir(parents=True, exist_ok=True)
     Path(bench.out).write_text(json.dumps(out, indent=1))
     print(f"wrote {bench.out}")

@@ -46,9 +46,8 @@ class EnvConfig:
   episode_length: int = 50  # control steps per episode (thesis §7.1)
   action_scale: float = 0.05  # metres of mocap motion per unit action (Fetch)
   impl: str = "jax"  # MJX backend: jax | warp (MuJoCo Warp, the [warp] extra) | auto (warp on a CUDA GPU if installed)
-  nconmax: Optional[int] = None  # warp: contact slots per env (None: budget() from the scene); MJX's naconmax
-  # is nconmax x the env count given to DeclutterEnv (one contact buffer is shared by all vmapped envs)
-  njmax: Optional[int] = None  # warp: constraint rows per env (None: budget() from the scene)
+  nconmax: Optional[int] = None  # warp: contact slots per env; x num_envs = MJX's naconmax (None: sized from scene)
+  njmax: Optional[int] = None  # warp: constraint rows per env (None: sized from the scene, config.budget)
 
   @property
   def control_dt(self) -> float:

@@ -274,7 +274,8 @@ class DeclutterEnv:
     reward = jnp.where(blowup, 0.0, reward)
     done = (truncated | blowup).astype(jnp.float32)
     metrics = {"blowup": physical.astype(jnp.float32), "overflow": overflow.astype(jnp.float32),
-               "is_success": success.astype(jnp.float32), "reward": reward, **{f"reward/{k}": v for k, v in terms.items()}}
+               "is_success": success.astype(jnp.float32), "reward": reward,
+               **{f"reward/{k}": v for k, v in terms.items()}}
     return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
 
   def _check_action(self, action) -> None:
