@@ -481,8 +481,16 @@ def resolve_impl(impl: str) -> str:
   """Host: "jax" or "warp" for cfg.impl; "auto" is warp when it is installed and device 0 is a CUDA GPU.
   (EnvConfig.validate already refused "warp" without warp-lang, in one line.)"""
   if impl == "auto":
-    return "warp" if config.warp_installed() and jax.devices()[0].platform == "gpu" else "jax"
+    return "warp" if config.warp_installed() and _cuda_device0() else "jax"
   return impl
+
+
+def _cuda_device0() -> bool:
+  """jax.devices()[0] is a CUDA GPU (Warp has no ROCm backend, so platform "gpu" alone is not enough)."""
+  try:
+    return jax.devices()[0] in jax.devices("cuda")
+  except RuntimeError:  # no CUDA backend
+    return False
 
 
 # -------------------------------------------------------------------- pure helpers
