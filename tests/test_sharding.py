@@ -1,19 +1,20 @@
-"""Data parallelism (sharding.py): the replay layout by hand, then 4-device vs 1-device training on the real env.
+"""Data parallelism (sharding.py): the replay layout by hand, then 4-device vs 1-device training, and two processes.
 
 The four-device checks need ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` before JAX starts, and the
 other test modules must keep their one device, so they run in one subprocess: this file run as a script,
-``python tests/test_sharding.py OUT``, trains the ``reach`` task with one scene per device on meshes of 1 and 4
-CPU devices, writes and resumes checkpoints across the two, and saves what the tests below assert on in OUT.
+``python tests/test_sharding.py OUT``, trains the ``reach`` task with one scene per device and the toy env of
+test_ddpg.py on meshes of 1 and 4 CPU devices, writes and resumes checkpoints across the two, and saves what the
+tests below assert on in OUT. ``--process`` runs one of two jax.distributed processes of 2 CPU devices each.
 
 Tolerance: 4 devices split the loss, normaliser and metric sums over devices, so they add in another order;
-everything else (env resets, actions, replay draws, buffer contents) is the same computation. The epoch metrics
-(losses, Q means, returns) then differ by at most 2.6e-6 over three epochs (measured); the tests allow
-``ATOL`` = 1e-5 with ``RTOL`` = 1e-4, and ask equality of counts, validity, ``insert_at``, success rates and
-returns. The training state differs more: Adam divides each gradient by its running RMS, so a weight whose
-gradient is ~0 moves by up to ±lr per update whatever the rounding, and params differ by up to 4.5e-4 after
-24 updates (measured; the bound is lr × updates = 2.4e-2). ``STATE_ATOL`` = 5e-3 (with ``RTOL`` 1e-3 for the
-normalisers' large sums) is 10× the measured gap and still far below what a real bug gives: another minibatch,
-per-device normaliser statistics or misplaced episodes change the state by O(0.1).
+everything else (env resets, actions, replay draws, buffer contents) is the same computation. Measured (CPU,
+jax 0.10.2): epoch metrics (losses, Q means, returns) differ by ≤ 7.1e-7 on reach and ≤ 3.6e-7 on the toy env;
+the tests allow ``ATOL`` = 1e-5 (``RTOL`` 1e-4), and ask equality of counts, ``valid``, ``insert_at``, keys and
+success rates. A wrong minibatch, per-device normaliser statistics or misplaced episodes move the losses by
+~1e-2. The training state (params, Adam moments, normalisers, stored episodes) differs by ≤ 5.1e-6 on reach and
+≤ 6.1e-5 on the toy env (the normaliser's m2, a large sum; relative 1e-6). Adam can turn a rounding-level
+gradient of a near-zero weight into a ±lr step (4.5e-4 was seen on a longer reach config), so the state bound
+is one such step: ``STATE_ATOL`` = 1e-3, with ``STATE_RTOL`` = 1e-4 for the large sums.
 """
 import json
 import os
@@ -24,7 +25,7 @@ import numpy as np
 import pytest
 
 ATOL, RTOL = 1e-5, 1e-4  # epoch metrics
-STATE_ATOL, STATE_RTOL = 5e-3, 1e-3  # params, optimiser states, normalisers, stored episodes
+STATE_ATOL, STATE_RTOL = 1e-3, 1e-4  # params, optimiser states, normalisers, stored episodes
 # reach: 4 scenes (one per device on 4), 3-step episodes, an 8-episode buffer that the second epoch fills.
 # MJX under vmap is slow on XLA:CPU (~1 s per batched step here), so the real env runs 2 short epochs ...
 REACH = ("--task reach --episode-length 3 --num-envs 4 --n-cycles 1 --n-batches 4 --batch-size 16 --layers 1 "
