@@ -155,6 +155,9 @@ def run_round(logdir: str, epochs: int, mode: str, rng: random.Random, expect_s:
     t0, killed_by_parent = time.monotonic(), False
     delay = rng.uniform(0.0, expect_s) if mode == "timer" else None
     tmp_seen = None
+    stale = set()  # a tmp directory left by the previous kill: wait for the child to remove it first
+    if mode == "tmpdir" and os.path.isdir(os.path.join(logdir, "checkpoints")):
+        stale = {n for n in os.listdir(os.path.join(logdir, "checkpoints")) if ".orbax-checkpoint-tmp" in n}
     while proc.poll() is None:
         elapsed = time.monotonic() - t0
         if mode == "timer" and elapsed >= delay:
@@ -165,6 +168,8 @@ def run_round(logdir: str, epochs: int, mode: str, rng: random.Random, expect_s:
             ck = os.path.join(logdir, "checkpoints")
             names = os.listdir(ck) if os.path.isdir(ck) else []
             tmp = [n for n in names if ".orbax-checkpoint-tmp" in n]
+            stale &= set(tmp)
+            tmp = [n for n in tmp if n not in stale]
             if tmp:
                 proc.send_signal(signal.SIGKILL)
                 killed_by_parent, tmp_seen = True, tmp[0]
