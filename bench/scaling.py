@@ -67,24 +67,25 @@ def main(argv=None):
     except ValueError as e:
         cli.fail(p.prog, e)
     from mjx_declutter.env import DeclutterEnv
-    env = DeclutterEnv(env_cfg)
     device = jax.devices()[0]
     say = print if sharding.is_main() else (lambda *a, **k: None)
-    say(f"task {env_cfg.task}, {device.device_kind} ({device.platform}) x{jax.device_count()}, T={env.episode_length}, "
-        f"{'strong' if bench.strong else 'weak'} scaling, jax {jax.__version__}")
+    say(f"task {env_cfg.task}, {device.device_kind} ({device.platform}) x{jax.device_count()}, "
+        f"T={env_cfg.episode_length}, {'strong' if bench.strong else 'weak'} scaling, jax {jax.__version__}")
     say(f"{'devices':>7} {'num_envs':>9} {'batch':>6} {'env steps/s':>12} {'updates/s':>10} {'epoch s':>8} "
         f"{'compile s':>10} {'speed-up':>9}")
     rows = []
     for d in counts:
         num_envs, batch = _global(base, d, bench.strong)
         cfg = dataclasses.replace(base, num_envs=num_envs, batch_size=batch)
-        row = {"devices": d, **measure(env, cfg, bench.repeats, sharding.make_mesh(jax.devices()[:d]))}
+        env = DeclutterEnv(env_cfg, num_envs=num_envs)  # per point, as train does (Warp sizes buffers for the batch)
+        row = {"devices": d, "impl": env.impl,
+               **measure(env, cfg, bench.repeats, sharding.make_mesh(jax.devices()[:d]))}
         row["speedup"] = row["env_steps_per_s"] / rows[0]["env_steps_per_s"] if rows else 1.0
         rows.append(row)
         say(f"{d:>7} {num_envs:>9} {batch:>6} {row['env_steps_per_s']:>12.0f} {row['updates_per_s']:>10.1f} "
             f"{row['epoch_s']:>8.2f} {row['compile_s']:>10.1f} {row['speedup']:>9.2f}", flush=True)
     out = {"device": device.device_kind, "platform": device.platform, "processes": jax.process_count(),
-           "jax": jax.__version__, "task": env_cfg.task, "episode_length": env.episode_length,
+           "jax": jax.__version__, "task": env_cfg.task, "episode_length": env_cfg.episode_length,
            "mode": "strong" if bench.strong else "weak", "env": dataclasses.asdict(env_cfg),
            "train": dataclasses.asdict(base), "rows": rows}
     if sharding.is_main():
