@@ -20,14 +20,27 @@ class EnvConfig:
   n_objects: int = 3  # objects on the table (reach: 0, push: 1)
   n_stacks: int = 1  # number of stacks; each holds `stack_height` objects, the rest lie free
   stack_height: int = 2  # objects per stack, bottom to top
-  shapes: Tuple[str, ...] = SHAPES  # shapes drawn for free objects and stack tops; stack bases are boxes
-  size_min: float = 0.02  # smallest object half-size (m), per dimension, per episode
-  size_max: float = 0.035  # largest object half-size (m)
+  shapes: Tuple[str, ...] = SHAPES  # shapes drawn for free and behind objects; stacks are boxes
+  size_min: float = 0.008  # bound: no object half-size (m, any dimension) is smaller; the ranges below obey it
+  size_max: float = 0.055  # bound: no object half-size is larger (<= 0.06, the gripper opening)
+  free_size: Tuple[float, float] = (0.02, 0.035)  # half-size range (m, per dimension) of free objects
+  base_size: Tuple[float, float] = (0.012, 0.016)  # half footprint range (m, x and y) of a stack's bottom box
+  base_half_height: Tuple[float, float] = (0.013, 0.015)  # half-height range (m) of a stack's bottom box
+  cover_half_height: Tuple[float, float] = (0.015, 0.025)  # half-height range (m) of the box on a stack's
+  # bottom (level 1) and half-size range of boxes above it; kept low so the light bottom box sinks < 1 mm
+  stack_cover: float = 1.2  # level 1 overhangs the bottom box by stack_cover x its height on every side, so
+  # the 45° camera cannot see under it (1.0 hides it exactly at 45° elevation; far cells are seen at ~37°);
+  # 0: plain stacks, every level drawn like a free object (box base, any shape above)
+  n_behind: int = 0  # free objects hidden behind a stack: on the arm side, along the camera ray (<= n_stacks)
+  behind_size: Tuple[float, float] = (0.015, 0.025)  # half-size range (m, per dimension) of those objects
+  behind_gap: float = 0.004  # horizontal gap between a stack and the object behind it (m)
   density: float = 400.0  # object density (kg/m^3); mass follows the per-episode size
-  randomize_size: bool = True  # draw object sizes per episode (else every object is size_max-ish mid size)
+  randomize_size: bool = True  # draw object sizes per episode (else every range's midpoint)
   randomize_color: bool = True  # draw object colours per episode (else a fixed palette)
   scene_seed: int = 0  # seed of the compile-time shape assignment per object slot
   spawn_half_extent: Tuple[float, float] = (0.2, 0.28)  # xy half extents of the spawn area around table centre
+  cell_margin: float = 0.003  # free space kept around the largest unit in a spawn-grid cell (m)
+  cell_jitter: float = 0.01  # units move up to this far (m, per axis) from their cell centre, within the margin
   n_registered: int = 3  # registered objects (thesis §4.2): positions observed; ids 0..n_registered-1
   n_registered_occluded: int = 2  # of those, how many are lower objects of stacks (occluded); rest unoccluded
   reward: str = "exp6"  # declutter reward function, thesis Table 7.1
@@ -74,6 +87,18 @@ class EnvConfig:
     _check(0 < self.size_min <= self.size_max,
            f"need 0 < size_min <= size_max, got {self.size_min}, {self.size_max}")
     _check(self.size_max <= 0.06, f"size_max must be <= 0.06 m (gripper opening), got {self.size_max}")
+    for name in ("free_size", "base_size", "base_half_height", "cover_half_height", "behind_size"):
+      lo, hi = getattr(self, name)
+      _check(self.size_min <= lo <= hi <= self.size_max,
+             f"{name} must satisfy size_min <= lo <= hi <= size_max ({self.size_min}, {self.size_max}), "
+             f"got {(lo, hi)}")
+    cover = self.base_size[1] + 2 * self.stack_cover * self.base_half_height[1]
+    _check(self.stack_cover >= 0 and cover <= self.size_max,
+           f"need stack_cover >= 0 and base_size[1] + 2 * stack_cover * base_half_height[1] ({cover:.4f}) "
+           f"<= size_max ({self.size_max})")
+    _check(self.behind_gap >= 0 and self.cell_margin >= 0 and self.cell_jitter >= 0,
+           f"behind_gap, cell_margin and cell_jitter must be >= 0, got {self.behind_gap}, {self.cell_margin}, "
+           f"{self.cell_jitter}")
     _check(self.timestep > 0 and self.substeps >= 1,
            f"need timestep > 0 and substeps >= 1, got {self.timestep}, {self.substeps}")
     _check(self.episode_length >= 1, f"episode_length must be >= 1, got {self.episode_length}")
@@ -92,6 +117,10 @@ class EnvConfig:
       _check(0 <= self.n_registered_occluded <= self.n_registered,
              f"n_registered_occluded must be in [0, n_registered={self.n_registered}], "
              f"got {self.n_registered_occluded}")
+      n_free = self.n_objects - self.n_stacks * self.stack_height
+      _check(0 <= self.n_behind <= min(self.n_stacks, n_free),
+             f"n_behind must be in [0, min(n_stacks, free objects)] = [0, {min(self.n_stacks, n_free)}], "
+             f"got {self.n_behind}")
       n_lower = self.n_stacks * (self.stack_height - 1)
       _check(self.n_registered_occluded <= n_lower,
              f"n_registered_occluded ({self.n_registered_occluded}) exceeds the stacked lower objects ({n_lower})")
@@ -125,18 +154,22 @@ def _check(ok: bool, message: str) -> None:
 
 
 _PRESETS = {
-    # thesis §7.2: three objects, a stack of two plus one free; all three registered.
-    "single": dict(n_objects=3, n_stacks=1, stack_height=2, n_registered=3, n_registered_occluded=1),
-    # thesis §7.3: several stacks and clusters.
+    # thesis §7.2: three objects, a stack of two plus one free; all three registered. The plain layout
+    # (docs/design.md, "Placement and occlusion"): the physics tests' reference scene.
+    "single": dict(n_objects=3, n_stacks=1, stack_height=2, n_registered=3, n_registered_occluded=1,
+                   stack_cover=0.0, cell_jitter=0.003),
+    # thesis §7.3: several stacks and clusters; one free object hides behind each stack.
     "multi": dict(n_objects=12, n_stacks=3, stack_height=2, n_registered=3, n_registered_occluded=2,
-                  max_geom_pairs=24, max_contact_points=96),
+                  n_behind=3, spawn_half_extent=(0.23, 0.31), max_geom_pairs=24, max_contact_points=96),
     "dense": dict(n_objects=30, n_stacks=6, stack_height=3, n_registered=3, n_registered_occluded=2,
-                  size_min=0.018, size_max=0.028, spawn_half_extent=(0.22, 0.3),
-                  max_geom_pairs=48, max_contact_points=160),
+                  n_behind=6, size_min=0.006, size_max=0.04, free_size=(0.018, 0.028),
+                  behind_size=(0.014, 0.02), base_size=(0.012, 0.016), base_half_height=(0.006, 0.008),
+                  cover_half_height=(0.01, 0.016),
+                  spawn_half_extent=(0.23, 0.33), max_geom_pairs=48, max_contact_points=160),
     # known-answer tasks: FetchReach / FetchPush semantics with the same arm.
     "reach": dict(task="reach", n_objects=0, n_stacks=0, n_registered=0, n_registered_occluded=0),
     "push": dict(task="push", n_objects=1, n_stacks=0, n_registered=1, n_registered_occluded=0,
-                 shapes=("box",), size_min=0.025, size_max=0.025, randomize_size=False),
+                 shapes=("box",), free_size=(0.025, 0.025), randomize_size=False),
 }
 PRESETS = tuple(_PRESETS)
 

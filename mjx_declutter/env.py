@@ -82,6 +82,7 @@ class DeclutterEnv:
     self._finger_qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
     self._shape = np.array([["box", "sphere", "capsule"].index(s.shape) for s in self.slots], np.int32)
     self._grid, self._cell = scene.grid(cfg)
+    self._layout_ids()
     self._grip_init = np.array(scene.GRIPPER_INIT[cfg.task], np.float32)
     self._grip_lo = np.array([scene.TABLE_POS[0] - scene.TABLE_HALF[0] - 0.1,
                               scene.TABLE_POS[1] - scene.TABLE_HALF[1] - 0.1,
@@ -108,19 +109,56 @@ class DeclutterEnv:
     return d.qpos.copy()
 
   # ---------------------------------------------------------------- per-episode scene
+  def _layout_ids(self) -> None:
+    """Host lookups for the per-episode layout: size draws per slot and which slot goes where."""
+    cfg, sl = self.cfg, self.slots
+    rng = [scene.draw_range(cfg, x) for x in sl]
+    self._size_lo = np.array([r[0] for r in rng], np.float32).reshape(-1, 3)
+    self._size_hi = np.array([r[1] for r in rng], np.float32).reshape(-1, 3)
+    self._is_cover = np.array([scene.size_kind(cfg, x) == "cover" for x in sl], bool)
+    bases = {x.stack: i for i, x in enumerate(sl) if x.stack >= 0 and x.level == 0}
+    self._base_of = np.array([bases.get(x.stack, 0) for x in sl], np.int32)
+    self._stacked = np.array([i for i, x in enumerate(sl) if x.stack >= 0], np.int32)
+    self._stack_of = np.array([sl[i].stack for i in self._stacked], np.int32)
+    self._member = np.zeros((cfg.n_stacks, len(sl)), bool)  # [stack, slot]
+    self._member[self._stack_of, self._stacked] = True
+    self._open = np.array([i for i, x in enumerate(sl) if x.role == "free"], np.int32)
+    behind = sorted((x.anchor, i) for i, x in enumerate(sl) if x.role == "behind")
+    self._behind = np.array([i for _, i in behind], np.int32)
+    self._anchor = np.array([a for a, _ in behind], np.int32)
+    # Unit per slot (one yaw each): stacks 0..S-1, then free objects, then objects behind stacks.
+    unit = np.zeros(len(sl), np.int32)
+    unit[self._stacked] = self._stack_of
+    unit[self._open] = cfg.n_stacks + np.arange(len(self._open))
+    unit[self._behind] = cfg.n_stacks + len(self._open) + np.arange(len(self._behind))
+    self._unit = unit
+    self._plain = cfg.stack_cover == 0 and len(self._behind) == 0
+    if cfg.task == "declutter" and not self._plain:
+      self._pairs, self._singles = scene.tiling(cfg)
+      self._ny = len(self._grid) // len(np.unique(self._grid[:, 0]))
+
+  # ---------------------------------------------------------------- per-episode scene
   def _sample_scene(self, key: jax.Array) -> Dict[str, jax.Array]:
-    """Per-object size, rgba, mass and diagonal inertia for one episode (scene randomisation)."""
+    """Per-object size, rgba, mass and diagonal inertia for one episode (scene randomisation).
+
+    Each slot draws from its role's range (scene.draw_range). A stack's level-1 box covers the flat bottom
+    box: its half footprint is the bottom's plus stack_cover x the bottom's height.
+    """
     cfg, n = self.cfg, self.n_objects
     k_size, k_col = jax.random.split(key)
-    lo, hi = cfg.size_min, cfg.size_max
     if cfg.randomize_size:
-      u = jax.random.uniform(k_size, (n, 3), minval=lo, maxval=hi)
+      u = jax.random.uniform(k_size, (n, 3))
     else:
-      u = jnp.full((n, 3), 0.5 * (lo + hi))
+      u = jnp.full((n, 3), 0.5)
+    raw = jnp.asarray(self._size_lo) + u * jnp.asarray(self._size_hi - self._size_lo)
     shape = jnp.asarray(self._shape)[:, None]
     # box: half extents; sphere: radius; capsule: 0.75 * (radius, half-length) so footprints fit a cell.
-    size = jnp.where(shape == 0, u, jnp.where(shape == 1, u[:, :1] * jnp.array([1.0, 0.0, 0.0]),
-                                              0.75 * u * jnp.array([1.0, 1.0, 0.0])))
+    size = jnp.where(shape == 0, raw, jnp.where(shape == 1, raw[:, :1] * jnp.array([1.0, 0.0, 0.0]),
+                                                0.75 * raw * jnp.array([1.0, 1.0, 0.0])))
+    if self._is_cover.any():
+      base = size[self._base_of]
+      cover = jnp.concatenate([base[:, :2] + 2 * cfg.stack_cover * base[:, 2:], raw[:, 2:]], -1)
+      size = jnp.where(jnp.asarray(self._is_cover)[:, None], cover, size)
     mass, inertia = _mass_inertia(self._shape, size, cfg.density)
     if cfg.randomize_color:
       hsv = jax.random.uniform(k_col, (n, 3), minval=jnp.array([0.0, 0.5, 0.5]), maxval=1.0)
@@ -163,32 +201,88 @@ class DeclutterEnv:
     """Vertical half extent of each object at rest (boxes upright, capsules lying)."""
     return jnp.where(jnp.asarray(self._shape) == 0, size[:, 2], size[:, 0])
 
-  def _place_declutter(self, key: jax.Array, size: jax.Array):
-    """Object positions and yaw quaternions: stacks and free objects on random cells of the spawn grid."""
-    cfg = self.cfg
+  def _footprint(self, size: jax.Array, yaw: jax.Array, u: jax.Array = None) -> jax.Array:
+    """Footprint radius of each object, or with `u` (..., 2) unit directions its support along u: how far
+    the footprint reaches that way (boxes upright, capsules lying along their yaw)."""
+    shape = jnp.asarray(self._shape)
+    if u is None:
+      return jnp.where(shape == 0, jnp.hypot(size[:, 0], size[:, 1]),
+                       jnp.where(shape == 1, size[:, 0], size[:, 0] + size[:, 1]))
+    along = jnp.abs(u[..., 0] * jnp.cos(yaw) + u[..., 1] * jnp.sin(yaw))
+    across = jnp.abs(-u[..., 0] * jnp.sin(yaw) + u[..., 1] * jnp.cos(yaw))
+    return jnp.where(shape == 0, along * size[:, 0] + across * size[:, 1],
+                     jnp.where(shape == 1, size[:, 0], size[:, 0] + along * size[:, 1]))
+
+  def _place_plain(self, key: jax.Array, size: jax.Array):
+    """Plain layout (stack_cover = 0, no objects behind stacks): stacks and free objects on random cells."""
+    cfg, n_s = self.cfg, self.cfg.n_stacks
     k_cell, k_jit, k_yaw = jax.random.split(key, 3)
-    n_units = cfg.n_stacks + (cfg.n_objects - cfg.n_stacks * cfg.stack_height)
+    n_units = n_s + len(self._open)
     cells = jax.random.permutation(k_cell, len(self._grid))[:n_units]
     centres = jnp.asarray(self._grid, jnp.float32)[cells]
-    centres = centres + jax.random.uniform(k_jit, centres.shape, minval=-0.003, maxval=0.003)
-    yaw_unit = jax.random.uniform(k_yaw, (n_units,), minval=-np.pi, maxval=np.pi)
-    # Unit index per slot: stacks take units 0..n_stacks-1, free objects the rest in slot order.
-    unit = np.zeros(self.n_objects, np.int32)
-    free_count = 0
-    for i, sl in enumerate(self.slots):
-      if sl.stack >= 0:
-        unit[i] = sl.stack
-      else:
-        unit[i] = cfg.n_stacks + free_count
-        free_count += 1
+    centres = centres + jax.random.uniform(k_jit, centres.shape, minval=-1.0, maxval=1.0) * cfg.cell_jitter
+    yaw = jax.random.uniform(k_yaw, (n_units,), minval=-np.pi, maxval=np.pi)[self._unit]
+    return centres[self._unit], yaw
+
+  def _place_declutter(self, key: jax.Array, size: jax.Array):
+    """Object positions and yaws (docs/design.md, "Placement and occlusion").
+
+    Every stack takes a pair of neighbouring grid cells along x; objects behind stacks sit in the stack's
+    view shadow: along the camera ray, past the stack's far side by `behind_gap`. Free objects take the
+    remaining cells. Each unit moves randomly within its cell as far as its footprint allows.
+    """
+    cfg, cell, n_s = self.cfg, self._cell, self.cfg.n_stacks
+    if self._plain:
+      xy, yaw = self._place_plain(key, size)
+      return jnp.concatenate([xy, self._stack_z(size)[:, None]], -1), yaw
+    centres = jnp.asarray(self._grid, jnp.float32)
+    k_cell, k_jit, k_yaw = jax.random.split(key, 3)
+    k_tile, k_pair, k_free = jax.random.split(k_cell, 3)
+    k_stack, k_open = jax.random.split(k_jit)
+    # A tiling per y-row (pairs and singles are listed row by row), then a random choice of cells.
+    flip = jax.random.bernoulli(k_tile, 0.5, (self._ny,))
+    n_p, n_1 = self._pairs.shape[1], self._singles.shape[1]
+    pairs = jnp.where(jnp.repeat(flip, n_p // self._ny)[:, None], self._pairs[1], self._pairs[0])
+    singles = jnp.where(jnp.repeat(flip, n_1 // self._ny), self._singles[1], self._singles[0])
+    pairs = pairs[jax.random.permutation(k_pair, n_p)]
+    pool = jnp.concatenate([singles, pairs[n_s:].reshape(-1)])
+    free_cells = pool[jax.random.permutation(k_free, pool.shape[0])][:len(self._open)]
+    n_units = n_s + len(self._open) + len(self._behind)
+    yaw = jax.random.uniform(k_yaw, (n_units,), minval=-np.pi, maxval=np.pi)[self._unit]
+    radius = self._footprint(size, yaw)
+    # Stacks and free objects: the cell centre plus up to cell_jitter, as far as the footprint leaves 3 mm.
+    member = jnp.asarray(self._member)
+    r_stack = jnp.where(member, radius, 0.0).max(-1, initial=0.0)
+    slack = lambda r: jnp.clip(cell / 2 - r - 0.003, 0.0, cfg.cell_jitter)[:, None]
+    stack_xy = centres[pairs[:n_s, 0]] + jax.random.uniform(k_stack, (n_s, 2), minval=-1, maxval=1) * slack(r_stack)
+    open_xy = centres[free_cells] + jax.random.uniform(
+        k_open, (len(self._open), 2), minval=-1, maxval=1) * slack(radius[self._open])
+    # Behind stack a: along the ray from the camera through the stack, separated along that ray.
+    a, b = self._anchor, self._behind
+    s_xy = stack_xy[a]
+    ray = s_xy - jnp.asarray(scene.camera_pos()[:2], jnp.float32)
+    ray = ray / jnp.linalg.norm(ray, axis=-1, keepdims=True)
+    reach = self._footprint(size, yaw, ray[:, None, :])  # (n_behind, n_objects)
+    reach_stack = jnp.where(member[a], reach, 0.0).max(-1, initial=0.0)
+    reach_self = reach[jnp.arange(len(b)), b]
+    b_xy = s_xy + ray * (reach_stack + cfg.behind_gap + reach_self)[:, None]
+    # Keep stack and shadow object inside their y-row (the ray leans up to ~20° sideways).
+    row = centres[pairs[a, 0], 1]
+    lo = jnp.minimum(s_xy[:, 1] - r_stack[a], b_xy[:, 1] - radius[b])
+    hi = jnp.maximum(s_xy[:, 1] + r_stack[a], b_xy[:, 1] + radius[b])
+    shift = jnp.maximum(0.0, row - cell / 2 + 0.002 - lo) - jnp.maximum(0.0, hi - (row + cell / 2 - 0.002))
+    stack_xy = stack_xy.at[a, 1].add(shift)
+    b_xy = b_xy.at[:, 1].add(shift)
+    xy = jnp.zeros((self.n_objects, 2), jnp.float32)
+    xy = xy.at[self._stacked].set(stack_xy[self._stack_of]).at[self._open].set(open_xy).at[b].set(b_xy)
+    return jnp.concatenate([xy, self._stack_z(size)[:, None]], -1), yaw
+
+  def _stack_z(self, size: jax.Array) -> jax.Array:
+    """Centre heights: table top + the heights of the objects below in the same stack + own half height."""
     hh = self._half_height(size)
-    # z: table top + the heights of the objects below in the same stack + own half height.
-    below = np.array([[1.0 if (a.stack == b.stack and a.stack >= 0 and a.level < b.level) else 0.0
-                       for a in self.slots] for b in self.slots], np.float32).reshape(self.n_objects, -1)
-    z = scene.TABLE_TOP + jnp.asarray(below) @ (2 * hh) + hh
-    xy = centres[unit]
-    pos = jnp.concatenate([xy, z[:, None]], -1)
-    return pos, yaw_unit[unit]
+    below = np.array([[1.0 if (p.stack == q.stack and p.stack >= 0 and p.level < q.level) else 0.0
+                       for p in self.slots] for q in self.slots], np.float32).reshape(self.n_objects, -1)
+    return scene.TABLE_TOP + jnp.asarray(below) @ (2 * hh) + hh
 
   def _object_quat(self, yaw: jax.Array) -> jax.Array:
     """World quaternions: yaw about z; capsules additionally lie down (their axis onto body x)."""

@@ -50,49 +50,98 @@ CAMERA_FOVY = 35.0  # degrees
 class Slot:
   """One object slot: its compile-time shape and its role in the per-episode layout."""
   shape: str  # box | sphere | capsule
-  role: str  # lower (in a stack, occluded) | top (of a stack) | free
-  stack: int  # stack index, -1 if free
-  level: int  # 0 = bottom of its stack; 0 for free objects
+  role: str  # lower (in a stack, under its top: occluded) | top (of a stack) | free | behind (a stack's shadow)
+  stack: int  # stack index, -1 if not in a stack
+  level: int  # 0 = bottom of its stack; 0 for free and behind objects
+  anchor: int = -1  # behind objects: the stack they hide behind; -1 otherwise
 
 
 def slots(cfg: EnvConfig) -> List[Slot]:
   """Object slots in id order: registered occluded first, then registered unoccluded, then the rest.
 
-  Unoccluded registered objects are free objects first, then stack tops (thesis §5.1: two occluded and
-  one unoccluded registered object by default).
+  Registered occluded objects are lower stack objects, bottom levels first (the most hidden ones);
+  unoccluded ones are free objects first, then stack tops (thesis §5.1: two occluded and one unoccluded
+  registered object by default). Objects behind stacks are never registered.
   """
   rng = np.random.default_rng(cfg.scene_seed)
   n_free = cfg.n_objects - cfg.n_stacks * cfg.stack_height
-  lower = [(s, l) for s in range(cfg.n_stacks) for l in range(cfg.stack_height - 1)]
-  tops = [(s, cfg.stack_height - 1) for s in range(cfg.n_stacks)]
-  # Bottom levels first, so registered occluded objects are the most hidden ones.
+  n_behind = cfg.n_behind if cfg.task == "declutter" else 0
+  lower = [(s, l, -1) for s in range(cfg.n_stacks) for l in range(cfg.stack_height - 1)]
+  tops = [(s, cfg.stack_height - 1, -1) for s in range(cfg.n_stacks)]
   lower.sort(key=lambda sl: (sl[1], sl[0]))
-  free = [(-1, 0)] * n_free
+  free = [(-1, 0, -1)] * (n_free - n_behind)
+  behind = [(-1, 0, k) for k in range(n_behind)]
   unoccluded = free + tops
-  if cfg.task == "push":
-    shapes = ["box"]
-  else:
-    shapes = None
   n_occ = cfg.n_registered_occluded if cfg.task == "declutter" else 0
   n_reg = cfg.n_registered if cfg.task == "declutter" else 0
   n_unocc = max(0, n_reg - n_occ)
-  ordered = lower[:n_occ] + unoccluded[:n_unocc] + lower[n_occ:] + unoccluded[n_unocc:]
+  ordered = lower[:n_occ] + unoccluded[:n_unocc] + lower[n_occ:] + unoccluded[n_unocc:] + behind
   out = []
-  for i, (s, l) in enumerate(ordered):
-    role = "free" if s < 0 else ("top" if l == cfg.stack_height - 1 else "lower")
-    if shapes is not None:
-      shape = shapes[0]
-    elif role == "lower":
+  for s, l, a in ordered:
+    if a >= 0:
+      role = "behind"
+    else:
+      role = "free" if s < 0 else ("top" if l == cfg.stack_height - 1 else "lower")
+    # Covered stacks are boxes (a sphere or capsule on a box rolls off a wide one and cannot cover it): the
+    # bottom one flat, the one on it wider. Plain stacks (stack_cover = 0) have a box base and any top.
+    if cfg.task == "push" or (s >= 0 and (l == 0 or cfg.stack_cover > 0)):
       shape = "box"
     else:
       shape = str(rng.choice(list(cfg.shapes)))
-    out.append(Slot(shape=shape, role=role, stack=s, level=l))
+    out.append(Slot(shape=shape, role=role, stack=s, level=l, anchor=a))
   return out
 
 
+def size_kind(cfg: EnvConfig, slot: Slot) -> str:
+  """How `env.reset` draws the slot's size: base (stack bottom), cover (level 1), upper (levels >= 2),
+  behind or free. Plain stacks (stack_cover = 0) draw like free objects."""
+  if slot.stack >= 0 and cfg.stack_cover > 0:
+    return ("base", "cover", "upper")[min(slot.level, 2)]
+  return "behind" if slot.role == "behind" else "free"
+
+
+def draw_range(cfg: EnvConfig, slot: Slot) -> Tuple[np.ndarray, np.ndarray]:
+  """Per-dimension (lo, hi) of the uniform draw behind the slot's size (see env._sample_scene).
+
+  free/behind: a box's half extents; a sphere's radius is dim 0; a capsule's (radius, half-length) are
+  0.75 x dims 0, 1. base: half footprint x, y and half height. upper: a box's half extents. cover: dim 2
+  is the half height (its footprint is the base's plus the overhang, so dims 0, 1 are unused).
+  """
+  kind = size_kind(cfg, slot)
+  if kind == "base":
+    lo, hi = zip(cfg.base_size, cfg.base_size, cfg.base_half_height)
+  elif kind in ("cover", "upper"):
+    lo, hi = zip(*[cfg.cover_half_height] * 3)
+  elif kind == "behind":
+    lo, hi = zip(*[cfg.behind_size] * 3)
+  else:
+    lo, hi = zip(*[cfg.free_size] * 3)
+  return np.array(lo, np.float32), np.array(hi, np.float32)
+
+
+def max_size(cfg: EnvConfig, slot: Slot) -> np.ndarray:
+  """The largest geom_size the slot can take (compiled into the model: a conservative rbound)."""
+  lo, hi = draw_range(cfg, slot)
+  if size_kind(cfg, slot) == "cover":
+    xy = cfg.base_size[1] + 2 * cfg.stack_cover * cfg.base_half_height[1]
+    return np.array([xy, xy, hi[2]], np.float32)
+  return {"box": hi, "sphere": np.array([hi[0], 0, 0]),
+          "capsule": 0.75 * np.array([hi[0], hi[1], 0])}[slot.shape].astype(np.float32)
+
+
+def footprint_radius(shape: str, size: np.ndarray) -> float:
+  """Radius of the circle around an object's footprint at any yaw (boxes upright, capsules lying)."""
+  return {"box": float(np.hypot(size[0], size[1])), "sphere": float(size[0]),
+          "capsule": float(size[0] + size[1])}[shape]
+
+
 def grid(cfg: EnvConfig) -> Tuple[np.ndarray, float]:
-  """Centres (n_cells, 2) of the spawn grid and the cell size; one stack or free object per cell."""
-  cell = 3.0 * cfg.size_max + 0.006  # footprint radius <= 1.5 * size_max (see sample sizes in env.py)
+  """Centres (n_cells, 2) of the spawn grid, row-major in (x, y), and the cell size.
+
+  A cell holds one stack or one free object at any yaw with cfg.cell_margin to spare on each side.
+  """
+  radius = max([footprint_radius(sl.shape, max_size(cfg, sl)) for sl in slots(cfg)] + [0.0])
+  cell = 2 * (radius + cfg.cell_margin)
   hx, hy = cfg.spawn_half_extent
   nx, ny = max(1, int(2 * hx // cell)), max(1, int(2 * hy // cell))
   xs = TABLE_POS[0] + (np.arange(nx) - (nx - 1) / 2) * cell
@@ -101,10 +150,38 @@ def grid(cfg: EnvConfig) -> Tuple[np.ndarray, float]:
   return centres, cell
 
 
+def tiling(cfg: EnvConfig) -> Tuple[np.ndarray, np.ndarray]:
+  """Two tilings of the grid into clusters and singles: pairs (2, n_pairs, 2) and singles (2, n_singles).
+
+  A pair is (stack cell, behind cell): two neighbours along x, the stack's on the camera side (+x), so an
+  object behind the stack lies between it and the arm. Each y-row is cut into pairs from the camera side
+  (tiling 0) or, when the row has an odd number of cells, from one cell further back (tiling 1); `reset`
+  picks a tiling per row. Raises ValueError when the preset does not fit.
+  """
+  centres, cell = grid(cfg)
+  nx = len(np.unique(centres[:, 0]))
+  ny = len(centres) // nx
+  idx = np.arange(nx * ny).reshape(nx, ny)  # [ix, iy], centres are row-major in (x, y)
+  pairs, singles = [], []
+  for shift in (0, nx % 2):
+    cols = list(range(nx - 1 - shift, 0, -2))  # stack columns, from the camera side
+    used = {c for c in cols} | {c - 1 for c in cols}
+    pairs.append([(idx[c, j], idx[c - 1, j]) for j in range(ny) for c in cols])
+    singles.append([idx[c, j] for j in range(ny) for c in range(nx) if c not in used])
+  pairs = np.array(pairs, np.int32).reshape(2, -1, 2)
+  singles = np.array(singles, np.int32).reshape(2, -1)
+  n_free = cfg.n_objects - cfg.n_stacks * cfg.stack_height - (cfg.n_behind if cfg.task == "declutter" else 0)
+  n_pairs, n_singles = pairs.shape[1], singles.shape[1]
+  if cfg.n_stacks > n_pairs or n_free > n_singles + 2 * (n_pairs - cfg.n_stacks):
+    raise ValueError(f"the spawn area holds {n_pairs} stack cells and {n_singles} single cells of "
+                     f"{cell:.3f} m; {cfg.n_stacks} stacks and {n_free} free objects do not fit "
+                     f"(enlarge spawn_half_extent or shrink the sizes)")
+  return pairs, singles
+
+
 def _object_xml(i: int, slot: Slot, cfg: EnvConfig) -> str:
-  s = cfg.size_max
-  # Compiled at the largest size (conservative rbound); per-episode sizes replace geom_size.
-  size = {"box": f"{s} {s} {s}", "sphere": f"{s}", "capsule": f"{0.75 * s} {0.75 * s}"}[slot.shape]
+  # Compiled at the slot's largest size (conservative rbound); per-episode sizes replace geom_size.
+  size = " ".join(f"{v:.6g}" for v in max_size(cfg, slot)[:{"box": 3, "sphere": 1, "capsule": 2}[slot.shape]])
   # Park slots far apart below the table until reset places them (keeps the compiled state sane).
   px, py = 3.0 + 0.2 * i, 0.0
   return f"""
@@ -116,13 +193,18 @@ def _object_xml(i: int, slot: Slot, cfg: EnvConfig) -> str:
     </body>"""
 
 
+def camera_pos() -> np.ndarray:
+  """World position of scene_cam."""
+  c45 = np.cos(np.pi / 4) * CAMERA_DISTANCE
+  return np.array([TABLE_POS[0] + c45, TABLE_POS[1], TABLE_TOP + c45])
+
+
 def build_mjcf(cfg: EnvConfig) -> str:
   """The MJCF string of the scene for `cfg` (objects parked; `env.reset` places them)."""
   objects = "".join(_object_xml(i, sl, cfg) for i, sl in enumerate(slots(cfg)))
   gx, gy, gz = GRIPPER_INIT[cfg.task]
   cx, cy = TABLE_POS
-  c45 = np.cos(np.pi / 4) * CAMERA_DISTANCE
-  cam_pos = f"{cx + c45:.4f} {cy} {TABLE_TOP + c45:.4f}"
+  cam_pos = " ".join(f"{v:.4f}" for v in camera_pos())
   numeric = (f'<numeric name="max_geom_pairs" data="{cfg.max_geom_pairs}"/>'
              f'<numeric name="max_contact_points" data="{cfg.max_contact_points}"/>')
   arm = 'contype="0" conaffinity="0" group="1"'
