@@ -6,12 +6,16 @@ driven by a mocap body welded to it.
 
 Scene randomisation (what MJX allows; see docs/design.md "Scene randomisation"). MJX compiles one
 collision function per pair of geom *types*, so geom types are fixed at compile time: each object slot
-gets one shape from `cfg.shapes`, drawn on the host with `cfg.scene_seed` (stack bases are always boxes,
-so that stacks can stand). Everything else is drawn per episode inside `reset` and kept in the env state:
-the geom size, the rgba, the mass and the diagonal inertia of every object, with the constraint weights
-derived from them (per-env model fields that `step` writes into the MJX model under vmap), plus the poses. MJX builds box collision geometry from
-`geom_size` at run time, so per-env sizes collide correctly. The compiled model holds the largest sizes,
-so `geom_rbound` (the MJX broad phase and MuJoCo C's) is conservative.
+gets one shape from `cfg.shapes`, drawn on the host with `cfg.scene_seed` (stack levels are boxes, so that
+stacks can stand; plain stacks may carry any top). Everything else is drawn per episode inside `reset` and
+kept in the env state: the geom size (from the slot's role, `draw_range`), the rgba, the mass and the
+diagonal inertia of every object, with the constraint weights derived from them (per-env model fields that
+`step` writes into the MJX model under vmap), plus the poses. MJX builds box collision geometry from
+`geom_size` at run time, so per-env sizes collide correctly. Each slot is compiled at its role's largest size
+(`max_size`), so `geom_rbound` (the MJX broad phase and MuJoCo C's) is conservative.
+
+Placement and occlusion (docs/design.md): covered stacks (a flat bottom box under a wider one the 45° camera
+cannot see under) and objects behind stacks on the camera ray; `grid` and `tiling` lay out the cells.
 
 Collision filtering (contype/conaffinity bits): table 1/0, objects 1/3, robot colliders 2/0. Hence
 objects touch the table, each other and the robot colliders (forearm, palm, fingers); robot links never
@@ -39,7 +43,7 @@ ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "upperarm_roll", "elbow_flex", "f
 # An elbow-up configuration near the declutter start; the env settles the arm onto the mocap from here.
 ARM_QPOS_GUESS = (0.0, -0.62, 0.0, 1.88, 0.0, 0.31, 0.0)
 # scene_cam sits on the 45° line through the table centre, on the side opposite the arm. At 4:3 the table
-# top's width binds: 1.04 m and 35° put the near corners at 97% of the half-width (tests/test_physics.py
+# top's width binds: 1.04 m and 35° put the near corners at 96% of the half-width (tests/test_physics.py
 # checks all four corners are in view). Vertically the top spans 56% of the image, centred, which leaves
 # room above the far edge for stacks. (Was 1.15 m / 45°: the top filled 65% of the width.)
 CAMERA_DISTANCE = 1.04  # scene_cam distance from the table centre along the 45° line (m)
