@@ -139,11 +139,15 @@ def strip(rec: dict) -> dict:
     return {k: v for k, v in rec.items() if k not in TIMING}
 
 
-def run_round(logdir: str, epochs: int, mode: str, rng: random.Random, expect_s: float) -> dict:
-    """Start train (resuming if a checkpoint exists), kill it as ``mode`` says; return what happened."""
+def run_round(logdir: str, epochs: int, mode: str, rng: random.Random, timing: tuple[float, float]) -> dict:
+    """Start train (resuming if a checkpoint exists), kill it as ``mode`` says; return what happened.
+
+    ``timing`` = (start-up seconds, seconds per epoch) of the reference run: a ``timer`` kill comes at a uniform
+    moment of this round's expected length (start-up, then the epochs after the newest checkpoint)."""
     before = steps_on_disk(logdir)
     resume = bool(before)
     done = len(jsonl(logdir)) if resume else 0
+    expect_s = timing[0] + (epochs - (before[-1] if before else 0)) * timing[1]
     kill_at = None
     if mode in IN_CHILD:  # an epoch this round will reach: after the restored one
         first = (before[-1] if before else 0) + 1
@@ -245,13 +249,15 @@ def main(argv=None) -> int:
         print(ref.stderr, file=sys.stderr)
         return 1
     reference = jsonl(ref_dir)
-    print(f"reference run: {args.epochs} epochs in {ref_s:.0f} s")
+    epoch_s = sum(r["epoch_s"] for r in reference) / len(reference)
+    timing = (ref_s - epoch_s * len(reference), epoch_s)
+    print(f"reference run: {args.epochs} epochs in {ref_s:.0f} s ({timing[0]:.0f} s start-up and compile)")
     modes = ["timer", "tmpdir", *IN_CHILD]
     rows, problems = [], []
     plan = modes + [rng.choice(modes) for _ in range(max(args.kills - len(modes), 0))]
     rng.shuffle(plan)
     for i, mode in enumerate(plan[:args.kills]):
-        row = run_round(logdir, args.epochs, mode, rng, ref_s)
+        row = run_round(logdir, args.epochs, mode, rng, timing)
         rows.append(row)
         # A resumed run starts from the newest complete checkpoint: its log is trimmed to that epoch, and the
         # checkpoints only ever grow by complete steps.

@@ -21,6 +21,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from mjx_declutter import config, hed_flax, train
+from mjx_declutter.ddpg_her import TrainConfig
 from mjx_declutter.env import DeclutterEnv
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -314,3 +315,57 @@ def test_checkpoint_of_an_incompatible_state(capsys, runs, tmp_path):
     after = snapshot(logdir)
     assert {k: v[0] for k, v in after.items() if not k.startswith("tb")} == \
         {k: v[0] for k, v in before.items() if not k.startswith("tb")}
+
+
+# ------------------------------------------------------------------ physics blow-ups
+class Diverging(DeclutterEnv):
+    """reach, where a third of the episodes start with the shoulder turning at 1e20 rad/s: the first MJX step
+    overflows float32 (velocity-product terms ~ 1e40) and the state turns non-finite.
+
+    No configuration was found that makes MJX reach diverge by itself: from its settled start, 0 of 64
+    random-action episodes diverged at every timestep from 0.05 s to 5 s (one substep), nor at 1e20 s or 1e38 s
+    (implicitfast damps the arm; the weld holds it), nor with action_scale 10 (the mocap target is clipped to the
+    workspace). A kicked start is the smallest real MJX divergence, and it mixes diverged and sound episodes.
+    """
+
+    def reset(self, key):
+        state = super().reset(key)
+        doomed = jax.random.uniform(jax.random.fold_in(key, 7)) < 1 / 3
+        qvel = state.data.qvel.at[0].set(jnp.where(doomed, 1e20, 0.0))
+        return state.replace(data=state.data.replace(qvel=qvel))
+
+
+@pytest.mark.slow
+def test_blowups_are_counted_and_kept_out(tmp_path):
+    """Diverging episodes cost themselves, not the run: after every epoch the buffer, the normalisers and the
+    networks hold only finite values and only the valid episodes, and the metrics count the rest."""
+    env_cfg = config.preset("reach", episode_length=5)
+    cfg = TrainConfig(epochs=3, num_envs=4, n_cycles=3, n_batches=2, n_test=1, hidden=16, layers=1, batch_size=8,
+                      buffer_size=1000)
+    horizon, seen = env_cfg.episode_length, []
+
+    def check(env, ts):
+        buf = ts.replay
+        stored = int(buf.insert_at)  # the ring does not wrap in this run: every episode ever inserted is here
+        for path, leaf in jax.tree_util.tree_leaves_with_path(
+                (buf.episodes, ts.obs_norm, ts.goal_norm, ts.actor_params, ts.critic_params)):
+            if jnp.issubdtype(leaf.dtype, jnp.inexact):
+                assert np.isfinite(np.asarray(leaf)).all(), jax.tree_util.keystr(path)
+        valid = np.asarray(buf.valid)
+        assert not valid[stored:].any()
+        seen.append({"stored": stored, "valid": int(valid.sum()), "obs_count": float(ts.obs_norm.count),
+                     "goal_count": float(ts.goal_norm.count)})
+        return ts
+
+    records = train.run(env_cfg, cfg, train.RunConfig(logdir=str(tmp_path), progress=False), on_epoch_end=check,
+                        env=Diverging(env_cfg))
+    assert [r["epoch"] for r in records] == [1, 2, 3] and len(seen) == 3  # training went on to the end
+    per_epoch = cfg.n_cycles * cfg.num_envs
+    assert [s["stored"] for s in seen] == [per_epoch, 2 * per_epoch, 3 * per_epoch]
+    blown = np.cumsum([round(r["train/blowup_rate"] * per_epoch) for r in records])
+    assert [s["stored"] - s["valid"] for s in seen] == blown.tolist()  # invalid in the buffer = blowups counted
+    assert 0 < blown[-1] < 3 * per_epoch, blown  # some episodes diverged, the others were kept
+    for s in seen:  # the normalisers saw exactly the valid episodes' transitions
+        assert s["obs_count"] == s["goal_count"] == s["valid"] * horizon
+    assert all(np.isfinite(r[k]) for r in records for k in ("critic_loss", "actor_loss", "q_mean", "return"))
+    assert any(r["train/env/blowup"] > 0 for r in records)
