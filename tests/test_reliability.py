@@ -224,6 +224,21 @@ def test_hed_images_of_wrong_dtype_or_shape():
 
 
 # ------------------------------------------------------------------ kill -9 and --resume; determinism
+def test_trim_log_keeps_the_restored_epochs_only(tmp_path):
+    log = tmp_path / "metrics.jsonl"
+    lines = [json.dumps({"epoch": e, "return": -e}) + "\n" for e in (1, 2, 3)]
+    for keep, text, expected in [(2, "".join(lines), lines[:2]),               # a line past the checkpoint
+                                 (5, "".join(lines) + '{"epoch": 4, "ret', lines),  # a torn last line
+                                 (5, "".join(lines) + '{"epoch": 4}', lines),       # a line without its newline
+                                 (0, "".join(lines), [])]:                          # a fresh start
+        log.write_text(text)
+        train.trim_log(str(log), keep)
+        assert log.read_text() == "".join(expected)
+    assert sorted(os.listdir(tmp_path)) == ["metrics.jsonl"]
+    train.trim_log(str(tmp_path / "absent.jsonl"), 3)  # no log yet: nothing to do, nothing created
+    assert sorted(os.listdir(tmp_path)) == ["metrics.jsonl"]
+
+
 def _start(logdir, kill_at=None, resume=False):
     return subprocess.Popen(kill_resume.train_cmd(str(logdir), EPOCHS, resume, kill_at), cwd=REPO,
                             env=kill_resume.child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
