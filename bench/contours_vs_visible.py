@@ -51,11 +51,12 @@ def _args(argv=None):
 
 
 def level_config(n: int) -> config.EnvConfig:
-  """A `multi` scene with n objects: n // 4 stacks of two, and one object behind each stack where possible."""
-  stacks = n // 4
-  free = n - 2 * stacks
-  return config.preset("multi", n_objects=n, n_stacks=stacks, n_behind=min(stacks, free),
-                       n_registered=min(3, n), n_registered_occluded=min(2, stacks))
+  """n objects: up to 12 on the `multi` layout (n // 4 stacks of two), more on the `dense` one (n // 5 stacks of
+  three); one object hidden behind each stack where there are free objects to spare."""
+  name, height, stacks = ("multi", 2, n // 4) if n <= 12 else ("dense", 3, n // 5)
+  free = n - height * stacks
+  return config.preset(name, n_objects=n, n_stacks=stacks, n_behind=min(stacks, free),
+                       n_registered=min(3, n), n_registered_occluded=min(2, stacks * (height - 1)))
 
 
 def canny_counts(rgb: np.ndarray, low: int, high: int, cfg: contours.ContourConfig, roi) -> np.ndarray:

@@ -170,7 +170,7 @@ def test_collision_filtering():
     (dict(n_stacks=2), "n_stacks * stack_height (4) exceeds n_objects (3)"),
     (dict(size_min=0.05, size_max=0.03), "need 0 < size_min <= size_max"),
     (dict(shapes=("cylinder",)), "shapes must be a non-empty subset"),
-    (dict(impl="warp"), "impl must be one of"),
+    (dict(impl="cuda"), "impl must be one of"),
     (dict(substeps=0), "need timestep > 0 and substeps >= 1"),
 ])
 def test_config_validation(overrides, message):
