@@ -176,3 +176,19 @@ def test_roi_drops_the_enclosing_outline():
     np.testing.assert_array_equal(C.count_contours(np.stack([m, separated()]), roi=roi), [3, 3])
     with pytest.raises(ValueError, match="roi shape"):
         C.count_contours(m, roi=roi[:-1])
+
+
+def test_bench_spearman_matches_scipy():
+    """bench/contours_vs_visible.py's rank correlation (ties averaged) against SciPy's."""
+    import importlib.util
+    import pathlib
+    from scipy import stats
+    path = pathlib.Path(__file__).resolve().parents[1] / "bench" / "contours_vs_visible.py"
+    spec = importlib.util.spec_from_file_location("contours_vs_visible", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    x, y = rng.integers(0, 6, 40), rng.integers(0, 9, 40)  # many ties
+    assert abs(mod.spearman(x, y) - stats.spearmanr(x, y).statistic) < 1e-12
+    assert abs(mod.spearman(x, 2 * x + 1) - 1.0) < 1e-12
+    assert np.isnan(mod.spearman(x, np.ones(40)))
