@@ -59,7 +59,7 @@ def main(argv=None):
             m = p.measure(states, keep_images=True)
         finally:
             p.close()
-        counts = {mode: contours.count_contours(m.prob, contours.ContourConfig(mode=mode)) for mode in MODES}
+        counts = {mode: contours.count_contours(m.prob, contours.ContourConfig(mode=mode), p.roi) for mode in MODES}
         for i in range(scenes):
             rows.append({"objects": n, "scene": i, "visible": int(m.visible[i]),
                          **{f"contours_{mode}": int(counts[mode][i]) for mode in MODES}})

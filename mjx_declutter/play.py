@@ -150,7 +150,7 @@ def frames(env, act: Act, key, height: int, width: int, side_by_side: bool, perc
         panels = [_label(rgb[0], f"t={t}")]
         if perception is not None:
             m = perception.measure(states, keep_images=True)
-            found = contours.find_contours(m.prob[0], perception.contour_cfg)
+            found = contours.find_contours(m.prob[0], perception.contour_cfg, perception.roi)
             grey = np.repeat((np.clip(m.prob[0], 0, 1) * 255).astype(np.uint8)[..., None], 3, -1)
             overlay = contours.draw_overlay(m.rgb[0], found, color=(255, 0, 0), thickness=2)
             panels += [_label(grey, "HED"),
