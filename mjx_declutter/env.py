@@ -7,12 +7,17 @@ contour semantics.
 """
 from typing import Any, Dict
 
+import contextlib
+import io
+
 import flax.struct
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()):  # MJX prints "Failed to import warp" when warp-lang is absent
+  from mujoco import mjx
 
 from mjx_declutter import config, scene
 from mjx_declutter.config import EnvConfig

@@ -251,9 +251,14 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
             # TensorBoard hides the events logged after the checkpoint (steps are env steps)
             purge = int(sharding.fetch(ts.env_steps)) + 1 if start else None
             writer = stack.enter_context(SummaryWriter(os.path.join(logdir, "tb"), purge_step=purge))
+        if main:  # the first compile takes minutes on a CPU; say so before the progress bar starts
+            print(f"{PROG}: compiling the training epoch ({env_cfg.task}, num_envs {cfg.num_envs}, "
+                  f"{jax.device_count()} {jax.devices()[0].platform} device(s))", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         epoch_fn = trainer.epoch.lower(ts).compile()  # compile once, outside the timed epochs
         compile_s = time.perf_counter() - t0
+        if main:
+            print(f"{PROG}: compiled in {compile_s:.0f} s; logs in {logdir}", file=sys.stderr, flush=True)
         bar = tqdm.tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"train {env_cfg.task}",
                         unit="epoch", disable=not (run_cfg.progress and main), file=sys.stderr)
         for _ in bar:

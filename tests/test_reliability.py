@@ -43,6 +43,7 @@ def snapshot(root) -> dict:
 
 
 def exit_2(capsys, argv) -> str:
+    capsys.readouterr()  # drop what earlier runs in the same test printed (compile status lines)
     with pytest.raises(SystemExit) as e:
         train.main(argv)
     err = capsys.readouterr().err

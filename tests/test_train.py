@@ -28,6 +28,7 @@ TIMING = ("env_steps_per_s", "updates_per_s", "epoch_s", "compile_s")
 
 
 def _exit_2(capsys, argv):
+    capsys.readouterr()  # drop what earlier runs in the same test printed (compile status lines)
     with pytest.raises(SystemExit) as e:
         train.main(argv)
     err = capsys.readouterr().err
