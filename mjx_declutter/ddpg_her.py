@@ -165,6 +165,20 @@ def _tree_mean_finite(tree: Any) -> Any:
     return jax.tree.map(mean, tree)
 
 
+def store_episodes(ts: TrainingState, episodes, blowup, key, cfg: TrainConfig, layout) -> TrainingState:
+    """Insert episodes into the replay buffer (in ``layout``) and update the normalisers with their valid
+    transitions, goals HER-relabelled as at sample time. ``env_steps`` is the caller's to count."""
+    n_envs, horizon = blowup.shape[0], episodes.obs.shape[1] - 1
+    valid = replay.episode_valid(episodes, blowup)
+    clean = replay.sanitise(episodes)
+    mask = jnp.broadcast_to(valid[:, None], (n_envs, horizon))
+    goals = replay.relabel_all(key, clean, valid, cfg.her, cfg.replay_k)
+    clip = lambda x: jnp.clip(x, -cfg.clip_obs, cfg.clip_obs)
+    return ts.replace(replay=replay.insert(ts.replay, episodes, blowup, layout),
+                      obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
+                      goal_norm=ts.goal_norm.update(clip(goals), mask))
+
+
 def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) -> Trainer:
     """Build the compiled DDPG+HER learner for ``env`` (the DeclutterEnv contract of docs/design.md) on ``mesh``
     (default: all devices)."""
@@ -290,15 +304,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         return jax.tree.map(lambda t, p: cfg.polyak * t + (1.0 - cfg.polyak) * p, target, online)
 
     def store(ts, episodes, blowup, key):
-        """Insert episodes and update the normalisers with their valid transitions (HER-relabelled goals)."""
-        valid = replay.episode_valid(episodes, blowup)
-        clean = replay.sanitise(episodes)
-        mask = jnp.broadcast_to(valid[:, None], (n_envs, horizon))
-        goals = replay.relabel_all(key, clean, valid, cfg.her, cfg.replay_k)
-        clip = lambda x: jnp.clip(x, -cfg.clip_obs, cfg.clip_obs)
-        return ts.replace(replay=replay.insert(ts.replay, episodes, blowup, layout),
-                          obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
-                          goal_norm=ts.goal_norm.update(clip(goals), mask))
+        return store_episodes(ts, episodes, blowup, key, cfg, layout)
 
     def learn(ts, episodes, blowup, key):
         """Store one rollout, then n_batches updates and one target update (HER reference cycle)."""

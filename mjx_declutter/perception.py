@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_declutter import contours, hed_flax, noisy, replay
+from mjx_declutter import contours, ddpg_her, hed_flax, noisy, replay
 from mjx_declutter.networks import Actor
 from mjx_declutter.render import BatchRenderer, RenderConfig
 
@@ -188,19 +188,11 @@ class PerceptionLoop:
             return jax.vmap(env.step)(states, u / policy.max_u), u
 
         # The trainer's replay layout: make_train's default mesh spans every device (sharding.py).
-        layout = (replay.Layout(jax.device_count(), n),) if hasattr(replay, "Layout") else ()
+        layout = replay.Layout(jax.device_count(), n)
 
         def store(ts, episodes, blowup, key):
-            """ddpg_her's store: insert, and update the normalisers with valid (HER-relabelled) samples."""
-            valid = replay.episode_valid(episodes, blowup)
-            clean = replay.sanitise(episodes)
-            mask = jnp.broadcast_to(valid[:, None], (n, horizon))
-            goals = replay.relabel_all(key, clean, valid, tc.her, tc.replay_k)
-            clip = lambda x: jnp.clip(x, -tc.clip_obs, tc.clip_obs)
-            return ts.replace(replay=replay.insert(ts.replay, episodes, blowup, *layout),
-                              obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
-                              goal_norm=ts.goal_norm.update(clip(goals), mask),
-                              env_steps=ts.env_steps + n * horizon)
+            ts = ddpg_her.store_episodes(ts, episodes, blowup, key, tc, layout)
+            return ts.replace(env_steps=ts.env_steps + n * horizon)
 
         self._reset = jax.jit(lambda keys: jax.vmap(env.reset)(keys))
         self._step = jax.jit(step)
