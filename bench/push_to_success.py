@@ -104,13 +104,16 @@ def main(argv=None):
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    title = f"{env_cfg.task}, {device.device_kind}, num_envs {cfg.num_envs}, noise {cfg.noise}"
-    plot(rows, out.with_suffix(".png"), title)
     summary = {"device": device.device_kind, "compile_s": compile_s, "target": bench.target,
                "reached": reached is not None, "env_steps_to_target": reached and reached["env_steps"],
                "wall_s_to_target": reached and reached["wall_s"], "reference_env_steps": REFERENCE_ENV_STEPS,
                "final": rows[-1], "train": dataclasses.asdict(cfg), "env": dataclasses.asdict(env_cfg)}
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    title = f"{env_cfg.task}, {device.device_kind}, num_envs {cfg.num_envs}, noise {cfg.noise}"
+    try:
+        plot(rows, out.with_suffix(".png"), title)
+    except ImportError:  # a bare GPU box: the CSV and JSON are written; plot them with --replot elsewhere
+        print("matplotlib is not installed: no PNG (the CSV and JSON are written)")
     if reached:
         print(f"success {reached['success_rate']:.2f} >= {bench.target} after {reached['env_steps']} env steps, "
               f"{reached['wall_s']:.1f} s wall-clock (+{compile_s:.1f} s compile) on {device.device_kind}")
