@@ -11,6 +11,7 @@ num_envs, beside every backend.
   python bench/env_throughput.py --presets single --num-envs 1 4 --steps 5      # a CPU smoke run
 """
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -63,7 +64,11 @@ def bench_c(env: DeclutterEnv, n: int, steps: int, repeats: int, threads: int) -
   """Best wall time of mujoco.rollout: n rollouts of steps * substeps physics steps, `threads` MjData."""
   m = mujoco.MjModel.from_xml_string(env.mjcf)
   d = mujoco.MjData(m)
-  env.write_mujoco(jax.tree_util.tree_map(lambda x: x[0], jax.vmap(env.reset)(jax.random.PRNGKey(0)[None])), m, d)
+  # A jax-backend twin gives the reset state: Warp's batched Data holds arrays shared by all worlds (the
+  # contact pool), which a per-env slice cannot take; the model and the reset draw are the same.
+  twin = env if env.impl == "jax" else DeclutterEnv(dataclasses.replace(env.cfg, impl="jax"), num_envs=n)
+  state = jax.vmap(twin.reset)(jax.random.PRNGKey(0)[None])
+  twin.write_mujoco(jax.tree_util.tree_map(lambda x: x[0], state), m, d)
   spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
   state0 = np.zeros(mujoco.mj_stateSize(m, spec))
   mujoco.mj_getState(m, d, state0, spec)
