@@ -25,11 +25,12 @@ import numpy as np
 
 from mjx_declutter import contours, ddpg_her, hed_flax, noisy, replay
 from mjx_declutter.networks import Actor
-from mjx_declutter.render import BatchRenderer, RenderConfig
+from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer
 
 Measure = Literal["episode", "step"]
 HedDtype = Literal["bfloat16", "float32"]
 ContourMode = Literal["external", "list", "ccomp", "tree"]  # contours.MODES
+Renderer = Literal["egl", "mjx"]  # render.RENDERERS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +39,7 @@ class PerceptionConfig:
     perceive: bool = True  # run the perception loop at every epoch end (declutter task); off: counts stay 0
     render_height: int = 240  # rows of the perception render (Table 7.3 sizes are HxW, e.g. 360x420)
     render_width: int = 320  # columns of the perception render
+    renderer: Renderer = "egl"  # egl: MuJoCo OpenGL, env by env; mjx: Warp ray tracer, whole batch (--impl warp)
     hed_dtype: HedDtype = "bfloat16"  # HED backbone precision (docs/hed.md: same counts as float32)
     hed_batch: int = 256  # images per HED call; larger batches are split (device memory)
     contour_threshold: float = 0.5  # HED probability counted as edge (docs/hed.md, "Threshold")
@@ -55,6 +57,8 @@ class PerceptionConfig:
                              f"{self.perceived_episodes}")
         if self.measure not in ("episode", "step"):
             raise ValueError(f"measure must be 'episode' or 'step', got {self.measure!r}")
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {RENDERERS}, got {self.renderer!r}")
         if self.hed_dtype not in ("bfloat16", "float32"):
             raise ValueError(f"hed_dtype must be bfloat16 or float32, got {self.hed_dtype!r}")
         return self
@@ -74,13 +78,13 @@ class Measurement(NamedTuple):
 class Perception:
     """render (robot hidden) -> HED on the device -> contour counts, for a batch of env states.
 
-    NOT a jittable class: it owns an OpenGL context. ``seconds`` accumulates render/hed/count time.
+    NOT a jittable class: it owns an OpenGL (or Warp) render context. ``seconds`` accumulates render/hed/count time.
     """
 
     def __init__(self, env, cfg: PerceptionConfig = PerceptionConfig(), params=None, hide_robot: bool = True):
         self.cfg = cfg.validate()
-        self.renderer = BatchRenderer(env, RenderConfig(cfg.render_height, cfg.render_width,
-                                                        hide_robot=hide_robot))
+        self.renderer = make_renderer(env, RenderConfig(cfg.render_height, cfg.render_width, hide_robot=hide_robot),
+                                      cfg.renderer)
         params = hed_flax.load_params() if params is None else params
         self.hed = hed_flax.make_hed_fn(params, jnp.dtype(cfg.hed_dtype))
         self.contour_cfg = cfg.contour_config()

@@ -10,6 +10,9 @@ Ground-truth visibility comes from the segmentation render: the number of pixels
 is *visible* when it shows at least `min_pixels` pixels. The default, 10 pixels at 240×320, is about a quarter
 of the unoccluded image of the smallest object the presets place; it is scaled with the image area so that a
 larger render does not change which objects count as visible.
+
+`MjxBatchRenderer` offers the same interface on MJX's Warp ray tracer: the whole batch in one call on the
+device, for the Warp backend (`--renderer mjx`, docs/perception.md "GPU batch renderer"). EGL stays the reference.
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ import dataclasses
 
 import cv2
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -46,6 +50,11 @@ class BatchRenderer:
     """
 
     def __init__(self, env, cfg: RenderConfig = RenderConfig()):
+        self._setup(env, cfg)
+        self._renderer = mujoco.Renderer(self.model, cfg.height, cfg.width)
+
+    def _setup(self, env, cfg: RenderConfig):
+        """Everything but the renderer itself: private model, camera, hidden groups, object lookup."""
         cfg.validate()
         self.env, self.cfg = env, cfg
         # A private model: write_mujoco may set per-env sizes and colours, which must not leak into env.mj_model.
@@ -62,7 +71,6 @@ class BatchRenderer:
             self.option.geomgroup[ROBOT_GROUP] = 0
         self.n_objects = int(env.n_objects)
         self.geom_to_object = self._geom_to_object()
-        self._renderer = mujoco.Renderer(self.model, cfg.height, cfg.width)
         self.min_pixels = cfg.min_pixels * cfg.height * cfg.width / _REF_AREA
 
     def _geom_to_object(self) -> np.ndarray:
@@ -87,7 +95,8 @@ class BatchRenderer:
         self.close()
 
     def _states_on_host(self, states):
-        host = jax.device_get(states)
+        # Backend buffers stay behind: write_mujoco reads none, and Warp's contact buffer is shared, not per env.
+        host = jax.device_get(states.replace(data=states.data.replace(_impl=None)))
         n = int(np.shape(host.done)[0]) if np.ndim(host.done) else 0
         return host, n
 
@@ -158,3 +167,100 @@ class BatchRenderer:
     def visible_objects(self, seg: np.ndarray) -> np.ndarray:
         """Number of objects showing at least `min_pixels` pixels: int (N,)."""
         return (self.visible_pixels(seg) >= self.min_pixels).sum(axis=1)
+
+
+# ------------------------------------------------------------------------------- GPU batch renderer (Warp)
+RENDERERS = ("egl", "mjx")
+
+
+def check_mjx_renderer(impl: str) -> None:
+    """Raises a one-line ValueError unless the 'mjx' renderer can run: env impl 'warp' and warp-lang."""
+    if impl != "warp":
+        raise ValueError(f"renderer 'mjx' needs the Warp backend (--impl warp), got impl {impl!r}; "
+                         "or use --renderer egl")
+    from mjx_declutter import config
+    if not config.warp_installed():
+        raise ValueError("renderer 'mjx' needs warp-lang: pip install 'mjx-declutter[warp]' (or use --renderer egl)")
+
+
+def make_renderer(env, cfg: RenderConfig = RenderConfig(), renderer: str = "egl"):
+    """BatchRenderer ('egl', MuJoCo's OpenGL, the reference) or MjxBatchRenderer ('mjx', Warp, all envs at once)."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
+    return MjxBatchRenderer(env, cfg) if renderer == "mjx" else BatchRenderer(env, cfg)
+
+
+class MjxBatchRenderer(BatchRenderer):
+    """BatchRenderer's interface on MJX's Warp ray tracer (`mjx.render_with_segmentation`): the whole batch
+    in one jitted call on the JAX device, no per-env host copy.
+
+    Needs the env's Warp backend (impl='warp') and warp-lang. NOT a jittable class: Warp fixes the world
+    count of a render context, so it keeps one context and one compiled render per batch size. The robot is
+    hidden by leaving its geom group out of the ray tracer's BVH; kinematics is recomputed from qpos (a
+    stepped state holds the pre-integration poses); the camera and light are static, so their poses are
+    MuJoCo C's. `options` go to `mjx.create_render_context` (e.g. samples_per_pixel; docs/perception.md).
+    """
+
+    def __init__(self, env, cfg: RenderConfig = RenderConfig(), **options):
+        check_mjx_renderer(getattr(env, "impl", "jax"))
+        self._setup(env, cfg)
+        self._renderer = None
+        m = self.model
+        fixed = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
+        cam_static = m.cam_bodyid[self.camera] == 0 and m.cam_mode[self.camera] == fixed
+        light_static = (m.light_bodyid == 0).all() and (m.light_mode == fixed).all()
+        if not (cam_static and light_static):
+            raise ValueError("renderer 'mjx' needs a fixed camera and lights on the world body")
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        self._static = (d.cam_xpos.copy(), d.cam_xmat.reshape(-1, 3, 3).copy(), d.light_xpos.copy(),
+                        d.light_xdir.copy())
+        self._groups = [g for g in range(mujoco.mjNGROUP) if self.option.geomgroup[g]]
+        # OpenGL's shadows are hard: a shadowed point gets none of the light (the closest match, perception.md).
+        self.options = {"use_shadows": True, "shadow_light_fraction": 0.0, **options}
+        self._compiled = {}  # batch size (0: unbatched) -> (render context, jitted render)
+
+    def close(self):
+        self._compiled.clear()
+
+    def _render_fn(self, n: int):
+        if n in self._compiled:
+            return self._compiled[n][1]
+        from mujoco import mjx  # here: imported first outside env.py, MJX prints "Failed to import warp"
+        cfg, env = self.cfg, self.env
+        rc = mjx.create_render_context(self.model, nworld=max(n, 1), cam_res=(cfg.width, cfg.height),
+                                       render_rgb=True, render_depth=False, render_seg=True,
+                                       enabled_geom_groups=self._groups, cam_active=[cfg.camera],
+                                       **self.options)
+        ctx = rc.pytree()
+        cam_xpos, cam_xmat, light_xpos, light_xdir = self._static
+        lut = jnp.asarray(self.geom_to_object)
+        npix, ngeom = cfg.height * cfg.width, self.model.ngeom
+
+        def one(state):
+            m = env._model(state.info["scene"])  # pylint: disable=protected-access (per-env sizes, colours)
+            d = mjx.kinematics(m, state.data)
+            f = d.cam_xpos.dtype
+            d = d.replace(cam_xpos=jnp.asarray(cam_xpos, f), cam_xmat=jnp.asarray(cam_xmat, f))
+            d = d.tree_replace({"_impl.light_xpos": jnp.asarray(light_xpos, f),
+                                "_impl.light_xdir": jnp.asarray(light_xdir, f)})
+            d = mjx.refit_bvh(m, d, ctx)
+            rgb, _, seg, _ = mjx.render_with_segmentation(m, d, ctx)
+            packed = rgb[..., :npix]  # one active camera: its pixels start at 0; uint32 0x00RRGGBB
+            rgb = jnp.stack([(packed >> s) & 0xFF for s in (16, 8, 0)], -1).astype(jnp.uint8)
+            ids, kind = seg[..., :npix, 0], seg[..., :npix, 1]
+            geom = jnp.where((kind == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0), ids, ngeom)
+            lead = packed.shape[:-1]  # () under vmap; (1,) for one unbatched state (the FFI's world axis)
+            return rgb.reshape(lead + (cfg.height, cfg.width, 3)), lut[geom].reshape(lead + (cfg.height, cfg.width))
+
+        # n == 0: one unbatched state; Warp's FFI adds the world axis itself (its shared buffers have none).
+        fn = jax.jit(jax.vmap(one) if n else one)
+        self._compiled[n] = (rc, fn)
+        return fn
+
+    def render(self, states, segmentation: bool = True):
+        """As BatchRenderer.render, from states on the device (env impl 'warp')."""
+        n = int(np.shape(states.done)[0]) if np.ndim(states.done) else 0
+        rgb, seg = jax.device_get(self._render_fn(n)(states))
+        return np.asarray(rgb), (np.asarray(seg, np.int32) if segmentation else None)
+

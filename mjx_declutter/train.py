@@ -316,6 +316,9 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
                              "to continue that run or choose another --logdir")
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
         perception_cfg = perception_config(flags)
+        if env_cfg.task == "declutter" and perception_cfg.perceive and perception_cfg.renderer == "mjx":
+            from mjx_declutter import env as env_lib, render  # the env's backend, before anything is built
+            render.check_mjx_renderer(env_lib.resolve_impl(env_cfg.impl))
     except ValueError as e:
         cli.fail(p.prog, e)
     if env_cfg.task != "declutter" or not perception_cfg.perceive:
