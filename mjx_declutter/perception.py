@@ -174,10 +174,11 @@ class PerceptionLoop:
 
     NOT a pure jittable class: the host loop over the T steps of a measured episode, with a render -> HED ->
     count at the measurement points, then one jitted insert of the measured episodes into the HER buffer.
+    Pass ``layout=trainer.layout`` when make_train was given a mesh other than its default (every device).
     """
 
     def __init__(self, env, train_cfg, cfg: PerceptionConfig = PerceptionConfig(), params=None,
-                 perception: Perception | None = None):
+                 perception: Perception | None = None, layout: replay.Layout | None = None):
         self.env, self.train_cfg, self.cfg = env, train_cfg, cfg.validate()
         self.perception = perception or Perception(env, cfg, params)
         self.policy = make_policy(env, train_cfg)
@@ -191,8 +192,8 @@ class PerceptionLoop:
             u = policy.act(ts, states.obs, noise, key, explore)
             return jax.vmap(env.step)(states, u / policy.max_u), u
 
-        # The trainer's replay layout: make_train's default mesh spans every device (sharding.py).
-        layout = replay.Layout(jax.device_count(), n)
+        # The trainer's replay layout (Trainer.layout); make_train's default mesh spans every device.
+        layout = replay.Layout(jax.device_count(), n) if layout is None else layout
 
         def store(ts, episodes, blowup, key):
             ts = ddpg_her.store_episodes(ts, episodes, blowup, key, tc, layout)
