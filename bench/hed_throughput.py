@@ -27,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 from mjx_declutter import contours, hed_flax  # noqa: E402
+from mjx_declutter.cli import parse_size  # noqa: E402
 
 SIZES = ("240x320", "360x420", "420x560", "560x720", "720x1080", "1080x2060")
 SCENE_PNG = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "hed" / "scene.png"
@@ -144,15 +145,6 @@ def time_render(h: int, w: int, frames: int) -> tuple[float | None, str]:
 
 
 # ---- END RENDER HOOK -----------------------------------------------------------------------------------
-
-
-def parse_size(s: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in s.lower().split("x"))
-        assert h > 0 and w > 0
-    except (ValueError, AssertionError):
-        raise argparse.ArgumentTypeError(f"size must look like HxW (e.g. 240x320), got {s!r}") from None
-    return h, w
 
 
 def main(argv=None) -> int:

@@ -26,17 +26,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 from mjx_declutter import config  # noqa: E402
+from mjx_declutter.cli import parse_size  # noqa: E402
 from mjx_declutter.env import DeclutterEnv  # noqa: E402
 from mjx_declutter.render import BatchRenderer, MjxBatchRenderer, RenderConfig  # noqa: E402
-
-
-def parse_size(s: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in s.lower().split("x"))
-        assert h > 0 and w > 0
-    except (ValueError, AssertionError):
-        raise argparse.ArgumentTypeError(f"size must look like HxW (e.g. 240x320), got {s!r}") from None
-    return h, w
 
 
 def take(states, n: int):

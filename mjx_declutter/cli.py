@@ -37,6 +37,16 @@ def fail(prog: str, message: Any) -> NoReturn:
     sys.exit(2)
 
 
+def parse_size(s: str) -> tuple[int, int]:
+    """argparse type for an image size ``HxW`` (e.g. 240x320): (rows, columns), both positive."""
+    try:
+        h, w = (int(v) for v in s.lower().split("x"))
+        assert h > 0 and w > 0
+    except (ValueError, AssertionError):
+        raise argparse.ArgumentTypeError(f"size must look like HxW (e.g. 240x320), got {s!r}") from None
+    return h, w
+
+
 def check_logdir(path: str) -> None:
     """Raise a one-line ValueError unless ``path`` is, or can be created as, a writable directory.
 
