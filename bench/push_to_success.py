@@ -27,9 +27,8 @@ import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_declutter import cli, train  # noqa: E402
-from mjx_declutter.config import EnvConfig  # noqa: E402
-from mjx_declutter.ddpg_her import TrainConfig, make_train  # noqa: E402
+from mjx_declutter import train  # noqa: E402
+from mjx_declutter.ddpg_her import make_train  # noqa: E402
 
 REFERENCE_ENV_STEPS = 20 * 19 * 2 * 50 * 50  # 1.9M: FetchPush ≈ 1.0 success (baselines her)
 
@@ -61,16 +60,7 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 
 
 def main(argv=None):
-    p = cli.build_parser("push_to_success", __doc__.split("\n\n")[0], [
-        ("environment", EnvConfig, train.ENV_CHOICES, {"task": "push"}), ("learner", TrainConfig), ("benchmark", Bench)])
-    flags = cli.given(p, argv)
-    flags.setdefault("task", "push")
-    try:
-        env_cfg = train.env_config(flags)
-        cfg = TrainConfig(**cli.split(flags, TrainConfig)).validate()
-        bench = Bench(**cli.split(flags, Bench))
-    except ValueError as e:
-        cli.fail(p.prog, e)
+    env_cfg, cfg, bench = train.bench_configs("push_to_success", __doc__.split("\n\n")[0], Bench, argv)
     from mjx_declutter.env import DeclutterEnv
     env = DeclutterEnv(env_cfg)
     trainer = make_train(env, cfg)

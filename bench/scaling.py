@@ -26,8 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from train_throughput import measure  # noqa: E402
 
-from mjx_declutter import cli, sharding, train  # noqa: E402
-from mjx_declutter.config import EnvConfig  # noqa: E402
+from mjx_declutter import sharding, train  # noqa: E402
 from mjx_declutter.ddpg_her import TrainConfig  # noqa: E402
 
 
@@ -51,21 +50,15 @@ def device_counts(requested: tuple[int, ...], available: int) -> list[int]:
 
 
 def main(argv=None):
-    p = cli.build_parser("scaling", __doc__.split("\n\n")[0], [
-        ("environment", EnvConfig, train.ENV_CHOICES, {"task": "push"}), ("learner", TrainConfig),
-        ("scaling", Scaling)])
-    flags = cli.given(p, argv)
-    flags.setdefault("task", "push")
     sharding.initialize()
-    try:
-        env_cfg = train.env_config(flags)
-        base = TrainConfig(**cli.split(flags, TrainConfig)).validate()
-        bench = Scaling(**cli.split(flags, Scaling))
-        counts = device_counts(bench.devices_list, jax.device_count())
+    counts = []
+
+    def check(env_cfg, base, bench):
+        counts.extend(device_counts(bench.devices_list, jax.device_count()))
         for d in counts:  # global sizes must split evenly (strong scaling)
             sharding.check_divisible(*_global(base, d, bench.strong), d)
-    except ValueError as e:
-        cli.fail(p.prog, e)
+
+    env_cfg, base, bench = train.bench_configs("scaling", __doc__.split("\n\n")[0], Scaling, argv, "scaling", check)
     from mjx_declutter.env import DeclutterEnv
     device = jax.devices()[0]
     say = print if sharding.is_main() else (lambda *a, **k: None)

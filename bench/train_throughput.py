@@ -18,8 +18,7 @@ import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_declutter import cli, train  # noqa: E402
-from mjx_declutter.config import EnvConfig  # noqa: E402
+from mjx_declutter import train  # noqa: E402
 from mjx_declutter.ddpg_her import TrainConfig, make_train  # noqa: E402
 
 
@@ -53,16 +52,7 @@ def measure(env, cfg: TrainConfig, repeats: int, mesh=None) -> dict:
 
 
 def main(argv=None):
-    p = cli.build_parser("train_throughput", __doc__.split("\n\n")[0], [
-        ("environment", EnvConfig, train.ENV_CHOICES, {"task": "push"}), ("learner", TrainConfig), ("benchmark", Bench)])
-    flags = cli.given(p, argv)
-    flags.setdefault("task", "push")
-    try:
-        env_cfg = train.env_config(flags)
-        base = TrainConfig(**cli.split(flags, TrainConfig)).validate()
-        bench = Bench(**cli.split(flags, Bench))
-    except ValueError as e:
-        cli.fail(p.prog, e)
+    env_cfg, base, bench = train.bench_configs("train_throughput", __doc__.split("\n\n")[0], Bench, argv)
     from mjx_declutter.env import DeclutterEnv
     device = jax.devices()[0]
     rows = []

@@ -78,6 +78,25 @@ def env_config(flags: dict) -> EnvConfig:
     return config.preset(name, **overrides)
 
 
+def bench_configs(prog: str, description: str, bench_cls: type, argv=None, title: str = "benchmark", check=None):
+    """Parse a learner benchmark's flags: every EnvConfig / TrainConfig flag of the train command (task push
+    unless given) and ``bench_cls``'s fields. Returns (env_cfg, train_cfg, bench), or exits 2 with one line.
+    ``check(env_cfg, train_cfg, bench)`` may raise ValueError for the benchmark's own constraints."""
+    p = cli.build_parser(prog, description, [
+        ("environment", EnvConfig, ENV_CHOICES, {"task": "push"}), ("learner", TrainConfig), (title, bench_cls)])
+    flags = cli.given(p, argv)
+    flags.setdefault("task", "push")
+    try:
+        env_cfg = env_config(flags)
+        train_cfg = TrainConfig(**cli.split(flags, TrainConfig)).validate()
+        bench = bench_cls(**cli.split(flags, bench_cls))
+        if check is not None:
+            check(env_cfg, train_cfg, bench)
+    except ValueError as e:
+        cli.fail(p.prog, e)
+    return env_cfg, train_cfg, bench
+
+
 def configs(flags: dict) -> tuple[EnvConfig, TrainConfig, RunConfig]:
     """Validated configs from explicit flags; raises ValueError with a one-line message."""
     env_cfg = env_config(flags)

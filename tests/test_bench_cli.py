@@ -1,0 +1,47 @@
+"""The learner benchmarks (push_to_success, train_throughput, scaling) share train.bench_configs: every flag of
+the train command plus their own, and a bad flag is one line on stderr and exit 2, before anything compiles."""
+import importlib.util
+import os
+import sys
+
+import pytest
+
+from mjx_declutter import train
+
+BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench")
+
+
+def load(name):
+  sys.path.insert(0, BENCH)  # scaling imports train_throughput as a sibling module
+  try:
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(BENCH, f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their string annotations through it
+    spec.loader.exec_module(module)
+    return module
+  finally:
+    sys.path.remove(BENCH)
+
+
+@pytest.mark.parametrize("name, argv, message", [
+    ("push_to_success", ["--num-envs", "0"], "push_to_success: error: num_envs must be > 0, got 0"),
+    ("train_throughput", ["--task", "lift"], "train_throughput: error: argument --task: invalid choice: 'lift'"),
+    ("train_throughput", ["--preset", "single"], "train_throughput: error: task 'push' needs n_objects == 1"),
+    ("scaling", ["--devices-list", "9999"], "scaling: error: --devices-list 9999:"),
+])
+def test_bad_flag_is_one_line(name, argv, message, capsys):
+  main = load(name).main
+  with pytest.raises(SystemExit) as e:
+    main(argv)
+  err = capsys.readouterr().err.strip().splitlines()
+  assert e.value.code == 2 and len(err) == 1 and err[0].startswith(message), err
+
+
+def test_bench_configs_takes_train_flags():
+  bench_cls = load("push_to_success").Bench
+  env_cfg, cfg, bench = train.bench_configs("b", "d", bench_cls, ["--num-envs", "3", "--replay-k", "2",
+                                                                  "--target", "0.5", "--episode-length", "7"])
+  assert env_cfg.task == "push" and env_cfg.preset == "push" and env_cfg.episode_length == 7
+  assert cfg.num_envs == 3 and cfg.replay_k == 2 and bench.target == 0.5
+  env_cfg, _, _ = train.bench_configs("b", "d", bench_cls, ["--task", "reach"])
+  assert env_cfg.task == "reach" and env_cfg.n_objects == 0
