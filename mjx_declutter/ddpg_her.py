@@ -344,12 +344,14 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         _, _, stats = rollout(ts, jax.random.fold_in(ts.key, 0x7E57), n_envs, jnp.array(False))
         return stats
 
+    # The info pytree an env step stores, traced once here (init itself is traced twice: shardings, then jit).
+    step_shape = jax.eval_shape(lambda k: env.step(env.reset(k), u0), jax.random.PRNGKey(0))
+
     def init(key):
         trace_counts["init"] += 1
         k_a, k_c, k_buf, k_noise, k_run = jax.random.split(key, 5)
         a_params = actor.init(k_a, og0)["params"]
         c_params = critic.init(k_c, og0, u0)["params"]
-        step_shape = jax.eval_shape(lambda k: env.step(env.reset(k), u0), k_run)
         example = replay.Episodes(
             obs=jax.ShapeDtypeStruct((1, horizon + 1, env.obs_size), jnp.float32),
             ag=jax.ShapeDtypeStruct((1, horizon + 1, env.goal_size), jnp.float32),
