@@ -43,6 +43,11 @@ class RenderConfig:
             raise ValueError(f"render size must be at least 8x8, got {self.height}x{self.width}")
 
 
+def batch_size(states) -> int:
+    """Envs in a batch of states; 0 for one unbatched state."""
+    return int(np.shape(states.done)[0]) if np.ndim(states.done) else 0
+
+
 class BatchRenderer:
     """Renders RGB and per-object segmentation for a batch of env states.
 
@@ -97,8 +102,7 @@ class BatchRenderer:
     def _states_on_host(self, states):
         # Backend buffers stay behind: write_mujoco reads none, and Warp's contact buffer is shared, not per env.
         host = jax.device_get(states.replace(data=states.data.replace(_impl=None)))
-        n = int(np.shape(host.done)[0]) if np.ndim(host.done) else 0
-        return host, n
+        return host, batch_size(host)
 
     def render(self, states, segmentation: bool = True):
         """Renders a batch of env states.
@@ -260,7 +264,6 @@ class MjxBatchRenderer(BatchRenderer):
 
     def render(self, states, segmentation: bool = True):
         """As BatchRenderer.render, from states on the device (env impl 'warp')."""
-        n = int(np.shape(states.done)[0]) if np.ndim(states.done) else 0
-        rgb, seg = jax.device_get(self._render_fn(n)(states))
+        rgb, seg = jax.device_get(self._render_fn(batch_size(states))(states))
         return np.asarray(rgb), (np.asarray(seg, np.int32) if segmentation else None)
 
