@@ -168,8 +168,10 @@ _PRESETS = {
                   spawn_half_extent=(0.23, 0.33), max_geom_pairs=48, max_contact_points=160),
     # known-answer tasks: FetchReach / FetchPush semantics with the same arm.
     "reach": dict(task="reach", n_objects=0, n_stacks=0, n_registered=0, n_registered_occluded=0),
+    # FetchPush's object is a 5 cm cube of 2 kg: density 16000 (the 400 of the table objects makes it 50 g,
+    # which the mocap-driven gripper flicks instead of pushing).
     "push": dict(task="push", n_objects=1, n_stacks=0, n_registered=1, n_registered_occluded=0,
-                 shapes=("box",), free_size=(0.025, 0.025), randomize_size=False),
+                 shapes=("box",), free_size=(0.025, 0.025), randomize_size=False, density=16000.0),
 }
 PRESETS = tuple(_PRESETS)
 
