@@ -134,6 +134,20 @@ def _empty_trash(logdir: str) -> None:
     shutil.rmtree(os.path.join(logdir, "checkpoints", TRASH), ignore_errors=True)
 
 
+def release_host_memory() -> None:
+    """Return freed heap pages to the OS (glibc ``malloc_trim``; a no-op without glibc).
+
+    Each orbax save allocates and frees host buffers from tensorstore's threads; glibc keeps the freed pages,
+    so host RSS rose about 1 MB per epoch on the CPU long run. Trimming after each save takes ~190 MB off the
+    level and halves the rise (bench/RESULTS.md, "Long run, CPU stand-in").
+    """
+    import ctypes
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (AttributeError, OSError):
+        pass
+
+
 def trim_log(path: str, epoch: int) -> None:
     """Keep the JSONL lines of epochs 1..``epoch`` (the restored checkpoint's) and drop the rest.
 
@@ -305,6 +319,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
                         writer.add_scalar(k, v, rec["env_steps"])
             mngr.save(rec["epoch"], args=ocp.args.Composite(state=ocp.args.StandardSave(ts),
                                                             config=ocp.args.JsonSave(saved_config)))
+            release_host_memory()
             if main:
                 _empty_trash(logdir)
             bar.set_postfix(success=f"{rec['success_rate']:.2f}", ret=f"{rec['return']:.1f}")
