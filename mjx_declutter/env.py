@@ -67,6 +67,11 @@ class DeclutterEnv:
     self.mjcf = scene.build_mjcf(cfg)
     self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
     self.mx = mjx.put_model(self.mj_model, impl=self.impl)
+    # XLA:CPU runs MJX's vmapped kinematics ~100x slower per env than one env at a time, so on a CPU the
+    # JAX backend's physics maps over a vmapped batch instead (docs/design.md, "Batching on the CPU").
+    mapped = self.impl == "jax" and jax.default_backend() == "cpu"
+    self._physics = _sequential_under_vmap(self._substeps) if mapped else self._substeps
+    self._kinematics = _sequential_under_vmap(mjx.kinematics) if mapped else mjx.kinematics
     # Warp's make_data takes the MjModel and the budgets; build it once and copy it in reset.
     self._data0 = None if self.impl == "jax" else mjx.make_data(
         self.mj_model, impl="warp", naconmax=self.nconmax * num_envs, njmax=self.njmax)
@@ -328,7 +333,7 @@ class DeclutterEnv:
       qpos = qpos.at[adr + jnp.arange(3)].set(pos).at[adr + 3 + jnp.arange(4)].set(quat)
     data = data.replace(qpos=qpos.astype(ftype), mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu, ftype))
     # Kinematics is all the observation needs; mjx.step runs the full forward pass before integrating.
-    data = mjx.kinematics(self._model(scene_params), data)
+    data = self._kinematics(self._model(scene_params), data)
     zero = jnp.zeros(())
     info = {
         "rng": k_rng, "t": jnp.zeros((), jnp.int32), "goal": goal, "scene": scene_params,
@@ -356,7 +361,7 @@ class DeclutterEnv:
     ctrl = jnp.clip(fingers + grip_cmd * 0.05, *scene.FINGER_RANGE)
     data = data.replace(mocap_pos=target[None].astype(data.mocap_pos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
     model = self._model(state.info["scene"])
-    data = jax.lax.fori_loop(0, cfg.substeps, lambda _, d: mjx.step(model, d), data)
+    data = self._physics(model, data)
 
     physical = self._blowup(data) | ~finite
     overflow = self._overflow(data)
@@ -376,6 +381,9 @@ class DeclutterEnv:
                "is_success": success.astype(jnp.float32), "reward": reward,
                **{f"reward/{k}": v for k, v in terms.items()}}
     return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+
+  def _substeps(self, model: mjx.Model, data: mjx.Data) -> mjx.Data:
+    return jax.lax.fori_loop(0, self.cfg.substeps, lambda _, d: mjx.step(model, d), data)
 
   def _check_action(self, action) -> None:
     """Host-side check of an action given through the API: its shape always, its values when concrete.
@@ -582,6 +590,32 @@ def resolve_impl(impl: str) -> str:
   if impl == "auto":
     return "warp" if config.warp_installed() and _cuda_device0() else "jax"
   return impl
+
+
+def _sequential_under_vmap(fn):
+  """fn(model, data), whose batching rule is a `lax.map` over the batch instead of a vectorised body.
+
+  Measured on a 2-core CPU with jax 0.10.2 and mujoco-mjx 3.17.0: `smooth.kinematics` of `single` takes 1.4 ms
+  for 8 envs one after another and 254 ms vmapped (the rest of `mjx.step` costs the same either way), so
+  one vmapped physics step of 8 envs took 250 ms against 3.4 ms mapped. Arguments that are not batched (the
+  shared model of `reach`) are closed over, not broadcast. The result is the same function of each env's inputs.
+  """
+  fn = jax.custom_batching.custom_vmap(fn)
+
+  @fn.def_vmap
+  def _rule(axis_size, in_batched, *args):
+    del axis_size
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    flags = jax.tree_util.tree_leaves(in_batched)
+
+    def one(xs):
+      it = iter(xs)
+      return fn.fun(*jax.tree_util.tree_unflatten(tree, [next(it) if b else x for x, b in zip(leaves, flags)]))
+
+    out = jax.lax.map(one, [x for x, b in zip(leaves, flags) if b])
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+  return fn
 
 
 def _cuda_device0() -> bool:
