@@ -19,7 +19,7 @@ CASES = ("multi", "dense", "reach", "push")
 
 
 def _rollout(env):
-  # lax.map, not vmap, over the batch: MJX under vmap runs ~25x slower than sequential on XLA:CPU.
+  # lax.map over the batch (what the env itself does under vmap on a CPU: env._sequential_under_vmap).
   # test_physics.py checks that vmap and lax.map agree.
   def run(keys, actions):
     s0 = jax.lax.map(env.reset, keys)
@@ -186,3 +186,20 @@ def test_config_unknown_preset_and_field():
     config.preset("single", n_objcts=4)
   with pytest.raises(ValueError, match="task 'push' needs n_objects == 1"):
     config.preset("push", n_objects=2)
+
+
+def test_sequential_under_vmap_closes_over_unbatched_args():
+  """The CPU batching rule of the physics (env._sequential_under_vmap): a lax.map over the batched leaves only,
+  with the unbatched ones (a shared model) closed over, and the same values as the plain function per env."""
+  from mjx_declutter import env as env_lib
+  fn = lambda m, d: {"y": m["a"] * d + m["b"], "z": d.sum()}
+  f = env_lib._sequential_under_vmap(fn)
+  m, d = {"a": jnp.arange(3.0), "b": jnp.float32(2.0)}, jnp.arange(6.0).reshape(3, 2)
+  axes = ({"a": 0, "b": None}, 0)
+  out = jax.vmap(f, in_axes=axes)(m, d)
+  ref = jax.vmap(fn, in_axes=axes)(m, d)
+  for k in ("y", "z"):
+    np.testing.assert_array_equal(out[k], ref[k])
+  assert "scan" in str(jax.make_jaxpr(jax.vmap(f, in_axes=axes))(m, d))  # mapped, not vectorised
+  m0 = {"a": m["a"][1], "b": m["b"]}
+  np.testing.assert_array_equal(f(m0, d[1])["y"], ref["y"][1])  # unbatched: the function itself
