@@ -21,7 +21,7 @@ import sys
 
 import jax
 
-from kill_resume import TIMING, child_env, jsonl  # bench/ is on sys.path when run as a script
+from kill_resume import TIMING, child_env, jsonl, strip  # bench/ is on sys.path when run as a script
 
 
 def run(logdir: str, argv: list[str]) -> None:
@@ -39,8 +39,8 @@ def compare(a: list[dict], b: list[dict]) -> dict:
                 continue
             diff = abs(va - vb)
             rel = diff / max(abs(va), abs(vb)) if diff else 0.0
-            if math.isnan(va) and math.isnan(vb):
-                diff = rel = 0.0
+            if math.isnan(va) or math.isnan(vb):  # NaN in both runs agrees; NaN in one is the worst difference
+                diff = rel = 0.0 if math.isnan(va) and math.isnan(vb) else math.inf
             old = out.get(k, (0.0, 0.0))
             out[k] = (max(old[0], diff), max(old[1], rel))
     return {k: {"abs": d, "rel": r} for k, (d, r) in sorted(out.items())}
@@ -57,7 +57,6 @@ def main(argv=None) -> int:
     for r in runs:
         run(r, args.train_args)
     a, b = jsonl(runs[0]), jsonl(runs[1])
-    strip = lambda rec: {k: v for k, v in rec.items() if k not in TIMING}
     diffs = compare(a, b)
     result = {"device": jax.devices()[0].device_kind, "train_args": args.train_args, "epochs": [len(a), len(b)],
               "identical": len(a) == len(b) and [strip(x) for x in a] == [strip(x) for x in b], "diffs": diffs}

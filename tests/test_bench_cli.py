@@ -45,3 +45,24 @@ def test_bench_configs_takes_train_flags():
   assert cfg.num_envs == 3 and cfg.replay_k == 2 and bench.target == 0.5
   env_cfg, _, _ = train.bench_configs("b", "d", bench_cls, ["--task", "reach"])
   assert env_cfg.task == "reach" and env_cfg.n_objects == 0
+
+
+def test_determinism_compare_by_hand():
+  """bench/determinism.py's per-metric differences on two hand-written logs: timings ignored, NaN = NaN."""
+  det = load("determinism")
+  a = [{"epoch": 1, "q_mean": -2.0, "epoch_s": 3.0, "x": float("nan")}, {"epoch": 2, "q_mean": -4.0, "epoch_s": 1.0}]
+  b = [{"epoch": 1, "q_mean": -2.5, "epoch_s": 9.0, "x": float("nan")}, {"epoch": 2, "q_mean": -4.0, "epoch_s": 2.0}]
+  d = det.compare(a, b)
+  assert "epoch_s" not in d
+  assert d["epoch"] == {"abs": 0.0, "rel": 0.0} and d["x"] == {"abs": 0.0, "rel": 0.0}
+  assert d["q_mean"] == {"abs": 0.5, "rel": 0.2}  # |−2 − (−2.5)| / 2.5
+  assert det.compare([{"y": 1.0}], [{"y": float("nan")}])["y"]["abs"] == float("inf")  # NaN in one run only
+
+
+def test_determinism_refuses_a_used_workdir(tmp_path, capsys):
+  det = load("determinism")
+  (tmp_path / "old.txt").write_text("keep")
+  with pytest.raises(SystemExit) as e:
+    det.main(["--workdir", str(tmp_path)])
+  assert e.value.code == 2 and "is not empty" in capsys.readouterr().err
+  assert (tmp_path / "old.txt").read_text() == "keep"
