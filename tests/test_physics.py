@@ -31,8 +31,8 @@ def sim():
       return s, out
     return jax.lax.scan(body, state, plan)
 
-  # lax.map over the batch: MJX under vmap runs ~25x slower than sequential on XLA:CPU (see
-  # test_vmap_matches_map for the equivalence).
+  # lax.map over the batch, written out here: it is the reference that test_vmap_matches_map holds the env's
+  # own CPU batching rule (env._sequential_under_vmap, behind jax.vmap) to.
   reset = jax.jit(lambda keys: jax.lax.map(env.reset, keys))
   run = jax.jit(lambda states, plans: jax.lax.map(lambda sp: rollout(*sp), (states, plans)))
   state0 = reset(jax.random.split(jax.random.PRNGKey(0), B))
