@@ -39,6 +39,7 @@ class Bench:
     max_minutes: float = 5.0  # wall-clock cap on training (compile excluded)
     max_epochs: int = 1000  # epoch cap
     out: str = "bench/push_to_success"  # output prefix: .csv, .png, .json
+    replot: str = ""  # only redraw the PNG of this CSV (from a machine without matplotlib) and exit
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
@@ -59,8 +60,24 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def replot(csv_path: Path) -> Path:
+    with open(csv_path, newline="") as f:
+        rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    if not rows:
+        raise SystemExit(f"push_to_success: {csv_path} has no epochs to plot")
+    png = csv_path.with_suffix(".png")
+    plot(rows, png, f"push, {csv_path.stem}")
+    return png
+
+
 def main(argv=None):
     env_cfg, cfg, bench = train.bench_configs("push_to_success", __doc__.split("\n\n")[0], Bench, argv)
+    if bench.replot:
+        path = Path(bench.replot)
+        if not path.is_file():
+            raise SystemExit(f"push_to_success: --replot {path}: no such CSV")
+        print(f"wrote {replot(path)}")
+        return None
     from mjx_declutter.env import DeclutterEnv
     env = DeclutterEnv(env_cfg)
     trainer = make_train(env, cfg)
@@ -72,6 +89,10 @@ def main(argv=None):
     print(f"task {env_cfg.task} on {device.device_kind}: num_envs {cfg.num_envs}, n_cycles {cfg.n_cycles}, "
           f"n_batches {cfg.n_batches}, batch {cfg.batch_size}, noise {cfg.noise}; compile {compile_s:.1f} s",
           flush=True)
+    out = Path(bench.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    csv_file = open(out.with_suffix(".csv"), "w", newline="")  # row by row: a killed run keeps its curve
+    writer = None
     rows, reached = [], None
     start = time.perf_counter()
     for _ in range(bench.max_epochs):
@@ -83,17 +104,17 @@ def main(argv=None):
                "train_success_rate": float(m["train/success_rate"]), "q_mean": float(m["q_mean"])}
         rows.append(row)
         print(json.dumps(row), flush=True)
+        if writer is None:
+            writer = csv.DictWriter(csv_file, fieldnames=list(row))
+            writer.writeheader()
+        writer.writerow(row)
+        csv_file.flush()
         if reached is None and row["success_rate"] >= bench.target:
             reached = row
             break
         if wall > 60 * bench.max_minutes:
             break
-    out = Path(bench.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.with_suffix(".csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    csv_file.close()
     summary = {"device": device.device_kind, "compile_s": compile_s, "target": bench.target,
                "reached": reached is not None, "env_steps_to_target": reached and reached["env_steps"],
                "wall_s_to_target": reached and reached["wall_s"], "reference_env_steps": REFERENCE_ENV_STEPS,
@@ -102,7 +123,7 @@ def main(argv=None):
     title = f"{env_cfg.task}, {device.device_kind}, num_envs {cfg.num_envs}, noise {cfg.noise}"
     try:
         plot(rows, out.with_suffix(".png"), title)
-    except ImportError:  # a bare GPU box: the CSV and JSON are written; plot them with --replot elsewhere
+    except ImportError:  # a bare GPU box: the CSV and JSON are written; --replot CSV draws it elsewhere
         print("matplotlib is not installed: no PNG (the CSV and JSON are written)")
     if reached:
         print(f"success {reached['success_rate']:.2f} >= {bench.target} after {reached['env_steps']} env steps, "

@@ -24,9 +24,12 @@ H, W = 72, 96
 # at most 1 pixel, visible pixels per object within 1, visible objects equal. HED contour counts are compared
 # at the perception's 240x320, where they agreed on all 32 scenes tried (8 each of single and multi, reset and
 # stepped); at 72x96, below HED's working size, the edge difference changes 3 counts in 4 (docs/perception.md).
+# On an H100 (CUDA, same warp), the reset scenes gave mean abs diff 2.69/2.72, 3.8% of pixels off by more than 30,
+# and segmentation equal on 100% and 99.90% of pixels (7 of 6,912 differ, against at most 1 on the CPU), so the
+# segmentation bound is 0.998 (13 pixels) on both; visible objects must still be equal.
 MAD_TOL = 4.5  # mean abs diff per image, of 255
 EDGE_TOL = 0.08  # share of pixels differing by more than 30 in some channel
-SEG_TOL = 0.999  # share of pixels showing the same object (or none)
+SEG_TOL = 0.998  # share of pixels showing the same object (or none)
 PIXEL_TOL = 3  # visible pixels per object
 
 
