@@ -1,8 +1,11 @@
 """MJCF builder: a Fetch-style 7-DoF arm, a mocap-driven gripper, a table and the object slots of a preset.
 
 Geometry follows gymnasium-robotics Fetch where it matters for the known-answer tasks: the table top is
-at z = 0.4 centred at (1.3, 0.75), the gripper starts near (1.34, 0.75, 0.53) pointing down and is
-driven by a mocap body welded to it.
+at z = 0.4 centred at (1.3, 0.75), the gripper points down and is driven by a mocap body welded to it. For push
+it starts where FetchPush's does, (1.363, 0.749), at the box's height (FetchPush's fingers rest on the table;
+ours stop at the lowest mocap height, 3 mm above it), not at FetchReach's (1.342, 0.749, 0.535).
+The push scene's contacts use MuJoCo's default solref/solimp, as FetchPush's box and table do: the stiffer
+solref 0.01 of the other presets, at 5 ms steps, makes the 2 kg box hop and tumble under a push.
 
 Scene randomisation (what MJX allows; see docs/design.md "Scene randomisation"). MJX compiles one
 collision function per pair of geom *types*, so geom types are fixed at compile time: each object slot
@@ -35,9 +38,16 @@ BASE_POS = (0.75, 0.75)  # robot base (x, y): the table edge opposite the camera
 SHOULDER_Z = 0.8  # shoulder pan axis height
 UPPER_ARM, FOREARM, WRIST_TO_GRIP = 0.45, 0.4, 0.15  # link lengths (m)
 GRIP_DOWN_QUAT = (0.70710678, 0.0, 0.70710678, 0.0)  # gripper approach axis (body x) -> world -z
-GRIPPER_INIT = {"reach": (1.34, 0.75, 0.6), "push": (1.34, 0.75, 0.53), "declutter": (1.3, 0.75, 0.7)}
 FINGER_RANGE = (0.0, 0.05)  # finger slide range (m); 0 is closed
 FINGER_HALF_LENGTH = 0.025  # fingertips reach this far below the grip point
+# push: FetchPush's initial gripper xy (gripper_extra_height 0: at the box, not FetchReach's 0.535 m), at the
+# lowest mocap height (env._grip_lo: fingertips 3 mm above the table, over the box's lower 47 mm).
+GRIPPER_INIT = {"reach": (1.34, 0.75, 0.6), "push": (1.3629, 0.7491, TABLE_TOP + FINGER_HALF_LENGTH + 0.003),
+                "declutter": (1.3, 0.75, 0.7)}
+# Contact softness (default class): FetchPush's box and table use MuJoCo's defaults; the decluttering presets
+# keep the stiffer contacts their stacks were tuned with.
+CONTACT_SOL = {"push": ("0.02 1", "0.9 0.95 0.001")}
+CONTACT_SOL_DEFAULT = ("0.01 1", "0.95 0.99 0.001")
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "upperarm_roll", "elbow_flex", "forearm_roll",
               "wrist_flex", "wrist_roll")
 # An elbow-up configuration near the declutter start; the env settles the arm onto the mocap from here.
@@ -207,6 +217,7 @@ def build_mjcf(cfg: EnvConfig) -> str:
   """The MJCF string of the scene for `cfg` (objects parked; `env.reset` places them)."""
   objects = "".join(_object_xml(i, sl, cfg) for i, sl in enumerate(slots(cfg)))
   gx, gy, gz = GRIPPER_INIT[cfg.task]
+  solref, solimp = CONTACT_SOL.get(cfg.task, CONTACT_SOL_DEFAULT)
   cx, cy = TABLE_POS
   cam_pos = " ".join(f"{v:.4f}" for v in camera_pos())
   numeric = (f'<numeric name="max_geom_pairs" data="{cfg.max_geom_pairs}"/>'
@@ -224,7 +235,7 @@ def build_mjcf(cfg: EnvConfig) -> str:
   <visual><global offwidth="1280" offheight="960"/></visual>
   <default>
     <joint damping="2" armature="0.05"/>
-    <geom solref="0.01 1" solimp="0.95 0.99 0.001"/>
+    <geom solref="{solref}" solimp="{solimp}"/>
   </default>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.9 0.9 0.9" rgb2="0.8 0.8 0.8"
