@@ -11,6 +11,7 @@ TASKS = ("reach", "push", "declutter")
 REWARDS = ("exp1", "exp2", "exp3", "exp4", "exp5", "exp6")
 SHAPES = ("box", "sphere", "capsule")
 IMPLS = ("auto", "jax", "warp")
+GOAL_SIDES = ("gripper", "registered")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +46,8 @@ class EnvConfig:
   n_registered_occluded: int = 2  # of those, how many are lower objects of stacks (occluded); rest unoccluded
   reward: str = "exp6"  # declutter reward function, thesis Table 7.1
   obs_goal: int = 3  # declutter observation/goal structure, thesis Table 7.2
+  goal_side: str = "gripper"  # which positions the achieved goal holds (docs/design.md "Which side of the goal
+  # holds the gripper"): gripper (HER relabels reach targets) | registered (thesis Table 7.2 literally)
   near_threshold: float = 0.1  # "distance to registered object < 0.1" (thesis Table 7.1), m
   distance_threshold: float = 0.05  # reach/push success radius (Fetch), m
   target_range: float = 0.15  # reach/push goal offset range around the initial gripper (Fetch), m
@@ -71,6 +74,7 @@ class EnvConfig:
     _check(self.task in TASKS, f"task must be one of {TASKS}, got {self.task!r}")
     _check(self.reward in REWARDS, f"reward must be one of {REWARDS}, got {self.reward!r}")
     _check(self.obs_goal in (1, 2, 3), f"obs_goal must be 1, 2 or 3, got {self.obs_goal!r}")
+    _check(self.goal_side in GOAL_SIDES, f"goal_side must be one of {GOAL_SIDES}, got {self.goal_side!r}")
     _check(self.impl in IMPLS, f"impl must be one of {IMPLS}, got {self.impl!r}")
     _check(self.impl != "warp" or warp_installed(),
            "impl 'warp' needs warp-lang: pip install 'mjx-declutter[warp]' (or use --impl jax)")

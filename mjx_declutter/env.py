@@ -435,7 +435,12 @@ class DeclutterEnv:
     else:
       reg = data.xpos[self._obj_body[:self.n_registered]]
       parts = [grip, gripper_state, grip_velp, gripper_vel, reg.ravel(), (reg - grip).ravel()]
+      # The reward reads only |ag_i - dg_i|, so swapping the sides leaves every real reward as it is. What
+      # changes is HER: it relabels desired goals with achieved ones, so with the gripper achieved it teaches
+      # reaching, and with the registered objects achieved it teaches nothing the arm can do.
       ag_parts, dg_parts = [reg.ravel()], [jnp.tile(grip, self.n_registered)]
+      if cfg.goal_side == "gripper":
+        ag_parts, dg_parts = dg_parts, ag_parts
       if cfg.obs_goal >= 2:
         target = info["contours_prev"] if cfg.obs_goal == 2 else info["contours_max"]
         parts.append(info["contours"][None])

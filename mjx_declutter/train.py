@@ -38,7 +38,8 @@ PROG = "mjx_declutter.train"
 DEFAULT_PRESET = "single"  # the preset (task declutter) trained when neither --preset nor --task is given
 RESUMABLE = ("epochs", "logdir", "resume", "progress", "keep_checkpoints")  # may differ on --resume
 ENV_CHOICES = {"task": config.TASKS, "preset": config.PRESETS, "reward": config.REWARDS,
-               "obs_goal": (1, 2, 3), "impl": config.IMPLS, "shapes": config.SHAPES}
+               "obs_goal": (1, 2, 3), "impl": config.IMPLS,
+               "goal_side": config.GOAL_SIDES, "shapes": config.SHAPES}
 
 
 @dataclasses.dataclass(frozen=True)

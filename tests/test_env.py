@@ -112,11 +112,14 @@ def test_registered_objects(case):
       assert above and all(np.linalg.norm(pos[b, j, :2] - pos[b, i, :2]) < 0.01 for j in above)
       assert all(pos[b, j, 2] > pos[b, i, 2] for j in above)
     assert all(s.role != "lower" for s in env.slots[cfg.n_registered_occluded:r])
-  np.testing.assert_allclose(np.asarray(s0.obs["achieved_goal"])[:, :3 * r], pos[:, :r].reshape(B, -1), atol=1e-6)
-  grip = np.asarray(s0.obs["observation"])[:, :3]
-  np.testing.assert_allclose(np.asarray(s0.obs["desired_goal"])[:, :3 * r], np.tile(grip, r), atol=1e-6)
+  assert cfg.goal_side == "gripper"  # the default: achieved = gripper repeated, desired = registered objects
+  obs0 = np.asarray(s0.obs["observation"])
+  reg = obs0[:, 10:10 + 3 * r]  # observation: grip 3, fingers 2, grip velp 3, finger vel 2, registered 3R, ...
+  np.testing.assert_allclose(reg, pos[:, :r].reshape(B, -1), atol=1e-6)
+  np.testing.assert_allclose(np.asarray(s0.obs["desired_goal"])[:, :3 * r], reg, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(s0.obs["achieved_goal"])[:, :3 * r], np.tile(obs0[:, :3], r), atol=1e-6)
   # Objects do not start interpenetrating: stacks and cells are laid out by height and footprint.
-  assert np.abs(traj["obs"]["achieved_goal"][0] - np.asarray(s0.obs["achieved_goal"])).max() < 0.05
+  assert np.abs(traj["obs"]["observation"][0][:, 10:10 + 3 * r] - reg).max() < 0.05
 
 
 def test_scene_randomisation(case):

@@ -114,3 +114,30 @@ def test_set_contours_semantics():
   near = float(np.sum(np.linalg.norm(np.asarray(state.obs["achieved_goal"][:9]).reshape(3, 3)
                                      - np.asarray(state.obs["desired_goal"][:9]).reshape(3, 3), axis=-1) < 0.1))
   assert float(r) == pytest.approx(5 * 2 + 10 * near - 15)
+
+
+def test_goal_side_swaps_the_goals_not_the_rewards():
+  """goal_side 'registered' is thesis Table 7.2 as written; 'gripper' (default) swaps the position parts. Real
+  rewards and success are the same; under HER only the gripper side relabels with targets the arm can reach."""
+  key = jax.random.PRNGKey(4)
+  envs = {side: DeclutterEnv(config.preset("single", goal_side=side)) for side in config.GOAL_SIDES}
+  st = {side: jax.jit(e.set_contours)(jax.jit(e.reset)(key), 21.0) for side, e in envs.items()}
+  grip = np.asarray(st["gripper"].obs["observation"][:3])
+  reg = np.asarray(st["gripper"].obs["observation"][10:19])
+  np.testing.assert_allclose(st["gripper"].obs["achieved_goal"][:9], np.tile(grip, 3), atol=1e-6)
+  np.testing.assert_allclose(st["gripper"].obs["desired_goal"][:9], reg, atol=1e-6)
+  np.testing.assert_allclose(st["registered"].obs["achieved_goal"][:9], reg, atol=1e-6)
+  np.testing.assert_allclose(st["registered"].obs["desired_goal"][:9], np.tile(grip, 3), atol=1e-6)
+  for k in ("achieved_goal", "desired_goal"):  # the contour entries do not move
+    assert float(st["gripper"].obs[k][-1]) == float(st["registered"].obs[k][-1]) == 21
+  # Registered object 0 put 5 cm from the gripper, the others far: one is near either way.
+  ag = st["gripper"].obs["achieved_goal"]
+  g = jnp.concatenate([jnp.asarray(grip) + jnp.array([0.05, 0.0, 0.0]), jnp.asarray(grip) + 1.0,
+                       jnp.asarray(grip) - 1.0, ag[-1:]])
+  info = st["gripper"].info
+  r = {side: float(e.compute_reward(ag, g, info)) for side, e in envs.items()}
+  assert r["gripper"] == r["registered"] == pytest.approx(10.0)  # exp6: 10 x one near, no count change
+  ok = {side: bool(e.is_success(ag, g)) for side, e in envs.items()}
+  assert ok["gripper"] == ok["registered"]
+  with pytest.raises(ValueError, match="goal_side must be one of"):
+    config.preset("single", goal_side="objects").validate()
