@@ -7,8 +7,9 @@ Every setting steps the same scenes (the default env's `reset` states, written i
   rest  the arm parked (zero action) for `--steps` control steps: the largest displacement of any object from
         its start, the stacks whose upper object fell more than half its height, runs that went non-finite or
         that MuJoCo C reset after a bad qacc.
-  push  a scripted push: the gripper goes above a point 8 cm behind a free object, down to its lowest height
-        and sweeps through the object (boxes first; single and multi have only capsules and spheres free),
+  push  a scripted push: the gripper goes above a point 8 cm behind a free object (straight up first where it
+        starts below CLEAR_Z, as push's does at the box's height, so that it does not clip the box), down to its
+        lowest height and sweeps through the object (boxes first; single and multi have only capsules and spheres free),
         then rests. The actions are recorded once, closed loop, on the reference setting and replayed
         unchanged on every setting (open loop); the error is the pushed object's final position (and the
         worst other object's, and the gripper path's) against the reference. "closed" reruns the same
@@ -46,6 +47,7 @@ SETTINGS = ("1x40", "0.5x80", "2x20", "4x10", "5x8", "8x5", "10x4", "20x2")  # t
 REFERENCE = "1x40"
 PRE_PUSH = 0.08  # the gripper comes down this far behind the pushed object (m)
 CLEARANCE = 0.06  # no other object centre within this of the pre-push point (m)
+CLEAR_Z = scene.TABLE_TOP + 0.1  # grip point below this: rise straight up before moving sideways (m)
 
 
 def _args():
@@ -128,10 +130,13 @@ def push_plan(env, state_i, steps):
 
 
 def _controller(env, plan, grip, t):
-  """Above the pre-push point (14 steps), down (10), sweep along u at 0.3 (16), then rest (the remaining)."""
+  """Above the pre-push point (14 steps; straight up first from below CLEAR_Z), down (10), sweep along u at 0.3
+  (16), then rest (the remaining)."""
   pre, low, u = plan["pre"], plan["low"], plan["u"]
   if t < 24:
     target = np.r_[pre, 0.62 if t < 14 else low]
+    if t < 14 and grip[2] < CLEAR_Z:  # push starts at the box's height: clear it before moving over it
+      target[:2] = grip[:2]
     a = np.clip((target - grip) / env.cfg.action_scale, -1, 1)
   elif t < 40:
     a = np.r_[u * 0.3, np.clip((low - grip[2]) / env.cfg.action_scale, -1, 1)]
