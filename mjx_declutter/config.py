@@ -46,8 +46,7 @@ class EnvConfig:
   n_registered_occluded: int = 2  # of those, how many are lower objects of stacks (occluded); rest unoccluded
   reward: str = "exp6"  # declutter reward function, thesis Table 7.1
   obs_goal: int = 3  # declutter observation/goal structure, thesis Table 7.2
-  goal_side: str = "gripper"  # which positions the achieved goal holds (docs/design.md "Which side of the goal
-  # holds the gripper"): gripper (HER relabels reach targets) | registered (thesis Table 7.2 literally)
+  goal_side: str = "gripper"  # achieved goal holds the gripper (HER relabels reach targets) | registered (Table 7.2)
   near_threshold: float = 0.1  # "distance to registered object < 0.1" (thesis Table 7.1), m
   distance_threshold: float = 0.05  # reach/push success radius (Fetch), m
   target_range: float = 0.15  # reach/push goal offset range around the initial gripper (Fetch), m

@@ -223,3 +223,18 @@ def test_vmap_matches_map(sim):
   for x, y in zip(jax.tree_util.tree_leaves(by_vmap), jax.tree_util.tree_leaves(by_map)):
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(y).max(initial=0.0)))
+
+
+def test_push_scene_is_pushable_like_fetchpush():
+  """bench/scripted_push.py's closed-loop pusher, in MuJoCo C from 32 env resets. FetchPush-v4 gives 1.00 success and
+  0.04 of pushes tilting the box past 30°; this scene gave 1.00 and 0.09. The scene before commit 71d1cb4 (stiff
+  contacts, FetchReach's start height) gave 0.91 and 0.56 here: the box tumbled, and push did not learn."""
+  import importlib.util
+  from pathlib import Path
+  path = Path(__file__).resolve().parents[1] / "bench" / "scripted_push.py"
+  spec = importlib.util.spec_from_file_location("scripted_push", path)
+  sp = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(sp)
+  ok, err, tilt = sp.run(DeclutterEnv(config.preset("push")), 32)
+  assert ok.mean() >= 0.95, (ok.mean(), err)
+  assert (tilt > 30).mean() <= 0.25, tilt
