@@ -183,6 +183,11 @@ def latest_epoch(logdir: str) -> Optional[int]:
         return mngr.latest_step()
 
 
+# EnvConfig fields added after runs were written with them absent, and what those runs did: goal_side came in
+# 2026-12; earlier checkpoints put the registered objects in the achieved goal.
+LEGACY_ENV_DEFAULTS = {"goal_side": "registered"}
+
+
 def saved_configs(logdir: str) -> tuple[EnvConfig, TrainConfig]:
     """The configs of the newest checkpoint; CheckpointError if this version cannot read or accept them."""
     import orbax.checkpoint as ocp
@@ -194,7 +199,8 @@ def saved_configs(logdir: str) -> tuple[EnvConfig, TrainConfig]:
                 unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
                 if unknown:  # a field this version lacks would be silently dropped: refuse instead
                     raise ValueError(f"unknown {cls.__name__} field(s) {', '.join(unknown)}")
-            return (cli.from_dict(EnvConfig, saved["env"]).validate(),
+            env_values = {**LEGACY_ENV_DEFAULTS, **saved["env"]}
+            return (cli.from_dict(EnvConfig, env_values).validate(),
                     cli.from_dict(TrainConfig, saved["train"]).validate())
         except Exception as e:  # whatever orbax or the dataclasses raise: one line, no traceback
             raise CheckpointError(f"checkpoint {step} in {logdir}/checkpoints has a config this version cannot use "

@@ -151,6 +151,17 @@ def test_resume_without_checkpoint_and_with_a_foreign_config(capsys, tmp_path):
     assert snapshot(logdir) == before
 
 
+def test_checkpoint_without_goal_side_keeps_its_goals(tmp_path):
+    """A run saved before EnvConfig.goal_side existed had the registered objects in the achieved goal: loading
+    it must not switch it to today's default."""
+    old = {k: v for k, v in json.loads(json.dumps(config.preset("single").__dict__)).items() if k != "goal_side"}
+    _config_only_checkpoint(str(tmp_path / "old"), old, {"epochs": 2})
+    assert train.saved_configs(str(tmp_path / "old"))[0].goal_side == "registered"
+    new = json.loads(json.dumps(config.preset("single").__dict__))
+    _config_only_checkpoint(str(tmp_path / "new"), new, {"epochs": 2})
+    assert train.saved_configs(str(tmp_path / "new"))[0].goal_side == "gripper"
+
+
 # ------------------------------------------------------------------ weights
 def _sentinel_cache(tmp_path) -> str:
     cache = tmp_path / "cache" / "hed"
