@@ -45,6 +45,10 @@ def parser():
     return p
 
 
+# EnvConfig fields that shape the policy's observation and goal: taken from the checkpoint's run.
+POLICY_VIEW = ("obs_goal", "goal_side", "n_registered", "n_registered_occluded", "reward", "near_threshold")
+
+
 def bootstrap_ci(x, n_boot: int = 10000, seed: int = 0):
     """Mean and 95% percentile-bootstrap interval of the mean."""
     import numpy as np
@@ -96,10 +100,12 @@ def main(argv=None):
         if "trained" in a.policies and a.policies != POLICIES and not a.checkpoint:
             raise ValueError("--policies trained needs --checkpoint DIR")
         length = {"episode_length": a.episode_length or 4} if a.quick or a.episode_length else {}
+        if a.checkpoint:  # the scenes are the preset's; what the policy sees follows the run it was trained in
+            trained_env, train_cfg, ts = play.load_checkpoint(a.checkpoint)
+            length.update({k: getattr(trained_env.cfg, k) for k in POLICY_VIEW})
         env = DeclutterEnv(config.preset(a.preset, **length))
         policies = {"random": play.random_policy(env), "sweep": play.sweep_policy(env), "noop": play.noop_policy(env)}
         if a.checkpoint:
-            trained_env, train_cfg, ts = play.load_checkpoint(a.checkpoint)
             if (trained_env.obs_size, trained_env.goal_size) != (env.obs_size, env.goal_size):
                 raise ValueError(f"the checkpoint's policy takes obs/goal sizes {trained_env.obs_size}/"
                                  f"{trained_env.goal_size}, the {a.preset} scenes give {env.obs_size}/{env.goal_size}")
@@ -164,7 +170,8 @@ def report(out, results, a, n, size, env):
         lines += ["", f"Aim: trained >= 2x random: **{verdict['aim_2x_random']}** "
                       f"(ratio {verdict['trained_over_random']}); beats the sweep: **{verdict['aim_beats_sweep']}**."]
     card = {**common.card(), "quick": a.quick, "scenes": n, "preset": a.preset, "checkpoint": a.checkpoint,
-            "episode_length": env.episode_length, "render": size, "held_out_key": HELD_OUT_KEY}
+            "episode_length": env.episode_length, "render": size, "held_out_key": HELD_OUT_KEY,
+            "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]
     with open(os.path.join(out, "objects_revealed.md"), "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -342,7 +342,7 @@ class DeclutterEnv:
         "contours_start": zero, "contours_max": zero, "contours_measured": jnp.zeros((), bool),
     }
     obs = self._obs(data, info)
-    metrics = {"blowup": zero, "overflow": zero, "is_success": zero, "reward": zero,
+    metrics = {"blowup": zero, "off_table": zero, "overflow": zero, "is_success": zero, "reward": zero,
                **{f"reward/{k}": zero for k in (REWARD_TERMS if cfg.task == "declutter" else ())}}
     return State(data=data, obs=obs, reward=zero, done=jnp.zeros(()), metrics=metrics, info=info)
 
@@ -377,7 +377,10 @@ class DeclutterEnv:
     success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
     reward = jnp.where(blowup, 0.0, reward)
     done = (truncated | blowup).astype(jnp.float32)
-    metrics = {"blowup": physical.astype(jnp.float32), "overflow": overflow.astype(jnp.float32),
+    # off_table is the part of blowup where every value is finite but an object left the table top.
+    off_table = self._off_table(data) & jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
+    metrics = {"blowup": physical.astype(jnp.float32), "off_table": off_table.astype(jnp.float32),
+               "overflow": overflow.astype(jnp.float32),
                "is_success": success.astype(jnp.float32), "reward": reward,
                **{f"reward/{k}": v for k, v in terms.items()}}
     return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
@@ -403,15 +406,21 @@ class DeclutterEnv:
     return (data._impl.overflow & WARP_BUDGET_BITS) != 0  # pylint: disable=protected-access
 
   def _blowup(self, data: mjx.Data) -> jax.Array:
-    """Non-finite state, or an object centre outside the table top (+ margin) or its height band."""
+    """Non-finite state, or an object off the table (_off_table)."""
     bad = ~(jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all())
     if self.n_objects:
-      p = data.xpos[self._obj_body]
-      half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
-      out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any()
-      out_z = ((p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)).any()
-      bad = bad | out_xy | out_z | ~jnp.isfinite(p).all()
+      bad = bad | self._off_table(data) | ~jnp.isfinite(data.xpos[self._obj_body]).all()
     return bad
+
+  def _off_table(self, data: mjx.Data) -> jax.Array:
+    """An object centre outside the table top (+ margin) or its height band: pushed off, or launched."""
+    if not self.n_objects:
+      return jnp.zeros((), bool)
+    p = data.xpos[self._obj_body]
+    half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
+    out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any()
+    out_z = ((p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)).any()
+    return out_xy | out_z
 
   # ---------------------------------------------------------------- observations and goals
   def _obs(self, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, jax.Array]:

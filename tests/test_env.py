@@ -206,3 +206,21 @@ def test_sequential_under_vmap_closes_over_unbatched_args():
   assert "scan" in str(jax.make_jaxpr(jax.vmap(f, in_axes=axes))(m, d))  # mapped, not vectorised
   m0 = {"a": m["a"][1], "b": m["b"]}
   np.testing.assert_array_equal(f(m0, d[1])["y"], ref["y"][1])  # unbatched: the function itself
+
+
+def test_off_table_is_a_counted_blowup_and_nan_is_not_off_table():
+  """An object past the table's edge ends the episode as a blowup and is counted apart as off_table; a
+  non-finite state is a blowup but not off_table."""
+  from mjx_declutter import scene
+  env = DeclutterEnv(config.preset("single"))
+  s0 = jax.jit(env.reset)(jax.random.PRNGKey(5))
+  step = jax.jit(env.step)
+  q = int(env._obj_qpos[0])
+  edge = scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1  # 10 cm past the edge, at table height
+  off = s0.replace(data=s0.data.replace(qpos=s0.data.qpos.at[q].set(edge)))
+  nan = s0.replace(data=s0.data.replace(qvel=s0.data.qvel.at[0].set(jnp.nan)))
+  zero = jnp.zeros(4)
+  for state, off_table in ((s0, 0.0), (off, 1.0), (nan, 0.0)):
+    s1 = step(state, zero)
+    assert float(s1.metrics["off_table"]) == off_table
+    assert bool(s1.info["blowup"]) == (state is not s0) and float(s1.done) == float(state is not s0)

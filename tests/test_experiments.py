@@ -55,6 +55,23 @@ def test_exp6_quick_counts(tmp_path):
 
 
 @pytest.mark.slow
+def test_objects_revealed_sees_scenes_as_the_checkpoint_was_trained(tmp_path):
+    """The held-out scenes are the preset's, but the policy's goal layout (here Table 7.2's sides) is its run's."""
+    from mjx_declutter import train
+    logdir = str(tmp_path / "run")
+    train.command(["--episode-length", "4", "--num-envs", "2", "--n-cycles", "1", "--n-batches", "1", "--layers", "1",
+                   "--hidden", "16", "--batch-size", "8", "--buffer-size", "64", "--epochs", "1", "--no-progress",
+                   "--no-perceive", "--goal-side", "registered", "--logdir", logdir])
+    out = str(tmp_path / "rev")
+    objects_revealed.main(["--quick", "--preset", "single", "--policies", "trained", "--checkpoint", logdir,
+                           "--scenes", "2", "--out", out])
+    with open(os.path.join(out, "card.json")) as f:
+        card = json.load(f)
+    assert card["policy_view"]["goal_side"] == "registered" and card["checkpoint"] == logdir
+    assert {r["policy"] for r in _rows(os.path.join(out, "objects_revealed.csv"))} == {"trained"}
+
+
+@pytest.mark.slow
 def test_objects_revealed_quick_noop(tmp_path, capsys):
     out = str(tmp_path / "rev")
     objects_revealed.main(["--quick", "--preset", "single", "--policies", "noop", "--scenes", "2", "--out", out])
