@@ -91,30 +91,29 @@ def main(argv=None):
           flush=True)
     out = Path(bench.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    csv_file = open(out.with_suffix(".csv"), "w", newline="")  # row by row: a killed run keeps its curve
-    writer = None
     rows, reached = [], None
     start = time.perf_counter()
-    for _ in range(bench.max_epochs):
-        ts, m = epoch(ts)
-        m = jax.device_get(m)
-        wall = time.perf_counter() - start
-        row = {"epoch": int(ts.epoch), "env_steps": int(ts.env_steps), "wall_s": wall,
-               "success_rate": float(m["success_rate"]), "return": float(m["return"]),
-               "train_success_rate": float(m["train/success_rate"]), "q_mean": float(m["q_mean"])}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-        if writer is None:
-            writer = csv.DictWriter(csv_file, fieldnames=list(row))
-            writer.writeheader()
-        writer.writerow(row)
-        csv_file.flush()
-        if reached is None and row["success_rate"] >= bench.target:
-            reached = row
-            break
-        if wall > 60 * bench.max_minutes:
-            break
-    csv_file.close()
+    with open(out.with_suffix(".csv"), "w", newline="") as csv_file:  # row by row: a killed run keeps its curve
+        writer = None
+        for _ in range(bench.max_epochs):
+            ts, m = epoch(ts)
+            m = jax.device_get(m)
+            wall = time.perf_counter() - start
+            row = {"epoch": int(ts.epoch), "env_steps": int(ts.env_steps), "wall_s": wall,
+                   "success_rate": float(m["success_rate"]), "return": float(m["return"]),
+                   "train_success_rate": float(m["train/success_rate"]), "q_mean": float(m["q_mean"])}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            if writer is None:
+                writer = csv.DictWriter(csv_file, fieldnames=list(row))
+                writer.writeheader()
+            writer.writerow(row)
+            csv_file.flush()
+            if reached is None and row["success_rate"] >= bench.target:
+                reached = row
+                break
+            if wall > 60 * bench.max_minutes:
+                break
     summary = {"device": device.device_kind, "compile_s": compile_s, "target": bench.target,
                "reached": reached is not None, "env_steps_to_target": reached and reached["env_steps"],
                "wall_s_to_target": reached and reached["wall_s"], "reference_env_steps": REFERENCE_ENV_STEPS,

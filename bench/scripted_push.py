@@ -20,10 +20,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_declutter import config  # noqa: E402
+from mjx_declutter import config, scene  # noqa: E402
 
 FINGER_HALF = 0.012  # half width of the closed finger pair (m)
-FINGER_TIP = 0.025  # fingertips below the grip point (scene.FINGER_HALF_LENGTH)
 
 
 def push_action(grip, box, goal, phase, half, z_lo):
@@ -36,7 +35,7 @@ def push_action(grip, box, goal, phase, half, z_lo):
   n = np.array([-u[1], u[0]])
   behind = box[:2] - u * (half + FINGER_HALF + 0.012)
   z_push = max(box[2] - 0.005, z_lo)
-  z_safe = box[2] + half + FINGER_TIP + 0.02
+  z_safe = box[2] + half + scene.FINGER_HALF_LENGTH + 0.02
   along, perp = (grip[:2] - box[:2]) @ u, (grip[:2] - box[:2]) @ n
   lost = abs(perp) > 0.6 * half or along > -half or grip[2] > z_push + 0.015
   if phase == 2 and lost:

@@ -5,7 +5,7 @@ with MuJoCo C). `reset(key)` and `step(state, action)` are pure and unbatched; b
 `jax.vmap` and auto-reset with `AutoReset`. See docs/design.md for the contract, the goal layout and the
 contour semantics.
 """
-from typing import Any, Dict
+from typing import Any, Dict, Tuple
 
 import contextlib
 import io
@@ -363,7 +363,8 @@ class DeclutterEnv:
     model = self._model(state.info["scene"])
     data = self._physics(model, data)
 
-    physical = self._blowup(data) | ~finite
+    finite_state, off_table = self._health(data)
+    physical = ~finite_state | off_table | ~finite
     overflow = self._overflow(data)
     # A budget overflow dropped contacts or rows: the physics is wrong, so it ends the episode like a blow-up
     # and keeps the episode out of the replay buffer (info["blowup"] is what the learner reads).
@@ -378,8 +379,7 @@ class DeclutterEnv:
     reward = jnp.where(blowup, 0.0, reward)
     done = (truncated | blowup).astype(jnp.float32)
     # off_table is the part of blowup where every value is finite but an object left the table top.
-    off_table = self._off_table(data) & jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
-    metrics = {"blowup": physical.astype(jnp.float32), "off_table": off_table.astype(jnp.float32),
+    metrics = {"blowup": physical.astype(jnp.float32), "off_table": (off_table & finite_state).astype(jnp.float32),
                "overflow": overflow.astype(jnp.float32),
                "is_success": success.astype(jnp.float32), "reward": reward,
                **{f"reward/{k}": v for k, v in terms.items()}}
@@ -405,22 +405,17 @@ class DeclutterEnv:
       return jnp.zeros((), bool)
     return (data._impl.overflow & WARP_BUDGET_BITS) != 0  # pylint: disable=protected-access
 
-  def _blowup(self, data: mjx.Data) -> jax.Array:
-    """Non-finite state, or an object off the table (_off_table)."""
-    bad = ~(jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all())
-    if self.n_objects:
-      bad = bad | self._off_table(data) | ~jnp.isfinite(data.xpos[self._obj_body]).all()
-    return bad
-
-  def _off_table(self, data: mjx.Data) -> jax.Array:
-    """An object centre outside the table top (+ margin) or its height band: pushed off, or launched."""
+  def _health(self, data: mjx.Data) -> Tuple[jax.Array, jax.Array]:
+    """(finite: qpos, qvel and object positions are finite; off_table: an object centre is outside the table
+    top (+ margin) or its height band, pushed off or launched). A step blows up unless finite & ~off_table."""
+    finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
     if not self.n_objects:
-      return jnp.zeros((), bool)
+      return finite, jnp.zeros((), bool)
     p = data.xpos[self._obj_body]
     half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
     out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any()
     out_z = ((p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)).any()
-    return out_xy | out_z
+    return finite & jnp.isfinite(p).all(), out_xy | out_z
 
   # ---------------------------------------------------------------- observations and goals
   def _obs(self, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, jax.Array]:
