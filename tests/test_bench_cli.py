@@ -1,27 +1,9 @@
 """The learner benchmarks (push_to_success, train_throughput, scaling) share train.bench_configs: every flag of
 the train command plus their own, and a bad flag is one line on stderr and exit 2, before anything compiles."""
-import importlib.util
-import os
-import sys
-
 import pytest
 
+from conftest import load_bench
 from mjx_declutter import train
-
-BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench")
-
-
-def load(name):
-  sys.path.insert(0, BENCH)  # scaling imports train_throughput as a sibling module
-  try:
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(BENCH, f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their string annotations through it
-    spec.loader.exec_module(module)
-    return module
-  finally:
-    sys.path.remove(BENCH)
-
 
 @pytest.mark.parametrize("name, argv, message", [
     ("push_to_success", ["--num-envs", "0"], "push_to_success: error: num_envs must be > 0, got 0"),
@@ -30,7 +12,7 @@ def load(name):
     ("scaling", ["--devices-list", "9999"], "scaling: error: --devices-list 9999:"),
 ])
 def test_bad_flag_is_one_line(name, argv, message, capsys):
-  main = load(name).main
+  main = load_bench(name).main
   with pytest.raises(SystemExit) as e:
     main(argv)
   err = capsys.readouterr().err.strip().splitlines()
@@ -38,7 +20,7 @@ def test_bad_flag_is_one_line(name, argv, message, capsys):
 
 
 def test_bench_configs_takes_train_flags():
-  bench_cls = load("push_to_success").Bench
+  bench_cls = load_bench("push_to_success").Bench
   env_cfg, cfg, bench = train.bench_configs("b", "d", bench_cls, ["--num-envs", "3", "--replay-k", "2",
                                                                   "--target", "0.5", "--episode-length", "7"])
   assert env_cfg.task == "push" and env_cfg.preset == "push" and env_cfg.episode_length == 7
@@ -49,7 +31,7 @@ def test_bench_configs_takes_train_flags():
 
 def test_determinism_compare_by_hand():
   """bench/determinism.py's per-metric differences on two hand-written logs: timings ignored, NaN = NaN."""
-  det = load("determinism")
+  det = load_bench("determinism")
   a = [{"epoch": 1, "q_mean": -2.0, "epoch_s": 3.0, "x": float("nan")}, {"epoch": 2, "q_mean": -4.0, "epoch_s": 1.0}]
   b = [{"epoch": 1, "q_mean": -2.5, "epoch_s": 9.0, "x": float("nan")}, {"epoch": 2, "q_mean": -4.0, "epoch_s": 2.0}]
   d = det.compare(a, b)
@@ -60,7 +42,7 @@ def test_determinism_compare_by_hand():
 
 
 def test_determinism_refuses_a_used_workdir(tmp_path, capsys):
-  det = load("determinism")
+  det = load_bench("determinism")
   (tmp_path / "old.txt").write_text("keep")
   with pytest.raises(SystemExit) as e:
     det.main(["--workdir", str(tmp_path)])

@@ -180,13 +180,9 @@ def test_roi_drops_the_enclosing_outline():
 
 def test_bench_spearman_matches_scipy():
     """bench/contours_vs_visible.py's rank correlation (ties averaged) against SciPy's."""
-    import importlib.util
-    import pathlib
+    from conftest import load_bench
     from scipy import stats
-    path = pathlib.Path(__file__).resolve().parents[1] / "bench" / "contours_vs_visible.py"
-    spec = importlib.util.spec_from_file_location("contours_vs_visible", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_bench("contours_vs_visible")
     rng = np.random.default_rng(0)
     x, y = rng.integers(0, 6, 40), rng.integers(0, 9, 40)  # many ties
     assert abs(mod.spearman(x, y) - stats.spearmanr(x, y).statistic) < 1e-12

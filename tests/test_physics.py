@@ -229,12 +229,7 @@ def test_push_scene_is_pushable_like_fetchpush():
   """bench/scripted_push.py's closed-loop pusher, in MuJoCo C from 32 env resets. FetchPush-v4 gives 1.00 success and
   0.04 of pushes tilting the box past 30°; this scene gave 1.00 and 0.09. The scene before commit 71d1cb4 (stiff
   contacts, FetchReach's start height) gave 0.91 and 0.56 here: the box tumbled, and push did not learn."""
-  import importlib.util
-  from pathlib import Path
-  path = Path(__file__).resolve().parents[1] / "bench" / "scripted_push.py"
-  spec = importlib.util.spec_from_file_location("scripted_push", path)
-  sp = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(sp)
-  ok, err, tilt = sp.run(DeclutterEnv(config.preset("push")), 32)
+  from conftest import load_bench
+  ok, err, tilt = load_bench("scripted_push").run(DeclutterEnv(config.preset("push")), 32)
   assert ok.mean() >= 0.95, (ok.mean(), err)
   assert (tilt > 30).mean() <= 0.25, tilt

@@ -6,7 +6,6 @@ The bad-input tests fail before any env is built. The training runs share one ti
 (bench/kill_resume.py's TINY), so that after the first compile every run hits the persistent compile cache
 (tests/conftest.py); the full 10-kill version is ``python bench/kill_resume.py``.
 """
-import importlib.util
 import json
 import os
 import shutil
@@ -20,14 +19,13 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
+from conftest import load_bench
 from mjx_declutter import config, hed_flax, train
 from mjx_declutter.ddpg_her import TrainConfig
 from mjx_declutter.env import DeclutterEnv
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_spec = importlib.util.spec_from_file_location("kill_resume", os.path.join(REPO, "bench", "kill_resume.py"))
-kill_resume = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(kill_resume)
+kill_resume = load_bench("kill_resume")
 EPOCHS = 4
 
 
