@@ -47,7 +47,8 @@ class TrainConfig:
     hidden: int = 256  # units per hidden layer
     lr_actor: float = 1e-3  # Adam learning rate of the actor
     lr_critic: float = 1e-3  # Adam learning rate of the critic
-    polyak: float = 0.95  # target ← polyak·target + (1 − polyak)·online, once per cycle
+    polyak: float = 0.95  # target ← polyak·target + (1 − polyak)·online, once per cycle (or every target_every)
+    target_every: int = 0  # target update after every this many optimisation steps; 0: once per cycle, at its end
     gamma: Optional[float] = None  # discount; none: 1 − 1/T
     target_clip: TargetClip = "auto"  # critic target clip: negative=[−1/(1−γ), 0], off, auto (from the env's rewards)
     action_l2: float = 1.0  # weight of the mean (action/max_u)² penalty in the actor loss
@@ -69,7 +70,7 @@ class TrainConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("replay_k", "action_l2", "noise_eps", "seed"):
+        for name in ("replay_k", "action_l2", "noise_eps", "seed", "target_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.polyak < 1.0:
@@ -281,7 +282,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         stats.update({f"env/{k}": v for k, v in _tree_mean_finite(metrics).items()})
         return episodes, blowup, stats
 
-    def update_step(ts, _):
+    def sgd_step(ts):
         buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward, layout)
         tr = split(tr)  # data parallel: each device takes batch_size / D rows; the loss means sum over devices
         batch = {"og": normalise(ts, tr.o, tr.g), "og2": normalise(ts, tr.o2, tr.g), "u": tr.u,
@@ -300,8 +301,18 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
                         replay=buf, noise_key=noise_key, updates=ts.updates + 1)
         return ts, {"critic_loss": c_loss, "actor_loss": a_loss, **aux}
 
+    def update_step(ts, i):
+        ts, losses = sgd_step(ts)
+        if cfg.target_every:  # the reference's target cadence (every 40 updates) with longer cycles
+            ts = jax.lax.cond((i + 1) % cfg.target_every == 0, update_targets, lambda ts: ts, ts)
+        return ts, losses
+
     def polyak(target, online):
         return jax.tree.map(lambda t, p: cfg.polyak * t + (1.0 - cfg.polyak) * p, target, online)
+
+    def update_targets(ts):
+        return ts.replace(target_actor_params=polyak(ts.target_actor_params, ts.actor_params),
+                          target_critic_params=polyak(ts.target_critic_params, ts.critic_params))
 
     def store(ts, episodes, blowup, key):
         return store_episodes(ts, episodes, blowup, key, cfg, layout)
@@ -309,9 +320,9 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
     def learn(ts, episodes, blowup, key):
         """Store one rollout, then n_batches updates and one target update (HER reference cycle)."""
         ts = store(ts, episodes, blowup, key).replace(env_steps=ts.env_steps + n_envs * horizon)
-        ts, losses = jax.lax.scan(update_step, ts, None, length=cfg.n_batches)
-        ts = ts.replace(target_actor_params=polyak(ts.target_actor_params, ts.actor_params),
-                        target_critic_params=polyak(ts.target_critic_params, ts.critic_params))
+        ts, losses = jax.lax.scan(update_step, ts, jnp.arange(cfg.n_batches))
+        if not cfg.target_every:
+            ts = update_targets(ts)
         return ts, jax.tree.map(jnp.mean, losses)
 
     def cycle(ts, i):
@@ -384,6 +395,6 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
     return Trainer(init=jax.jit(init, out_shardings=state_sh),
                    epoch=jax.jit(epoch, donate_argnums=0, out_shardings=(state_sh, rep)),
                    evaluate=jax.jit(evaluate, out_shardings=rep),
-                   update=lambda ts: update_step(ts, None), trace_counts=trace_counts, capacity=capacity,
+                   update=sgd_step, trace_counts=trace_counts, capacity=capacity,
                    mesh=mesh, layout=layout, relayout=relayout,
                    reset=jax.jit(lambda key: reset_envs(key, n_envs)))

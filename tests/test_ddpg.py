@@ -242,6 +242,25 @@ def test_noisynet_noise_fixed_while_acting(noise):
         assert not np.allclose(first, second)  # next cycle: new ε and new weights after the updates
 
 
+def test_target_every_sets_the_target_cadence():
+    """polyak 0 makes the target a copy of the online nets at each target update. With 3 updates per cycle and
+    a target update after every 2nd, the target must be the online nets after update 2: what a run of 2 updates
+    per cycle holds at its end (same seed, so the same rollout and the same replay samples)."""
+    base = dataclasses.replace(TINY, n_cycles=1, polyak=0.0)
+    runs = {}
+    for name, n_batches, every in (("every2", 3, 2), ("two", 2, 0), ("every1", 3, 1)):
+        trainer = make_train(PointReach(), dataclasses.replace(base, n_batches=n_batches, target_every=every))
+        runs[name], _ = trainer.epoch(trainer.init(jax.random.PRNGKey(4)))
+    leaves = lambda ts, field: jax.tree.leaves(getattr(ts, field))
+    for field in ("actor_params", "critic_params"):
+        for a, b in zip(leaves(runs["every2"], "target_" + field), leaves(runs["two"], field)):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+        for a, b in zip(leaves(runs["every1"], "target_" + field), leaves(runs["every1"], field)):
+            np.testing.assert_array_equal(a, b)                # updated after the last step too
+    online, target = leaves(runs["every2"], "actor_params"), leaves(runs["every2"], "target_actor_params")
+    assert not all(np.allclose(a, b) for a, b in zip(online, target))  # update 3 came after the last target update
+
+
 def test_blowups_stay_out_of_buffer_and_normaliser():
     env = PointReach(blowup_every=3)
     cfg = dataclasses.replace(TINY, n_cycles=3, n_batches=2, buffer_size=2400)
@@ -269,6 +288,8 @@ def test_config_validation():
         TrainConfig(num_envs=0).validate()
     with pytest.raises(ValueError, match="polyak"):
         TrainConfig(polyak=1.0).validate()
+    with pytest.raises(ValueError, match="target_every"):
+        TrainConfig(target_every=-1).validate()
     with pytest.raises(ValueError, match="noisy_critic"):
         TrainConfig(noisy_critic=True).validate()
     assert ddpg_her.TrainConfig().validate().gamma is None
