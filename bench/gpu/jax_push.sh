@@ -1,7 +1,6 @@
 # Issue 4: push to 0.9 on the fixed scene with the reference's update and target cadence (192 envs x 10 cycles =
-# 96k env steps and 2000 updates of 4096 per epoch, a target update every 40), then issue 2's JAX sweep.
+# 96k env steps and 2000 updates of 4096 per epoch, a target update every 40). About 6 minutes on an H100.
 R=$OUT/r; mkdir -p $R
 export JAX_COMPILATION_CACHE_DIR=$HOME/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $R/card.txt
 timeout 330 python bench/push_to_success.py --impl jax --num-envs 192 --n-cycles 10 --n-batches 200 --target-every 40 --batch-size 4096 --max-minutes 4.4 --out $R/push > $R/push.log 2>&1
-timeout 200 python bench/env_throughput.py --impl jax --presets single multi dense --num-envs 1 64 256 --steps 20 --repeats 1 --out $R/env_jax_sweep.json > $R/env_jax_sweep.log 2>&1
