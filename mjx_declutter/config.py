@@ -48,6 +48,8 @@ class EnvConfig:
   obs_goal: int = 3  # declutter observation/goal structure, thesis Table 7.2
   goal_side: str = "gripper"  # achieved goal holds the gripper (HER relabels reach targets) | registered (Table 7.2)
   near_threshold: float = 0.1  # "distance to registered object < 0.1" (thesis Table 7.1), m
+  off_table_penalty: float = 5.0  # declutter: reward -this per object that leaves the table (it is parked out of view)
+  # at that step; 5 is one contour at exp6's scale, 0 turns it off (docs/design.md, "Objects that leave the table")
   distance_threshold: float = 0.05  # reach/push success radius (Fetch), m
   target_range: float = 0.15  # reach/push goal offset range around the initial gripper (Fetch), m
   obj_range: float = 0.15  # push object offset range around the initial gripper (Fetch), m
@@ -75,6 +77,7 @@ class EnvConfig:
     _check(self.obs_goal in (1, 2, 3), f"obs_goal must be 1, 2 or 3, got {self.obs_goal!r}")
     _check(self.goal_side in GOAL_SIDES, f"goal_side must be one of {GOAL_SIDES}, got {self.goal_side!r}")
     _check(self.impl in IMPLS, f"impl must be one of {IMPLS}, got {self.impl!r}")
+    _check(self.off_table_penalty >= 0, f"off_table_penalty must be >= 0, got {self.off_table_penalty}")
     _check(self.impl != "warp" or warp_installed(),
            "impl 'warp' needs warp-lang: pip install 'mjx-declutter[warp]' (or use --impl jax)")
     for name in ("nconmax", "njmax"):

@@ -32,6 +32,7 @@ REWARD_SCALES = {
     "exp6": {"contours_vs_start": 5.0, "near_registered": 10.0, "increase": 15.0},
 }
 REWARD_TERMS = ("contours_vs_prev", "contours_vs_start", "near_registered", "increase")
+OFF_TABLE_TERM = "off_table"  # objects that left the table at the step; scaled by -cfg.off_table_penalty
 CONTOUR_KEYS = ("contours", "contours_prev", "contours_start", "contours_max", "contours_measured")
 WORKSPACE_MARGIN = 0.02  # an object centre this far beyond the table top's edge is out of the workspace
 FAR = 1e6
@@ -103,8 +104,19 @@ class DeclutterEnv:
     sizes = {"reach": (10, 3), "push": (25, 3)}
     r, s = self.n_registered, cfg.obs_goal
     self.obs_size, self.goal_size = sizes.get(cfg.task, (10 + 6 * r + (s >= 2), 3 * r + (s >= 2)))
+    # Declutter parks an object that leaves the table (a counted part of the episode); push ends the episode
+    # as a blowup, as before: parked positions would become HER goals no push can reach.
+    self._parks = cfg.task == "declutter"
+    self._park_xy = scene.park_xy(self.n_objects).astype(np.float32)
+    # Raw reward terms (logged as metrics): off_table only with a penalty, so that runs without one store, and
+    # checkpoints of runs from before the field restore, the same per-transition info as before.
+    self.reward_terms = ()
+    if cfg.task == "declutter":
+      self.reward_terms = REWARD_TERMS + ((OFF_TABLE_TERM,) if cfg.off_table_penalty else ())
     # The info keys compute_reward reads; a learner keeps these per transition for HER.
     self.reward_info_keys = ("contours", "contours_prev", "contours_start") if cfg.task == "declutter" else ()
+    if cfg.task == "declutter" and cfg.off_table_penalty:
+      self.reward_info_keys += ("off_table",)
 
   # ---------------------------------------------------------------- setup (host)
   def _settled_qpos(self) -> np.ndarray:
@@ -340,10 +352,11 @@ class DeclutterEnv:
         "prev_grip": data.xpos[self._gripper], "blowup": jnp.zeros((), bool), "overflow": jnp.zeros((), bool),
         "truncated": jnp.zeros((), bool), "contours": zero, "contours_prev": zero,
         "contours_start": zero, "contours_max": zero, "contours_measured": jnp.zeros((), bool),
+        "parked": jnp.zeros(self.n_objects, bool), "off_table": zero,
     }
     obs = self._obs(data, info)
     metrics = {"blowup": zero, "off_table": zero, "overflow": zero, "is_success": zero, "reward": zero,
-               **{f"reward/{k}": zero for k in (REWARD_TERMS if cfg.task == "declutter" else ())}}
+               **{f"reward/{k}": zero for k in self.reward_terms}}
     return State(data=data, obs=obs, reward=zero, done=jnp.zeros(()), metrics=metrics, info=info)
 
   def step(self, state: State, action: jax.Array) -> State:
@@ -363,8 +376,16 @@ class DeclutterEnv:
     model = self._model(state.info["scene"])
     data = self._physics(model, data)
 
-    finite_state, off_table = self._health(data)
-    physical = ~finite_state | off_table | ~finite
+    finite_state, out = self._health(data)  # before parking, which would overwrite a parked object's NaN
+    parked = state.info["parked"]
+    left = out & ~parked  # objects that left the table at this step (parked ones stay outside it)
+    if self._parks:  # a counted part of the episode: the object rests out of view, the episode goes on
+      parked = parked | left
+      data = self._park(model, data, parked, state.info["scene"]["size"])
+      physical = ~finite_state | ~finite
+    else:
+      physical = ~finite_state | left.any() | ~finite
+    off_table = jnp.where(finite_state, left.sum(), 0).astype(jnp.float32)
     overflow = self._overflow(data)
     # A budget overflow dropped contacts or rows: the physics is wrong, so it ends the episode like a blow-up
     # and keeps the episode out of the replay buffer (info["blowup"] is what the learner reads).
@@ -372,14 +393,14 @@ class DeclutterEnv:
     t = state.info["t"] + 1
     truncated = t >= cfg.episode_length
     info = {**state.info, "t": t, "blowup": blowup, "overflow": overflow, "truncated": truncated,
-            "prev_grip": grip}
+            "prev_grip": grip, "parked": parked, "off_table": off_table}
     obs = self._obs(data, info)
     reward, terms = self._reward_and_terms(obs["achieved_goal"], obs["desired_goal"], info)
     success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
     reward = jnp.where(blowup, 0.0, reward)
     done = (truncated | blowup).astype(jnp.float32)
-    # off_table is the part of blowup where every value is finite but an object left the table top.
-    metrics = {"blowup": physical.astype(jnp.float32), "off_table": (off_table & finite_state).astype(jnp.float32),
+    # off_table counts the objects that left the table top at this step, in a finite state (push: its blowups).
+    metrics = {"blowup": physical.astype(jnp.float32), "off_table": off_table,
                "overflow": overflow.astype(jnp.float32),
                "is_success": success.astype(jnp.float32), "reward": reward,
                **{f"reward/{k}": v for k, v in terms.items()}}
@@ -406,16 +427,39 @@ class DeclutterEnv:
     return (data._impl.overflow & WARP_BUDGET_BITS) != 0  # pylint: disable=protected-access
 
   def _health(self, data: mjx.Data) -> Tuple[jax.Array, jax.Array]:
-    """(finite: qpos, qvel and object positions are finite; off_table: an object centre is outside the table
-    top (+ margin) or its height band, pushed off or launched). A step blows up unless finite & ~off_table."""
+    """(finite: qpos, qvel and object positions are finite; out (n_objects,): the object's centre is outside
+    the table top (+ margin) or its height band, pushed off or launched; false where it is not finite)."""
     finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
-    if not self.n_objects:
-      return finite, jnp.zeros((), bool)
     p = data.xpos[self._obj_body]
     half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
-    out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any()
-    out_z = ((p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)).any()
+    out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any(-1)
+    out_z = (p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)
     return finite & jnp.isfinite(p).all(), out_xy | out_z
+
+  def _park(self, model: mjx.Model, data: mjx.Data, parked: jax.Array, size: jax.Array) -> mjx.Data:
+    """Objects flagged in `parked` (n_objects,) at rest at their parking places (scene.park_xy: behind
+    scene_cam, far beyond the gripper's reach), upright on the table top's collision plane, which is infinite
+    (the floor does not collide): the only surface in the scene an object can rest on.
+
+    Their poses come from MJX's kinematics at the new qpos. Every other body keeps the poses the physics left
+    (one substep behind qpos, as mjx.step leaves them), so a step without a parked object is unchanged.
+    """
+    adr = jnp.asarray(self._obj_qpos)[:, None] + jnp.arange(7)
+    dofs = jnp.asarray(self._obj_dofs)
+    xyz = jnp.concatenate([jnp.asarray(self._park_xy), (scene.TABLE_TOP + self._half_height(size))[:, None]], -1)
+    pose = jnp.concatenate([xyz, self._object_quat(jnp.zeros(self.n_objects))], -1).astype(data.qpos.dtype)
+    keep = parked[:, None]
+    moved = data.replace(
+        qpos=data.qpos.at[adr].set(jnp.where(keep, pose, data.qpos[adr])),
+        qvel=data.qvel.at[dofs].set(jnp.where(keep, 0.0, data.qvel[dofs])),
+        qacc_warmstart=data.qacc_warmstart.at[dofs].set(jnp.where(keep, 0.0, data.qacc_warmstart[dofs])))
+    kin = self._kinematics(model, moved)
+    body = jnp.zeros(self.mj_model.nbody, bool).at[self._obj_body].set(parked)
+    geom = jnp.zeros(self.mj_model.ngeom, bool).at[self._obj_geom].set(parked)
+    pick = lambda mask, new, old: jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
+    poses = {f: pick(body, getattr(kin, f), getattr(data, f)) for f in ("xpos", "xquat", "xmat", "xipos", "ximat")}
+    poses.update({f: pick(geom, getattr(kin, f), getattr(data, f)) for f in ("geom_xpos", "geom_xmat")})
+    return moved.replace(**poses)
 
   # ---------------------------------------------------------------- observations and goals
   def _obs(self, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, jax.Array]:
@@ -464,16 +508,19 @@ class DeclutterEnv:
     near = (jnp.linalg.norm(pa - pd, axis=-1) < self.cfg.near_threshold).sum(-1).astype(jnp.float32)
     current = achieved_goal[..., 3 * r] if self.cfg.obs_goal >= 2 else info["contours"]
     prev, start = info["contours_prev"], info["contours_start"]
-    return {"contours_vs_prev": current - prev, "contours_vs_start": current - start,
-            "near_registered": near, "increase": jnp.sign(current - prev)}
+    terms = {"contours_vs_prev": current - prev, "contours_vs_start": current - start,
+             "near_registered": near, "increase": jnp.sign(current - prev)}
+    if OFF_TABLE_TERM in self.reward_terms:  # a per-transition fact, so a relabelled goal pays it too
+      terms[OFF_TABLE_TERM] = jnp.asarray(info["off_table"], jnp.float32)
+    return terms
 
   def _reward_and_terms(self, achieved_goal, desired_goal, info):
     if self.cfg.task != "declutter":
       d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
       return -(d > self.cfg.distance_threshold).astype(jnp.float32), {}
     terms = self._reward_terms(achieved_goal, desired_goal, info)
-    scales = REWARD_SCALES[self.cfg.reward]
-    reward = sum(scales[k] * terms[k] for k in scales)
+    scales = {**REWARD_SCALES[self.cfg.reward], OFF_TABLE_TERM: -self.cfg.off_table_penalty}
+    reward = sum(scales[k] * terms[k] for k in scales if k in terms)
     return jnp.asarray(reward, jnp.float32), terms
 
   def compute_reward(self, achieved_goal, desired_goal, info) -> jax.Array:

@@ -58,6 +58,7 @@ ARM_QPOS_GUESS = (0.0, -0.62, 0.0, 1.88, 0.0, 0.31, 0.0)
 # room above the far edge for stacks. (Was 1.15 m / 45°: the top filled 65% of the width.)
 CAMERA_DISTANCE = 1.04  # scene_cam distance from the table centre along the 45° line (m)
 CAMERA_FOVY = 35.0  # degrees
+PARK_X = 3.0  # x of the first parking place (scene_cam is at x = 2.04; park_xy)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,7 +198,7 @@ def _object_xml(i: int, slot: Slot, cfg: EnvConfig) -> str:
   # Compiled at the slot's largest size (conservative rbound); per-episode sizes replace geom_size.
   size = " ".join(f"{v:.6g}" for v in max_size(cfg, slot)[:{"box": 3, "sphere": 1, "capsule": 2}[slot.shape]])
   # Park slots far apart below the table until reset places them (keeps the compiled state sane).
-  px, py = 3.0 + 0.2 * i, 0.0
+  px, py = park_xy(i + 1)[i]
   return f"""
     <body name="obj{i}" pos="{px} {py} 0.1">
       <freejoint name="obj{i}_free"/>
@@ -205,6 +206,12 @@ def _object_xml(i: int, slot: Slot, cfg: EnvConfig) -> str:
       <geom name="obj{i}_geom" type="{slot.shape}" size="{size}" contype="1" conaffinity="3"
             condim="3" friction="1 0.005 0.0001" group="0" rgba="0.6 0.6 0.6 1"/>
     </body>"""
+
+
+def park_xy(n: int) -> np.ndarray:
+  """(n, 2) xy of each object's parking place, 0.2 m apart in a row behind scene_cam (out of its view) and
+  over a metre beyond the gripper's workspace. An object that leaves the table rests there (env.step)."""
+  return np.stack([PARK_X + 0.2 * np.arange(n), np.zeros(n)], -1)
 
 
 def camera_pos() -> np.ndarray:

@@ -184,8 +184,9 @@ def latest_epoch(logdir: str) -> Optional[int]:
 
 
 # EnvConfig fields added after runs were written with them absent, and what those runs did: goal_side came in
-# 2026-12; earlier checkpoints put the registered objects in the achieved goal.
-LEGACY_ENV_DEFAULTS = {"goal_side": "registered"}
+# 2026-12; earlier checkpoints put the registered objects in the achieved goal. off_table_penalty came later;
+# earlier runs had no such reward term (and, at 0, store the per-transition info their replay buffers hold).
+LEGACY_ENV_DEFAULTS = {"goal_side": "registered", "off_table_penalty": 0.0}
 
 
 def saved_configs(logdir: str) -> tuple[EnvConfig, TrainConfig]:

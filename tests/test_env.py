@@ -174,6 +174,7 @@ def test_collision_filtering():
     (dict(size_min=0.05, size_max=0.03), "need 0 < size_min <= size_max"),
     (dict(shapes=("cylinder",)), "shapes must be a non-empty subset"),
     (dict(impl="cuda"), "impl must be one of"),
+    (dict(off_table_penalty=-1.0), "off_table_penalty must be >= 0"),
     (dict(substeps=0), "need timestep > 0 and substeps >= 1"),
 ])
 def test_config_validation(overrides, message):
@@ -208,19 +209,100 @@ def test_sequential_under_vmap_closes_over_unbatched_args():
   np.testing.assert_array_equal(f(m0, d[1])["y"], ref["y"][1])  # unbatched: the function itself
 
 
-def test_off_table_is_a_counted_blowup_and_nan_is_not_off_table():
-  """An object past the table's edge ends the episode as a blowup and is counted apart as off_table; a
-  non-finite state is a blowup but not off_table."""
-  from mjx_declutter import scene
+@pytest.fixture(scope="module")
+def single():
+  """The `single` scene: a reset and its compiled unbatched step, shared by the off-table tests."""
   env = DeclutterEnv(config.preset("single"))
-  s0 = jax.jit(env.reset)(jax.random.PRNGKey(5))
-  step = jax.jit(env.step)
-  q = int(env._obj_qpos[0])
-  edge = scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1  # 10 cm past the edge, at table height
-  off = s0.replace(data=s0.data.replace(qpos=s0.data.qpos.at[q].set(edge)))
+  return env, jax.jit(env.reset)(jax.random.PRNGKey(5)), jax.jit(env.step)
+
+
+def _moved(env, state, i, x=None, vx=None):
+  """The state with object i's centre at x (m) and its linear velocity along x at vx (m/s)."""
+  q, v = int(env._obj_qpos[i]), int(env._obj_qvel[i])
+  d = state.data
+  qpos = d.qpos if x is None else d.qpos.at[q].set(x)
+  qvel = d.qvel if vx is None else d.qvel.at[v].set(vx)
+  return state.replace(data=d.replace(qpos=qpos, qvel=qvel))
+
+
+def _park_pose(env, state, i):
+  xy = scene.park_xy(env.n_objects)[i]
+  return np.r_[xy, scene.TABLE_TOP + float(env._half_height(state.info["scene"]["size"])[i])]
+
+
+def test_an_object_off_the_table_is_parked_counted_and_penalised(single):
+  """declutter: an object past the table's edge is parked at rest at its place, out of the camera's view, in
+  that step; the step is no blowup, counts it once in off_table and pays -off_table_penalty, which
+  compute_reward on the stored info gives too, for relabelled goals as well; the state stays finite after."""
+  from mjx_declutter.render import BatchRenderer, RenderConfig
+  env, s0, step = single
+  i = next(k for k, s in enumerate(env.slots) if s.role == "free")  # registered: the observation holds it
+  off = _moved(env, s0, i, x=scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1)  # 10 cm past the edge
+  s1 = step(off, jnp.zeros(4))
+  assert float(s1.metrics["off_table"]) == float(s1.info["off_table"]) == 1.0
+  assert not bool(s1.info["blowup"]) and float(s1.done) == 0.0 and float(s1.metrics["blowup"]) == 0.0
+  np.testing.assert_array_equal(s1.info["parked"], np.arange(env.n_objects) == i)
+  q, v, park = int(env._obj_qpos[i]), int(env._obj_qvel[i]), _park_pose(env, s0, i)
+  np.testing.assert_allclose(s1.data.qpos[q:q + 3], park, atol=1e-6)
+  np.testing.assert_array_equal(s1.data.qvel[v:v + 6], np.zeros(6))
+  np.testing.assert_allclose(s1.obs["observation"][10 + 3 * i:13 + 3 * i], park, atol=1e-6)  # kinematics refreshed
+  # The penalty: in the reward, its raw term, and compute_reward on the stored info (HER relabels with it).
+  assert "off_table" in env.reward_info_keys and env.cfg.off_table_penalty == 5.0
+  info = {k: s1.info[k] for k in env.reward_info_keys}
+  none_off = {**info, "off_table": jnp.zeros(())}
+  ag, dg = s1.obs["achieved_goal"], s1.obs["desired_goal"]
+  assert float(env.compute_reward(ag, dg, info)) == float(s1.reward)
+  assert float(env.compute_reward(ag, dg, none_off)) - float(s1.reward) == 5.0
+  assert float(env.compute_reward(ag, ag, none_off)) - float(env.compute_reward(ag, ag, info)) == 5.0
+  assert float(s1.metrics["reward/off_table"]) == 1.0
+  # Out of the camera's view: the render loses the object.
+  with BatchRenderer(env, RenderConfig(height=60, width=80)) as r:
+    pix = r.visible_pixels(r.render(jax.tree.map(lambda a, b: jnp.stack([a, b]), off, s1))[1])
+  assert pix[0, i] > 0 and pix[1, i] == 0
+  # Many steps of an arm moving about: finite, no blowup, the parked object stays put and is counted once.
+  s, counted = s1, 1.0
+  for k in range(60):
+    s = step(s, jnp.array([np.sin(0.3 * k), np.cos(0.2 * k), -0.5 * np.sin(0.1 * k), 0.0]))
+    assert np.isfinite(s.data.qpos).all() and np.isfinite(s.data.qvel).all() and not bool(s.info["blowup"])
+    counted += float(s.metrics["off_table"])
+  np.testing.assert_allclose(s.data.qpos[q:q + 3], park, atol=1e-6)
+  assert bool(s.info["parked"][i]) and counted == float(s.info["parked"].sum())
+
+
+def test_an_object_pushed_off_is_parked_once(single):
+  """Sliding over the edge, not placed past it: the step it crosses counts it, later steps do not."""
+  env, s0, step = single
+  i = next(k for k, s in enumerate(env.slots) if s.role == "free")
+  s = _moved(env, s0, i, x=scene.TABLE_POS[0] + scene.TABLE_HALF[0] - 0.03, vx=1.5)  # 3 cm inside, 1.5 m/s out
+  counts = []
+  for _ in range(6):
+    s = step(s, jnp.zeros(4))
+    counts.append(float(s.metrics["off_table"]))
+    assert not bool(s.info["blowup"])
+  assert sum(counts) == 1.0 and counts[0] == 0.0  # one control step still on the table, then over the edge
+  np.testing.assert_allclose(s.data.qpos[int(env._obj_qpos[i]):int(env._obj_qpos[i]) + 3], _park_pose(env, s0, i),
+                             atol=1e-6)
+
+
+def test_a_non_finite_state_is_a_blowup_and_not_off_table(single):
+  """Non-finite qpos/qvel ends the episode as a blowup (reward 0), also with an object past the edge, which
+  is then not counted as off the table."""
+  env, s0, step = single
   nan = s0.replace(data=s0.data.replace(qvel=s0.data.qvel.at[0].set(jnp.nan)))
-  zero = jnp.zeros(4)
-  for state, off_table in ((s0, 0.0), (off, 1.0), (nan, 0.0)):
-    s1 = step(state, zero)
-    assert float(s1.metrics["off_table"]) == off_table
-    assert bool(s1.info["blowup"]) == (state is not s0) and float(s1.done) == float(state is not s0)
+  both = _moved(env, nan, 1, x=scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1)
+  for state in (nan, both):
+    s1 = step(state, jnp.zeros(4))
+    assert bool(s1.info["blowup"]) and float(s1.done) == 1.0 and float(s1.metrics["blowup"]) == 1.0
+    assert float(s1.metrics["off_table"]) == float(s1.info["off_table"]) == 0.0 and float(s1.reward) == 0.0
+
+
+def test_push_object_off_the_table_stays_a_blowup():
+  """push keeps its old semantics: the object past the edge ends the episode as a blowup, counted as off_table
+  (a parked box's position would become HER goals that no push reaches)."""
+  env = DeclutterEnv(config.preset("push"))
+  s0 = jax.jit(env.reset)(jax.random.PRNGKey(5))
+  s1 = jax.jit(env.step)(_moved(env, s0, 0, x=scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1), jnp.zeros(4))
+  assert bool(s1.info["blowup"]) and float(s1.done) == 1.0 and float(s1.metrics["blowup"]) == 1.0
+  assert float(s1.metrics["off_table"]) == 1.0 and not bool(s1.info["parked"].any())
+  assert float(s1.data.qpos[int(env._obj_qpos[0])]) > scene.TABLE_POS[0] + scene.TABLE_HALF[0]  # not moved
+  assert env.reward_info_keys == ()

@@ -149,15 +149,17 @@ def test_resume_without_checkpoint_and_with_a_foreign_config(capsys, tmp_path):
     assert snapshot(logdir) == before
 
 
-def test_checkpoint_without_goal_side_keeps_its_goals(tmp_path):
-    """A run saved before EnvConfig.goal_side existed had the registered objects in the achieved goal: loading
-    it must not switch it to today's default."""
-    old = {k: v for k, v in json.loads(json.dumps(config.preset("single").__dict__)).items() if k != "goal_side"}
+@pytest.mark.parametrize("field, then, now", [("goal_side", "registered", "gripper"),
+                                              ("off_table_penalty", 0.0, 5.0)])
+def test_checkpoint_without_a_newer_field_keeps_its_behaviour(tmp_path, field, then, now):
+    """A run saved before EnvConfig.goal_side existed had the registered objects in the achieved goal, and one
+    saved before off_table_penalty had no such reward term: loading it must not switch it to today's default."""
+    old = {k: v for k, v in json.loads(json.dumps(config.preset("single").__dict__)).items() if k != field}
     _config_only_checkpoint(str(tmp_path / "old"), old, {"epochs": 2})
-    assert train.saved_configs(str(tmp_path / "old"))[0].goal_side == "registered"
+    assert getattr(train.saved_configs(str(tmp_path / "old"))[0], field) == then
     new = json.loads(json.dumps(config.preset("single").__dict__))
     _config_only_checkpoint(str(tmp_path / "new"), new, {"epochs": 2})
-    assert train.saved_configs(str(tmp_path / "new"))[0].goal_side == "gripper"
+    assert getattr(train.saved_configs(str(tmp_path / "new"))[0], field) == now
 
 
 # ------------------------------------------------------------------ weights

@@ -48,17 +48,21 @@ def test_reward_functions(envs, reward, structure):
   if structure == 1:
     ag, dg = ag[:, :9], dg[:, :9]
   info = {"contours": jnp.asarray(currents), "contours_prev": jnp.full(2, 10.0),
-          "contours_start": jnp.full(2, 7.0)}
+          "contours_start": jnp.full(2, 7.0), "off_table": jnp.zeros(2)}
   r = np.asarray(jax.jit(env.compute_reward)(ag, dg, info))
   np.testing.assert_allclose(r, HAND[reward], rtol=1e-6)
   assert env.goal_size == ag.shape[-1]
+  # Each object that left the table at the step costs off_table_penalty (default 5), whatever the goals.
+  off = {**info, "off_table": jnp.array([1.0, 2.0])}
+  np.testing.assert_allclose(env.compute_reward(ag, dg, off), np.asarray(HAND[reward]) - [5.0, 10.0], rtol=1e-6)
+  np.testing.assert_allclose(env.compute_reward(ag, ag, info) - env.compute_reward(ag, ag, off), [5.0, 10.0])
 
 
 def test_near_term_uses_the_goals_for_her(envs):
   """Relabelling the desired goal to the objects themselves makes every registered object 'near'."""
   env = envs[("exp6", 3)]
   ag, dg = _goals(10.0, 10.0)
-  info = {"contours": 10.0, "contours_prev": 10.0, "contours_start": 10.0}
+  info = {"contours": 10.0, "contours_prev": 10.0, "contours_start": 10.0, "off_table": 0.0}
   assert float(env.compute_reward(ag, dg, info)) == 10 * 2
   assert float(env.compute_reward(ag, ag, info)) == 10 * 3
 
@@ -67,7 +71,7 @@ def test_reward_broadcasts_over_leading_axes(envs):
   env = envs[("exp6", 3)]
   ag, dg = _goals(12.0, 12.0)
   info = {"contours": jnp.full((4, 5), 12.0), "contours_prev": jnp.full((4, 5), 10.0),
-          "contours_start": jnp.full((4, 5), 7.0)}
+          "contours_start": jnp.full((4, 5), 7.0), "off_table": jnp.zeros((4, 5))}
   r = env.compute_reward(np.broadcast_to(ag, (4, 5, 10)), np.broadcast_to(dg, (4, 5, 10)), info)
   assert r.shape == (4, 5)
   np.testing.assert_allclose(r, 60.0)
@@ -81,6 +85,22 @@ def test_is_success_declutter(envs):
   assert not bool(s3.is_success(ag2, dg2))
   assert not bool(s1.is_success(ag[:9], dg[:9]))  # one registered object is 0.2 m away
   assert bool(s1.is_success(ag[:9], ag[:9]))
+
+
+def test_off_table_penalty_is_configurable_and_zero_stores_no_more_info():
+  """The penalty scales with the field; at 0 the term, its info key and its metric are gone, so such runs (and
+  runs from before the field, train.LEGACY_ENV_DEFAULTS) store the per-transition info they always did."""
+  ag, dg = _goals(12.0, 12.0)
+  info = {"contours": 12.0, "contours_prev": 10.0, "contours_start": 7.0}
+  three = DeclutterEnv(config.preset("single", off_table_penalty=3.0))
+  zero = DeclutterEnv(config.preset("single", off_table_penalty=0.0))
+  assert three.reward_info_keys == ("contours", "contours_prev", "contours_start", "off_table")
+  assert zero.reward_info_keys == ("contours", "contours_prev", "contours_start")
+  assert "off_table" in three.reward_terms and "off_table" not in zero.reward_terms
+  exp6 = 5 * 5 + 10 * 2 + 15 * 1
+  assert float(three.compute_reward(ag, dg, {**info, "off_table": 2.0})) == pytest.approx(exp6 - 6.0)
+  assert float(zero.compute_reward(ag, dg, info)) == pytest.approx(exp6)  # no off_table key needed
+  assert "reward/off_table" not in jax.eval_shape(zero.reset, jax.random.PRNGKey(0)).metrics
 
 
 @pytest.mark.parametrize("task", ["reach", "push"])
