@@ -59,19 +59,21 @@ def bootstrap_ci(x, n_boot: int = 10000, seed: int = 0):
 
 
 def evaluate(env, act, perception, n: int, batch: int):
-    """Per scene: visible objects and contour counts at start and end, and whether the episode blew up."""
+    """Per scene: visible objects and contour counts at start and end, whether the episode blew up and how
+    many objects left the table (the env parks them out of view; docs/design.md)."""
     import jax
     import numpy as np
     from mjx_declutter import play
     keys = jax.random.split(jax.random.PRNGKey(HELD_OUT_KEY), (n + batch - 1) // batch)
-    out = {k: [] for k in ("visible_start", "visible_end", "contours_start", "contours_end", "blowup")}
+    out = {k: [] for k in ("visible_start", "visible_end", "contours_start", "contours_end", "blowup", "off_table")}
     for i, key in enumerate(keys):
         m = min(batch, n - i * batch)
-        blown = np.zeros(m, bool)
+        blown, off = np.zeros(m, bool), np.zeros(m)
 
         def on_step(t, states):
             if t:
                 blown[:] |= np.asarray(states.info["blowup"])
+                off[:] += np.asarray(states.metrics["off_table"])
 
         start, end = play.run_episode(env, act, key, m, on_step)
         a, b = perception.measure(start), perception.measure(end)
@@ -80,6 +82,7 @@ def evaluate(env, act, perception, n: int, batch: int):
         out["contours_start"] += a.counts.tolist()
         out["contours_end"] += b.counts.tolist()
         out["blowup"] += blown.tolist()
+        out["off_table"] += off.tolist()
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -120,7 +123,8 @@ def main(argv=None):
             results[name] = evaluate(env, act, perception, n, min(a.batch, n))
             r = results[name]
             print(f"{PROG}: {name}: revealed {(r['visible_end'] - r['visible_start']).mean():+.3f} "
-                  f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}",
+                  f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}, "
+                  f"off the table {(r['off_table'] > 0).mean():.2f}",
                   file=sys.stderr, flush=True)
     finally:
         perception.close()
@@ -133,17 +137,19 @@ def report(out, results, a, n, size, env):
     with open(os.path.join(out, "objects_revealed.csv"), "w", newline="") as f:
         wr = csv.writer(f)
         wr.writerow(["policy", "scene", "visible_start", "visible_end", "revealed", "contours_start",
-                     "contours_end", "blowup"])
+                     "contours_end", "blowup", "off_table"])
         for name, r in results.items():
             for i in range(n):
                 wr.writerow([name, i, int(r["visible_start"][i]), int(r["visible_end"][i]),
                              int(r["visible_end"][i] - r["visible_start"][i]), int(r["contours_start"][i]),
-                             int(r["contours_end"][i]), bool(r["blowup"][i])])
+                             int(r["contours_end"][i]), bool(r["blowup"][i]), int(r["off_table"][i])])
     rev = {k: r["visible_end"] - r["visible_start"] for k, r in results.items()}
     table = {k: {"revealed": bootstrap_ci(v),
                  "contour_gain": bootstrap_ci(results[k]["contours_end"] - results[k]["contours_start"]),
                  "visible_start": float(results[k]["visible_start"].mean()),
-                 "blowup_rate": float(results[k]["blowup"].mean())} for k, v in rev.items()}
+                 "blowup_rate": float(results[k]["blowup"].mean()),
+                 "off_table_rate": float((results[k]["off_table"] > 0).mean()),
+                 "off_table_objects": float(results[k]["off_table"].mean())} for k, v in rev.items()}
     paired = {}
     if "trained" in rev:
         for k in rev:
@@ -158,11 +164,14 @@ def report(out, results, a, n, size, env):
              f"{size[0]}x{size[1]}", "",
              "Revealed = ground-truth visible objects (segmentation) at episode end minus at start; "
              "mean [95% bootstrap CI].", "",
-             "| policy | revealed | contour gain | visible at start | blowup rate |", "|---|---|---|---|---|"]
+             "Off the table: share of episodes where an object left the table (parked out of view), and "
+             "objects per episode.", "",
+             "| policy | revealed | contour gain | visible at start | blowup rate | off the table |",
+             "|---|---|---|---|---|---|"]
     fmt = lambda c: f"{c[0]:+.3f} [{c[1]:+.3f}, {c[2]:+.3f}]"
     for k, v in table.items():
         lines.append(f"| {k} | {fmt(v['revealed'])} | {fmt(v['contour_gain'])} | {v['visible_start']:.2f} | "
-                     f"{v['blowup_rate']:.2f} |")
+                     f"{v['blowup_rate']:.2f} | {v['off_table_rate']:.2f} ({v['off_table_objects']:.2f}) |")
     if paired:
         lines += ["", "| paired difference (same scenes) | revealed |", "|---|---|"]
         lines += [f"| {k} | {fmt(c)} |" for k, c in paired.items()]

@@ -79,7 +79,7 @@ def test_objects_revealed_quick_noop(tmp_path, capsys):
     assert [r["policy"] for r in rows] == ["noop", "noop"]
     for r in rows:
         assert int(r["revealed"]) == int(r["visible_end"]) - int(r["visible_start"])
-        assert r["blowup"] == "False"
+        assert r["blowup"] == "False" and r["off_table"] == "0"
     # doing nothing for 4 steps reveals nothing: the objects rest where the reset put them
     assert all(int(r["revealed"]) == 0 for r in rows)
     text = open(os.path.join(out, "objects_revealed.md")).read()
