@@ -31,6 +31,8 @@ Measure = Literal["episode", "step"]
 HedDtype = Literal["bfloat16", "float32"]
 ContourMode = Literal["external", "list", "ccomp", "tree"]  # contours.MODES
 Renderer = Literal["egl", "mjx"]  # render.RENDERERS
+CountSource = Literal["contours", "visible"]
+COUNT_SOURCES = ("contours", "visible")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +50,7 @@ class PerceptionConfig:
     measure: Measure = "episode"  # episode: render after reset and after the last step; step: after every step
     perceived_episodes: int = 1  # measured episodes per env slot per epoch, inserted into the HER buffer
     perceive_explore: bool = True  # measured episodes use the training exploration (else the mean policy)
+    count_source: CountSource = "contours"  # count set_contours writes: HED contours, or visible (ground-truth oracle)
 
     def validate(self) -> "PerceptionConfig":
         RenderConfig(self.render_height, self.render_width).validate()
@@ -61,6 +64,8 @@ class PerceptionConfig:
             raise ValueError(f"renderer must be one of {RENDERERS}, got {self.renderer!r}")
         if self.hed_dtype not in ("bfloat16", "float32"):
             raise ValueError(f"hed_dtype must be bfloat16 or float32, got {self.hed_dtype!r}")
+        if self.count_source not in COUNT_SOURCES:
+            raise ValueError(f"count_source must be one of {COUNT_SOURCES}, got {self.count_source!r}")
         return self
 
     def contour_config(self) -> contours.ContourConfig:
@@ -73,6 +78,10 @@ class Measurement(NamedTuple):
     visible: np.ndarray  # (N,) ground-truth visible objects (segmentation render)
     rgb: Optional[np.ndarray] = None   # (N, H, W, 3) uint8, when asked for
     prob: Optional[np.ndarray] = None  # (N, H, W) float32 HED maps, when asked for
+
+    def source(self, count_source: CountSource) -> np.ndarray:
+        """The count that PerceptionConfig.count_source writes into the env state."""
+        return self.visible if count_source == "visible" else self.counts
 
 
 class Perception:
@@ -230,7 +239,8 @@ class PerceptionLoop:
         k_reset, k_noise, k_steps, k_her = jax.random.split(key, 4)
         states = self._reset(jax.random.split(k_reset, self.n))
         start = self.perception.measure(states)
-        states = self._set(states, jnp.asarray(start.counts))
+        src = self.cfg.count_source  # what set_contours writes; the logged contour stats stay the HED counts
+        states = self._set(states, jnp.asarray(start.source(src)))
         noise = self._noise(ts, k_noise, self.n)
         obs, us, infos = [states.obs], [], []
         end = start
@@ -238,7 +248,7 @@ class PerceptionLoop:
             states, u = self._step(ts, states, noise, k, jnp.asarray(explore))
             if self.cfg.measure == "step" or t == self.horizon - 1:
                 end = self.perception.measure(states)
-                states = self._set(states, jnp.asarray(end.counts))
+                states = self._set(states, jnp.asarray(end.source(src)))
             obs.append(states.obs)
             us.append(u)
             no_blowup = jnp.zeros(self.n, bool)

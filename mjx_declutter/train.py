@@ -189,6 +189,47 @@ def latest_epoch(logdir: str) -> Optional[int]:
 LEGACY_ENV_DEFAULTS = {"goal_side": "registered", "off_table_penalty": 0.0}
 
 
+# PerceptionConfig fields added after runs were written with them absent, and what those runs did. Checkpoints
+# from before 2026-12-13 hold no perception section at all: their perception flags come from the command line
+# on --resume, as they always did, except these.
+LEGACY_PERCEPTION_DEFAULTS = {"count_source": "contours"}
+PERCEPTION_RESUMABLE = ("hed_batch",)  # may differ on --resume (images per HED call: memory, not behaviour)
+
+
+def saved_perception(logdir: str) -> dict:
+    """The newest checkpoint's PerceptionConfig values: the whole section, or LEGACY_PERCEPTION_DEFAULTS where
+    the checkpoint has none (written before perception configs were saved). CheckpointError if unusable."""
+    import orbax.checkpoint as ocp
+    with _manager(logdir, 1, read_only=True) as mngr:
+        step = mngr.latest_step()
+        try:
+            saved = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+            if "perception" not in saved:
+                return dict(LEGACY_PERCEPTION_DEFAULTS)
+            values = {**LEGACY_PERCEPTION_DEFAULTS, **saved["perception"]}
+            unknown = sorted(set(values) - {f.name for f in dataclasses.fields(PerceptionConfig)})
+            if unknown:
+                raise ValueError(f"unknown PerceptionConfig field(s) {', '.join(unknown)}")
+            return dataclasses.asdict(cli.from_dict(PerceptionConfig, values).validate())
+        except Exception as e:
+            raise CheckpointError(f"checkpoint {step} in {logdir}/checkpoints has a perception config this version "
+                                  f"cannot use ({type(e).__name__}: {e}); resume it with the version that wrote it "
+                                  "or choose another --logdir") from None
+
+
+def resume_perception_config(flags: dict, logdir: str) -> PerceptionConfig:
+    """The checkpointed run's PerceptionConfig (saved fields win; explicit flags may change only
+    PERCEPTION_RESUMABLE); fields an old checkpoint did not save come from the flags."""
+    saved = saved_perception(logdir)
+    for name, value in cli.split(flags, PerceptionConfig).items():
+        if name not in PERCEPTION_RESUMABLE and name in saved and saved[name] != value:
+            raise ValueError(f"--{name.replace('_', '-')} {value} differs from the checkpointed run's {saved[name]}; "
+                             f"of the perception flags only {', '.join('--' + r.replace('_', '-') for r in PERCEPTION_RESUMABLE)} "
+                             "may change on --resume")
+    keep = {k: v for k, v in cli.split(flags, PerceptionConfig).items() if k in PERCEPTION_RESUMABLE}
+    return PerceptionConfig(**{**cli.split(flags, PerceptionConfig), **saved, **keep}).validate()
+
+
 def saved_configs(logdir: str) -> tuple[EnvConfig, TrainConfig]:
     """The configs of the newest checkpoint; CheckpointError if this version cannot read or accept them."""
     import orbax.checkpoint as ocp
@@ -246,7 +287,7 @@ def epoch_record(ts: TrainingState, metrics: dict, seconds: float, cfg: TrainCon
 
 def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
         on_epoch_end: Callable[[Any, TrainingState], TrainingState] | None = None,
-        env=None, mesh=None) -> list[dict]:
+        env=None, mesh=None, perception_cfg: PerceptionConfig | None = None) -> list[dict]:
     """Train (or resume) and return the epoch records. NOT a pure jittable function: the host loop.
 
     ``mesh`` (default: all devices) is the data mesh of sharding.py. With several processes every one runs this
@@ -269,6 +310,8 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     # replay_shards: the device count the buffer's episode arrays are laid out for (replay.Layout)
     saved_config = {"env": dataclasses.asdict(env_cfg), "train": dataclasses.asdict(cfg),
                     "replay_shards": trainer.layout.shards}
+    if perception_cfg is not None:  # the perception loop's config, restored on --resume (resume_perception_config)
+        saved_config["perception"] = dataclasses.asdict(perception_cfg)
     records = []
     main = sharding.is_main()
     with contextlib.ExitStack() as stack:
@@ -357,7 +400,8 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
             raise ValueError(f"{run_cfg.logdir} already holds checkpoints (latest epoch {latest}); pass --resume "
                              "to continue that run or choose another --logdir")
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
-        perception_cfg = perception_config(flags)
+        perception_cfg = (resume_perception_config(flags, run_cfg.logdir) if run_cfg.resume
+                          else perception_config(flags))
         if env_cfg.task == "declutter" and perception_cfg.perceive and perception_cfg.renderer == "mjx":
             from mjx_declutter import env as env_lib, render  # the env's backend, before anything is built
             render.check_mjx_renderer(env_lib.resolve_impl(env_cfg.impl))
@@ -375,7 +419,8 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     env = DeclutterEnv(env_cfg, num_envs=train_cfg.num_envs)
     loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params)
     try:
-        return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg, on_epoch_end=loop, env=env)
+        return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg, on_epoch_end=loop, env=env,
+                            perception_cfg=perception_cfg)
     finally:
         loop.close()
 
