@@ -5,6 +5,7 @@ semantics of docs/perception.md hold in what the loop stores in the HER buffer (
 render, the end count on the last transition only, or a new count after every step); HER relabelling leaves
 the contour terms alone; and `python -m mjx_declutter.train` runs the loop by default and logs it.
 """
+import dataclasses
 import json
 import os
 
@@ -172,11 +173,71 @@ def test_her_relabelling_leaves_the_contour_terms(env, trainer_state, perception
     assert (np.asarray(b["near_registered"])[:, -1] == env.n_registered).all()
 
 
+def test_count_source_visible_writes_the_ground_truth(env, trainer_state, perception):
+    """--count-source visible (the oracle ablation, docs/perception.md): set_contours gets the segmentation's
+    visible objects instead of the HED count; the logged contour stats stay the HED counts."""
+    trainer, ts0 = trainer_state
+    written = {}
+    for source in ("contours", "visible"):
+        loop = PerceptionLoop(env, TCFG, PerceptionConfig(render_height=H, render_width=W, measure="step",
+                                                          count_source=source), perception=perception)
+        ts = jax.tree.map(jnp.copy, ts0)
+        at = int(ts.replay.insert_at)
+        perception.log.clear()
+        ts, stats = loop.episode(ts, jax.random.PRNGKey(13))
+        log, info = list(perception.log), _stored(ts, at).info
+        counts = np.stack([m.counts for m in log], 1).astype(np.float32)
+        visible = np.stack([m.visible for m in log], 1).astype(np.float32)
+        stored = np.concatenate([info["contours_start"][:, :1], info["contours"]], 1)
+        np.testing.assert_array_equal(stored, visible if source == "visible" else counts)
+        np.testing.assert_array_equal(info["contours_prev"], stored[:, :-1])
+        assert stats["contours"] == pytest.approx(log[-1].counts.mean())  # the HED count, logged as before
+        assert (counts != visible).any(), "the fixture must tell the two sources apart"
+        written[source] = (stored, counts, visible)
+    # each run wrote its own source, not the other one
+    stored, counts, visible = written["visible"]
+    assert (stored != counts).any()
+    stored, counts, visible = written["contours"]
+    assert (stored != visible).any()
+
+
+def _config_checkpoint(logdir, perception=None):
+    import orbax.checkpoint as ocp
+    values = {"env": json.loads(json.dumps(config.preset("single").__dict__)), "train": {"epochs": 2}}
+    if perception is not None:
+        values["perception"] = perception
+    with ocp.CheckpointManager(os.path.join(logdir, "checkpoints")) as mngr:
+        mngr.save(3, args=ocp.args.Composite(state=ocp.args.StandardSave({"x": jnp.zeros(2)}),
+                                             config=ocp.args.JsonSave(values)))
+
+
+def test_count_source_is_saved_and_restored(tmp_path, capsys):
+    """The checkpoint's perception section is restored on --resume; a checkpoint without the section, or
+    without count_source, is a contour-count run; a --count-source that differs from the saved one is refused."""
+    saved = dataclasses.asdict(PerceptionConfig(count_source="visible", perceived_episodes=3))
+    _config_checkpoint(str(tmp_path / "new"), saved)
+    cfg = train.resume_perception_config({}, str(tmp_path / "new"))
+    assert cfg.count_source == "visible" and cfg.perceived_episodes == 3
+    assert train.resume_perception_config({"hed_batch": 8}, str(tmp_path / "new")).hed_batch == 8
+    old_field = {k: v for k, v in saved.items() if k != "count_source"}
+    _config_checkpoint(str(tmp_path / "old_field"), old_field)
+    assert train.resume_perception_config({}, str(tmp_path / "old_field")).count_source == "contours"
+    _config_checkpoint(str(tmp_path / "old"))
+    cfg = train.resume_perception_config({"perceived_episodes": 2}, str(tmp_path / "old"))
+    assert cfg.count_source == "contours" and cfg.perceived_episodes == 2  # old runs: flags as before
+    for logdir, flag in (("new", "contours"), ("old", "visible")):
+        with pytest.raises(SystemExit) as e:
+            train.main(["--logdir", str(tmp_path / logdir), "--resume", "--count-source", flag])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.count("\n") == 1 and f"--count-source {flag} differs" in err, err
+
+
 @pytest.mark.parametrize("argv,message", [
     ("--render-height 4", "render size"),
     ("--perceived-episodes 0", "perceived_episodes"),
     ("--contour-threshold 1.5", "threshold"),
     ("--measure sometimes", "invalid choice"),
+    ("--count-source oracle", "invalid choice"),
 ])
 def test_bad_perception_flags_are_one_line(capsys, argv, message):
     with pytest.raises(SystemExit) as e:
