@@ -26,11 +26,13 @@ H, W = 72, 96
 # stepped); at 72x96, below HED's working size, the edge difference changes 3 counts in 4 (docs/perception.md).
 # On an H100 (CUDA, same warp), the reset scenes gave mean abs diff 2.69/2.72, 3.8% of pixels off by more than 30,
 # and segmentation equal on 100% and 99.90% of pixels (7 of 6,912 differ, against at most 1 on the CPU), so the
-# segmentation bound is 0.998 (13 pixels) on both; visible objects must still be equal.
+# segmentation bound is 0.998 (13 pixels) on both; visible objects must still be equal. The differing pixels lie
+# on object rims, so one object's visible pixels may move by as many: on the H100 (session 7), reset and stepped,
+# robot hidden or shown, one object of the second scene gave 54 (EGL) against 59-60 (mjx), the others within 2.
 MAD_TOL = 4.5  # mean abs diff per image, of 255
 EDGE_TOL = 0.08  # share of pixels differing by more than 30 in some channel
 SEG_TOL = 0.998  # share of pixels showing the same object (or none)
-PIXEL_TOL = 3  # visible pixels per object
+PIXEL_TOL = 8  # visible pixels per object (CPU: 1; H100: 6)
 
 
 def _one_line(excinfo, text):
