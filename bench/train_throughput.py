@@ -56,6 +56,9 @@ def main(argv=None):
     from mjx_declutter.env import DeclutterEnv
     device = jax.devices()[0]
     rows = []
+    out = {"device": device.device_kind, "platform": device.platform, "task": env_cfg.task,
+           "episode_length": env_cfg.episode_length, "env": dataclasses.asdict(env_cfg), "rows": rows}
+    Path(bench.out).parent.mkdir(parents=True, exist_ok=True)
     print(f"task {env_cfg.task}, device {device.device_kind} ({device.platform}), T={env_cfg.episode_length}")
     print(f"{'num_envs':>9} {'impl':>5} {'env steps/s':>12} {'updates/s':>10} {'epoch s':>9} {'compile s':>10}")
     for n in bench.num_envs_list:
@@ -64,10 +67,7 @@ def main(argv=None):
         rows.append(row)
         print(f"{n:>9} {env.impl:>5} {row['env_steps_per_s']:>12.0f} {row['updates_per_s']:>10.1f} "
               f"{row['epoch_s']:>9.2f} {row['compile_s']:>10.1f}", flush=True)
-    out = {"device": device.device_kind, "platform": device.platform, "task": env_cfg.task,
-           "episode_length": env_cfg.episode_length, "env": dataclasses.asdict(env_cfg), "rows": rows}
-    Path(bench.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(bench.out).write_text(json.dumps(out, indent=1))
+        Path(bench.out).write_text(json.dumps(out, indent=1))  # after every row: a cut-off run keeps what it measured
     print(f"wrote {bench.out}")
     return out
 
