@@ -36,7 +36,8 @@ from mjx_declutter.perception import PerceptionConfig
 
 PROG = "mjx_declutter.train"
 DEFAULT_PRESET = "single"  # the preset (task declutter) trained when neither --preset nor --task is given
-RESUMABLE = ("epochs", "logdir", "resume", "progress", "keep_checkpoints")  # may differ on --resume
+# may differ on --resume (hed_batch: images per HED call, memory, not behaviour)
+RESUMABLE = ("epochs", "logdir", "resume", "progress", "keep_checkpoints", "hed_batch")
 ENV_CHOICES = {"task": config.TASKS, "preset": config.PRESETS, "reward": config.REWARDS,
                "obs_goal": (1, 2, 3), "impl": config.IMPLS,
                "goal_side": config.GOAL_SIDES, "shapes": config.SHAPES}
@@ -193,74 +194,54 @@ LEGACY_ENV_DEFAULTS = {"goal_side": "registered", "off_table_penalty": 0.0}
 # from before 2026-12-13 hold no perception section at all: their perception flags come from the command line
 # on --resume, as they always did, except these.
 LEGACY_PERCEPTION_DEFAULTS = {"count_source": "contours"}
-PERCEPTION_RESUMABLE = ("hed_batch",)  # may differ on --resume (images per HED call: memory, not behaviour)
 
 
-def saved_perception(logdir: str) -> dict:
-    """The newest checkpoint's PerceptionConfig values: the whole section, or LEGACY_PERCEPTION_DEFAULTS where
-    the checkpoint has none (written before perception configs were saved). CheckpointError if unusable."""
+def _config_from(cls, values: dict):
+    """``cls`` rebuilt from a checkpoint's JSON values; ValueError for a field this version lacks, which
+    from_dict would silently drop."""
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {', '.join(unknown)}")
+    return cli.from_dict(cls, values).validate()
+
+
+def saved_configs(logdir: str, with_perception: bool = False):
+    """The configs of the newest checkpoint, (EnvConfig, TrainConfig); CheckpointError if this version cannot read
+    or accept them. ``with_perception`` adds a third item, the saved PerceptionConfig values as a dict:
+    LEGACY_PERCEPTION_DEFAULTS alone where the checkpoint predates saving them."""
     import orbax.checkpoint as ocp
     with _manager(logdir, 1, read_only=True) as mngr:
         step = mngr.latest_step()
         try:
             saved = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
-            if "perception" not in saved:
-                return dict(LEGACY_PERCEPTION_DEFAULTS)
-            values = {**LEGACY_PERCEPTION_DEFAULTS, **saved["perception"]}
-            unknown = sorted(set(values) - {f.name for f in dataclasses.fields(PerceptionConfig)})
-            if unknown:
-                raise ValueError(f"unknown PerceptionConfig field(s) {', '.join(unknown)}")
-            return dataclasses.asdict(cli.from_dict(PerceptionConfig, values).validate())
-        except Exception as e:
-            raise CheckpointError(f"checkpoint {step} in {logdir}/checkpoints has a perception config this version "
-                                  f"cannot use ({type(e).__name__}: {e}); resume it with the version that wrote it "
-                                  "or choose another --logdir") from None
-
-
-def resume_perception_config(flags: dict, logdir: str) -> PerceptionConfig:
-    """The checkpointed run's PerceptionConfig (saved fields win; explicit flags may change only
-    PERCEPTION_RESUMABLE); fields an old checkpoint did not save come from the flags."""
-    saved = saved_perception(logdir)
-    for name, value in cli.split(flags, PerceptionConfig).items():
-        if name not in PERCEPTION_RESUMABLE and name in saved and saved[name] != value:
-            raise ValueError(f"--{name.replace('_', '-')} {value} differs from the checkpointed run's {saved[name]}; "
-                             f"of the perception flags only {', '.join('--' + r.replace('_', '-') for r in PERCEPTION_RESUMABLE)} "
-                             "may change on --resume")
-    keep = {k: v for k, v in cli.split(flags, PerceptionConfig).items() if k in PERCEPTION_RESUMABLE}
-    return PerceptionConfig(**{**cli.split(flags, PerceptionConfig), **saved, **keep}).validate()
-
-
-def saved_configs(logdir: str) -> tuple[EnvConfig, TrainConfig]:
-    """The configs of the newest checkpoint; CheckpointError if this version cannot read or accept them."""
-    import orbax.checkpoint as ocp
-    with _manager(logdir, 1, read_only=True) as mngr:
-        step = mngr.latest_step()
-        try:
-            saved = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
-            for cls, values in ((EnvConfig, saved["env"]), (TrainConfig, saved["train"])):
-                unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
-                if unknown:  # a field this version lacks would be silently dropped: refuse instead
-                    raise ValueError(f"unknown {cls.__name__} field(s) {', '.join(unknown)}")
-            env_values = {**LEGACY_ENV_DEFAULTS, **saved["env"]}
-            return (cli.from_dict(EnvConfig, env_values).validate(),
-                    cli.from_dict(TrainConfig, saved["train"]).validate())
+            configs = (_config_from(EnvConfig, {**LEGACY_ENV_DEFAULTS, **saved["env"]}),
+                       _config_from(TrainConfig, saved["train"]))
+            if not with_perception:
+                return configs
+            perception = (dataclasses.asdict(_config_from(PerceptionConfig,
+                                                          {**LEGACY_PERCEPTION_DEFAULTS, **saved["perception"]}))
+                          if "perception" in saved else dict(LEGACY_PERCEPTION_DEFAULTS))
+            return (*configs, perception)
         except Exception as e:  # whatever orbax or the dataclasses raise: one line, no traceback
             raise CheckpointError(f"checkpoint {step} in {logdir}/checkpoints has a config this version cannot use "
                                   f"({type(e).__name__}: {e}); resume it with the version that wrote it or "
                                   "choose another --logdir") from None
 
 
-def resume_configs(flags: dict, logdir: str) -> tuple[EnvConfig, TrainConfig]:
-    """The checkpointed run's configs; explicit flags may only change what RESUMABLE lists."""
-    env_cfg, train_cfg = saved_configs(logdir)
-    saved = {**dataclasses.asdict(env_cfg), **dataclasses.asdict(train_cfg)}
+def resume_configs(flags: dict, logdir: str) -> tuple[EnvConfig, TrainConfig, PerceptionConfig]:
+    """The checkpointed run's configs; explicit flags may only change what RESUMABLE lists. Perception fields an
+    old checkpoint did not save come from the flags."""
+    env_cfg, train_cfg, perception = saved_configs(logdir, with_perception=True)
+    saved = {**dataclasses.asdict(env_cfg), **dataclasses.asdict(train_cfg), **perception}
     for name, value in flags.items():
         if name not in RESUMABLE and name in saved and saved[name] != value:
             raise ValueError(f"--{name.replace('_', '-')} {value} differs from the checkpointed run's "
-                             f"{saved[name]}; only {', '.join('--' + r for r in RESUMABLE)} may change on --resume")
+                             f"{saved[name]}; only {', '.join('--' + r.replace('_', '-') for r in RESUMABLE)} "
+                             "may change on --resume")
     if "epochs" in flags:
         train_cfg = dataclasses.replace(train_cfg, epochs=flags["epochs"]).validate()
-    return env_cfg, train_cfg
+    # every flag that reaches here either equals the saved value, is resumable, or was not saved
+    return env_cfg, train_cfg, PerceptionConfig(**{**perception, **cli.split(flags, PerceptionConfig)}).validate()
 
 
 # ------------------------------------------------------------------ the loop
@@ -310,7 +291,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     # replay_shards: the device count the buffer's episode arrays are laid out for (replay.Layout)
     saved_config = {"env": dataclasses.asdict(env_cfg), "train": dataclasses.asdict(cfg),
                     "replay_shards": trainer.layout.shards}
-    if perception_cfg is not None:  # the perception loop's config, restored on --resume (resume_perception_config)
+    if perception_cfg is not None:  # the perception loop's config, restored on --resume (resume_configs)
         saved_config["perception"] = dataclasses.asdict(perception_cfg)
     records = []
     main = sharding.is_main()
@@ -395,13 +376,13 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         if run_cfg.resume:
             if latest is None:
                 raise ValueError(f"--resume: no checkpoint in {run_cfg.logdir}/checkpoints")
-            env_cfg, train_cfg = resume_configs(flags, run_cfg.logdir)
+            env_cfg, train_cfg, perception_cfg = resume_configs(flags, run_cfg.logdir)
         elif latest is not None:
             raise ValueError(f"{run_cfg.logdir} already holds checkpoints (latest epoch {latest}); pass --resume "
                              "to continue that run or choose another --logdir")
+        else:
+            perception_cfg = perception_config(flags)
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
-        perception_cfg = (resume_perception_config(flags, run_cfg.logdir) if run_cfg.resume
-                          else perception_config(flags))
         if env_cfg.task == "declutter" and perception_cfg.perceive and perception_cfg.renderer == "mjx":
             from mjx_declutter import env as env_lib, render  # the env's backend, before anything is built
             render.check_mjx_renderer(env_lib.resolve_impl(env_cfg.impl))

@@ -216,14 +216,14 @@ def test_count_source_is_saved_and_restored(tmp_path, capsys):
     without count_source, is a contour-count run; a --count-source that differs from the saved one is refused."""
     saved = dataclasses.asdict(PerceptionConfig(count_source="visible", perceived_episodes=3))
     _config_checkpoint(str(tmp_path / "new"), saved)
-    cfg = train.resume_perception_config({}, str(tmp_path / "new"))
+    cfg = train.resume_configs({}, str(tmp_path / "new"))[2]
     assert cfg.count_source == "visible" and cfg.perceived_episodes == 3
-    assert train.resume_perception_config({"hed_batch": 8}, str(tmp_path / "new")).hed_batch == 8
+    assert train.resume_configs({"hed_batch": 8}, str(tmp_path / "new"))[2].hed_batch == 8
     old_field = {k: v for k, v in saved.items() if k != "count_source"}
     _config_checkpoint(str(tmp_path / "old_field"), old_field)
-    assert train.resume_perception_config({}, str(tmp_path / "old_field")).count_source == "contours"
+    assert train.resume_configs({}, str(tmp_path / "old_field"))[2].count_source == "contours"
     _config_checkpoint(str(tmp_path / "old"))
-    cfg = train.resume_perception_config({"perceived_episodes": 2}, str(tmp_path / "old"))
+    cfg = train.resume_configs({"perceived_episodes": 2}, str(tmp_path / "old"))[2]
     assert cfg.count_source == "contours" and cfg.perceived_episodes == 2  # old runs: flags as before
     for logdir, flag in (("new", "contours"), ("old", "visible")):
         with pytest.raises(SystemExit) as e:
