@@ -8,17 +8,24 @@ NOT a library module: the scripts import it from this folder. Every script takes
                       runs/experiments-quick/<exp> with --quick)
     --seeds N         seeds per variant (default 3; 1 with --quick)
     --only LABEL ...  run only these variants
+    --jobs N          trainings at once (default 1: one after another, in this process). N > 1 runs each variant x
+                      seed as a `python -m mjx_declutter.train` subprocess, up to N sharing the device (a small MJX
+                      batch leaves a GPU idle much of the time), each with XLA_PYTHON_CLIENT_MEM_FRACTION
+                      min(0.75, 0.9 / N) unless set, and its output in <out>/runs/<label>-seed<seed>/train.log
     -- FLAGS          anything after -- goes to every `python -m mjx_declutter.train` run
 """
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
 import dataclasses
 import datetime
 import json
 import os
+import subprocess
 import sys
+import time
 from typing import Callable, Sequence
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -42,6 +49,7 @@ class Args:
     only: tuple
     extra: list
     prog: str
+    jobs: int
 
 
 def parse(name: str, doc: str, labels: Sequence[str], argv=None) -> Args:
@@ -56,13 +64,16 @@ def parse(name: str, doc: str, labels: Sequence[str], argv=None) -> Args:
     p.add_argument("--out", default=None, help=f"output folder (default docs/results/{name})")
     p.add_argument("--seeds", type=int, default=None, help="seeds per variant (default 3, quick 1)")
     p.add_argument("--only", nargs="+", default=(), choices=list(labels), help="run only these variants")
+    p.add_argument("--jobs", type=int, default=1, help="trainings at once, as subprocesses (default 1: in-process)")
     a = p.parse_args(argv)
     seeds = a.seeds if a.seeds is not None else (1 if a.quick else 3)
     if seeds < 1:
         cli.fail(prog, f"--seeds must be >= 1, got {seeds}")
+    if a.jobs < 1:
+        cli.fail(prog, f"--jobs must be >= 1, got {a.jobs}")
     out = a.out or (os.path.join("runs", "experiments-quick", name) if a.quick else os.path.join("docs", "results",
                                                                                                   name))
-    return Args(a.quick, out, seeds, tuple(a.only), extra, prog)
+    return Args(a.quick, out, seeds, tuple(a.only), extra, prog, a.jobs)
 
 
 def card() -> dict:
@@ -73,24 +84,61 @@ def card() -> dict:
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 
-def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> list[dict]:
-    """Train each variant x seed; returns one row per (variant, seed, epoch) with every logged metric."""
+def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> tuple[list[dict], list[str]]:
+    """Train each variant x seed. Returns one row per (variant, seed, epoch) with every logged metric, and one note
+    per failed run: with --jobs 1 a failure ends the program at once, with more the other runs finish first."""
     from mjx_declutter import train
-    rows = []
     size = QUICK if args.quick else FULL
+    runs = []  # (label, seed, logdir, argv)
     for label, flags in variants.items():
         if args.only and label not in args.only:
             continue
         for seed in range(args.seeds):
             logdir = os.path.join(args.out, "runs", f"{label}-seed{seed}")
-            if train.latest_epoch(logdir) is not None:
-                cli.fail(args.prog, f"{logdir} already holds a run; remove it or pass another --out")
             argv = [*size, *base, *flags, "--seed", str(seed), "--logdir", logdir, "--no-progress", *args.extra]
+            runs.append((label, seed, logdir, argv))
+    rows = []
+    for label, seed, logdir, argv in runs:  # with --jobs 1 each run is checked as it starts, else all before any
+        if train.latest_epoch(logdir) is not None:
+            cli.fail(args.prog, f"{logdir} already holds a run; remove it or pass another --out")
+        if args.jobs == 1:
             print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
                   file=sys.stderr, flush=True)
-            for rec in train.command(argv):
-                rows.append({"variant": label, "seed": seed, **rec})
-    return rows
+            rows += [{"variant": label, "seed": seed, **rec} for rec in train.command(argv)]
+    return (rows, []) if args.jobs == 1 else _train_jobs(args, runs)
+
+
+def _train_jobs(args: Args, runs: list[tuple]) -> tuple[list[dict], list[str]]:
+    """Up to args.jobs runs at once, each a `python -m mjx_declutter.train` subprocess writing <logdir>/train.log;
+    the rows are read back from each run's metrics.jsonl, which holds the records train.command returns."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (_ROOT, os.environ.get("PYTHONPATH"))))}
+    # JAX preallocates 75% of the GPU per process: N processes must share it
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.75, 0.9 / args.jobs):.3f}")
+
+    def one(run) -> int:
+        label, seed, logdir, argv = run
+        os.makedirs(logdir, exist_ok=True)
+        log_path = os.path.join(logdir, "train.log")
+        print(f"{args.prog}: {label} seed {seed}: started, log {log_path}: python -m mjx_declutter.train "
+              f"{' '.join(argv)}", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        with open(log_path, "w") as log:
+            code = subprocess.run([sys.executable, "-m", "mjx_declutter.train", *argv], stdin=subprocess.DEVNULL,
+                                  stdout=log, stderr=subprocess.STDOUT, env=env).returncode
+        print(f"{args.prog}: {label} seed {seed}: ended after {time.perf_counter() - t0:.0f} s, exit status {code}",
+              file=sys.stderr, flush=True)
+        return code
+
+    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+        codes = list(pool.map(one, runs))  # in the runs' order, so the rows come as with --jobs 1
+    rows, failed = [], []
+    for (label, seed, logdir, _), code in zip(runs, codes):
+        if code != 0:
+            failed.append(f"{label} seed {seed} (exit status {code}, {os.path.join(logdir, 'train.log')})")
+            continue
+        with open(os.path.join(logdir, "metrics.jsonl")) as f:
+            rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
+    return rows, failed
 
 
 def write_csv(path: str, rows: list[dict]) -> None:
@@ -158,6 +206,9 @@ def sweep(name: str, doc: str, title: str, base: Sequence[str], variants: dict[s
           argv=None, extra_plot: Callable | None = None) -> list[dict]:
     """The whole script for a one-flag comparison."""
     args = parse(name, doc, list(variants), argv)
-    rows = train_variants(args, base, variants)
-    finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
+    rows, failed = train_variants(args, base, variants)
+    if rows or not failed:  # what the runs that succeeded measured is written even when others failed
+        finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
+    if failed:
+        cli.fail(args.prog, f"{len(failed)} run(s) failed: {'; '.join(failed)}")
     return rows

@@ -50,6 +50,7 @@ class RunConfig:
     resume: bool = False  # continue from the latest checkpoint in logdir, with identical behaviour
     keep_checkpoints: int = 3  # checkpoints kept in logdir/checkpoints (one per epoch)
     progress: bool = True  # show a progress bar over epochs
+    max_minutes: Optional[float] = None  # stop after the epoch ending past this wall-clock (compile excluded)
 
 
 def parser() -> cli.ArgumentParser:
@@ -106,6 +107,8 @@ def configs(flags: dict) -> tuple[EnvConfig, TrainConfig, RunConfig]:
     run_cfg = RunConfig(**cli.split(flags, RunConfig))
     if run_cfg.keep_checkpoints < 1:
         raise ValueError(f"keep_checkpoints must be >= 1, got {run_cfg.keep_checkpoints}")
+    if run_cfg.max_minutes is not None and not run_cfg.max_minutes > 0:
+        raise ValueError(f"max_minutes must be > 0 (or none), got {run_cfg.max_minutes}")
     if train_cfg.batch_size > train_cfg.buffer_size:
         raise ValueError(f"batch_size {train_cfg.batch_size} exceeds buffer_size {train_cfg.buffer_size} (transitions)")
     logdir = run_cfg.logdir.format(task=env_cfg.task, seed=train_cfg.seed)
@@ -326,6 +329,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
             print(f"{PROG}: compiled in {compile_s:.0f} s; logs in {logdir}", file=sys.stderr, flush=True)
         bar = tqdm.tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"train {env_cfg.task}",
                         unit="epoch", disable=not (run_cfg.progress and main), file=sys.stderr)
+        started = time.perf_counter()
         for _ in bar:
             t0 = time.perf_counter()
             ts, metrics = epoch_fn(ts)  # n_cycles of training, then the epoch's test rollouts
@@ -360,6 +364,11 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
                 tqdm.tqdm.write(f"warning: {overflow:.2%} of env steps overflowed MuJoCo Warp's budget (nconmax "
                                 f"{env.nconmax}, njmax {env.njmax} per env): raise --nconmax / --njmax", sys.stderr)
             records.append(rec)
+            if run_cfg.max_minutes is not None and time.perf_counter() - started > 60 * run_cfg.max_minutes:
+                if main and rec["epoch"] < cfg.epochs:
+                    tqdm.tqdm.write(f"{PROG}: --max-minutes {run_cfg.max_minutes:g} reached after epoch {rec['epoch']} "
+                                    f"of {cfg.epochs}; --resume continues", sys.stderr)
+                break
         mngr.wait_until_finished()
     return records
 

@@ -42,6 +42,43 @@ def test_exp1_quick_writes_csv_png_card(tmp_path):
     assert os.path.isdir(os.path.join(out, "runs", "exp6-seed0", "checkpoints"))
 
 
+@pytest.mark.slow
+def test_exp1_quick_jobs_trains_in_subprocesses(tmp_path, monkeypatch, capsys):
+    import jax
+    for name in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                 "jax_persistent_cache_min_entry_size_bytes"):  # the children compile through conftest's cache too
+        monkeypatch.setenv(name.upper(), str(getattr(jax.config, name)))
+    out = str(tmp_path / "exp1")
+    rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
+                        argv=["--quick", "--only", "exp5", "exp6", "--jobs", "2", "--out", out])
+    csv_rows = _rows(os.path.join(out, "exp1_rewards.csv"))
+    assert "perception/return" in csv_rows[0] and list(rows[0])[:3] == ["variant", "seed", "epoch"]
+    with open(os.path.join(out, "card.json")) as f:
+        summary = json.load(f)["summary"]
+    for label in ("exp5", "exp6"):
+        mine = [r for r in csv_rows if r["variant"] == label]
+        assert [int(r["epoch"]) for r in mine] == [1, 2], label
+        assert summary[label]["mean"] == pytest.approx([float(r["perception/return"]) for r in mine])
+        assert os.path.getsize(os.path.join(out, "runs", f"{label}-seed0", "train.log")) > 0
+    err = capsys.readouterr().err
+    for label in ("exp5", "exp6"):  # a line as each run starts and ends
+        assert f"{label} seed 0: started" in err and f"{label} seed 0: ended after" in err
+    assert err.count("exit status 0") == 2
+
+
+def test_jobs_failed_runs_end_in_one_line(tmp_path, capsys):
+    out = str(tmp_path / "exp1")
+    with pytest.raises(SystemExit) as e:  # a flag train rejects: every child exits 2 before it builds anything
+        common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
+                     argv=["--quick", "--only", "exp5", "exp6", "--jobs", "2", "--out", out, "--", "--no-such-flag"])
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert e.value.code == 2 and last.startswith("experiments/exp1_rewards.py: error: 2 run(s) failed"), last
+    for label in ("exp5", "exp6"):
+        log = os.path.join(out, "runs", f"{label}-seed0", "train.log")
+        assert log in last and "--no-such-flag" in open(log).read()
+    assert not os.path.exists(os.path.join(out, "exp1_rewards.csv"))  # no run succeeded: nothing to write
+
+
 def test_exp6_quick_counts(tmp_path):
     out = str(tmp_path / "exp6")
     table = exp6_static_counting.main(["--quick", "--only", "3", "--out", out])
@@ -101,6 +138,15 @@ def test_bootstrap_ci():
     ("objects_revealed.py", ["--scenes", "1"], "--scenes must be >= 2"),
 ])
 def test_user_errors_are_one_line(tmp_path, script, argv, message):
+    _assert_one_line_error(tmp_path, script, argv, message)
+
+
+def test_bad_jobs_is_one_line_before_any_training(tmp_path):
+    _assert_one_line_error(tmp_path, "exp1_rewards.py", ["--quick", "--jobs", "0"], "--jobs must be >= 1, got 0")
+    assert not os.path.exists(tmp_path / "o")  # nothing trained, nothing written
+
+
+def _assert_one_line_error(tmp_path, script, argv, message):
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
     p = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", script), *argv, "--out",
                         str(tmp_path / "o")], capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)

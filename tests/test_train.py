@@ -98,6 +98,7 @@ def test_configs_from_flags():
     ("--task reach --n-objects 2", "n_objects == 0"),
     ("--noisy-critic", "noisy_critic"),
     ("--keep-checkpoints 0", "keep_checkpoints"),
+    ("--max-minutes 0", "max_minutes must be > 0"),
 ])
 def test_user_errors_are_one_line_exit_2(capsys, argv, message):
     assert message in _exit_2(capsys, argv.split())
@@ -161,7 +162,9 @@ def test_logs_and_checkpoints(reach_run):
 def test_resume_reproduces_the_next_epoch(reach_run, tmp_path, capsys):
     _, reference = reach_run
     logdir = str(tmp_path / "resumed")
-    first = train.command([*REACH, "--epochs", "1", "--logdir", logdir])
+    # --max-minutes stops after the first epoch of two (any epoch outlasts a microsecond); --resume goes on
+    first = train.command([*REACH, "--epochs", "2", "--max-minutes", "1e-8", "--logdir", logdir])
+    assert len(first) == 1 and train.latest_epoch(logdir) == 1
     # a flag that would change the run is refused on --resume
     assert "differs from the checkpointed run" in _exit_2(capsys, ["--logdir", logdir, "--resume", "--seed", "5"])
     second = train.command(["--logdir", logdir, "--resume", "--epochs", "2", "--no-progress"])
