@@ -6,10 +6,11 @@ R=$OUT/r; mkdir -p $R
 export JAX_COMPILATION_CACHE_DIR=$HOME/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 export MJX_DECLUTTER_CACHE=${MJX_DECLUTTER_CACHE:-$HOME/.mjxd}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $R/card.txt
-# 512 envs x 10 cycles = 256k env steps and 400 updates an epoch; killed by the timeout, the run keeps the
-# checkpoint of its last whole epoch (tests/test_reliability.py's kill -9 case).
-timeout 330 python -m mjx_declutter.train --preset multi --impl jax --num-envs 512 --n-cycles 10 --epochs 100 \
-  --perceived-episodes 2 $FLAGS --logdir $HOME/declutter --no-progress > $R/train.log 2>&1
+# 512 envs x 10 cycles = 256k env steps and 400 updates an epoch, for MINUTES after the compile; killed by the
+# timeout instead, the run keeps the checkpoint of its last whole epoch (tests/test_reliability.py's kill -9 case).
+timeout ${LIMIT:-330} python -m mjx_declutter.train --preset multi --impl jax --num-envs 512 --n-cycles 10 \
+  --epochs 100 --max-minutes ${MINUTES:-3} --perceived-episodes 2 $FLAGS --logdir $HOME/declutter --no-progress \
+  > $R/train.log 2>&1
 cp $HOME/declutter/metrics.jsonl $R/
 timeout 150 python experiments/objects_revealed.py --checkpoint $HOME/declutter --scenes 128 --batch 128 \
   --out $R/revealed > $R/revealed.log 2>&1
