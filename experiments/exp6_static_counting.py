@@ -3,7 +3,7 @@ ground-truth number of objects, the objects a single static view shows (segmenta
 contour counts (external and tree retrieval). No training: it shows how much one fixed view misses.
 
     python experiments/exp6_static_counting.py --quick    # 2 clutter levels x 2 scenes at 60x80, CPU
-    python experiments/exp6_static_counting.py            # 10 levels x 64 scenes at 240x320
+    python experiments/exp6_static_counting.py            # 11 levels x 64 scenes at 240x320
                                                           # -> docs/results/exp6_static_counting
 
 Writes exp6_static_counting.csv (one row per scene), exp6_levels.csv (means and std per level),
@@ -15,22 +15,20 @@ import sys
 import common
 from mjx_declutter import cli
 
-LEVELS = (1, 2, 3, 4, 6, 8, 12, 16, 20, 24)
+LEVELS = (1, 2, 3, 4, 6, 8, 12, 16, 20, 24, 30)
+MULTI_MAX = 16  # the most objects of `multi`'s sizes that its spawn area holds; beyond, `dense`'s smaller sizes
 QUICK_LEVELS = (3, 6)
 MODES = ("external", "tree")
 
 
 def clutter(n: int):
-    """An EnvConfig with n objects, a stack of two per four objects, the `multi` preset's other settings."""
-    import dataclasses
+    """An EnvConfig with n objects, a stack of two per four objects, the `multi` preset's other settings (the
+    `dense` preset's object sizes and spawn area above MULTI_MAX objects)."""
     from mjx_declutter import config
     stacks = n // 4
-    extra = {}
-    if "n_behind" in {f.name for f in dataclasses.fields(config.EnvConfig)}:  # scene occlusion (config.py)
-        extra["n_behind"] = min(stacks, n - 2 * stacks)
-    return config.preset("multi", n_objects=n, n_stacks=stacks, n_registered=min(3, n),
-                         n_registered_occluded=min(stacks, min(3, n) - 1),
-                         max_geom_pairs=-1, max_contact_points=-1, **extra)
+    return config.preset("multi" if n <= MULTI_MAX else "dense", n_objects=n, n_stacks=stacks, stack_height=2,
+                         n_behind=min(stacks, n - 2 * stacks), n_registered=min(3, n),
+                         n_registered_occluded=min(stacks, min(3, n) - 1), max_geom_pairs=-1, max_contact_points=-1)
 
 
 def main(argv=None):

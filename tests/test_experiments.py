@@ -152,3 +152,12 @@ def _assert_one_line_error(tmp_path, script, argv, message):
                         str(tmp_path / "o")], capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
     err = [line for line in p.stderr.splitlines() if "warp" not in line]
     assert p.returncode == 2 and len(err) == 1 and message in err[0] and "Traceback" not in p.stderr, p.stderr
+
+
+def test_exp6_every_clutter_level_builds_its_scene():
+    """Each level's objects fit its spawn area: the generator raises at build time, not at the level's turn."""
+    from mjx_declutter.env import DeclutterEnv
+    for n in exp6_static_counting.LEVELS:
+        cfg = exp6_static_counting.clutter(n)
+        assert cfg.n_objects == n and cfg.n_stacks == n // 4
+        DeclutterEnv(cfg)
