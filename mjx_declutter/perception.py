@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_declutter import contours, ddpg_her, hed_flax, noisy, replay
+from mjx_declutter import contours, ddpg_her, hed_flax, noisy, play, replay
 from mjx_declutter.networks import Actor
 from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer
 
@@ -51,6 +51,7 @@ class PerceptionConfig:
     perceived_episodes: int = 1  # measured episodes per env slot per epoch, inserted into the HER buffer
     perceive_explore: bool = True  # measured episodes use the training exploration (else the mean policy)
     count_source: CountSource = "contours"  # count set_contours writes: HED contours, or visible (ground-truth oracle)
+    demo_episodes: int = 0  # measured episodes per env slot per epoch of the scripted sweep, stored as demonstrations
 
     def validate(self) -> "PerceptionConfig":
         RenderConfig(self.render_height, self.render_width).validate()
@@ -58,6 +59,8 @@ class PerceptionConfig:
         if self.hed_batch < 1 or self.perceived_episodes < 1:
             raise ValueError(f"hed_batch and perceived_episodes must be >= 1, got {self.hed_batch}, "
                              f"{self.perceived_episodes}")
+        if self.demo_episodes < 0:
+            raise ValueError(f"demo_episodes must be >= 0, got {self.demo_episodes}")
         if self.measure not in ("episode", "step"):
             raise ValueError(f"measure must be 'episode' or 'step', got {self.measure!r}")
         if self.renderer not in RENDERERS:
@@ -201,6 +204,12 @@ class PerceptionLoop:
             u = policy.act(ts, states.obs, noise, key, explore)
             return jax.vmap(env.step)(states, u / policy.max_u), u
 
+        sweep = play.sweep_policy(env)
+
+        def demo_step(ts, states, noise, key, explore):  # the scripted sweep, its actions in the learner's units
+            a = sweep(states, key)
+            return jax.vmap(env.step)(states, a), a * policy.max_u
+
         # The trainer's replay layout (Trainer.layout); make_train's default mesh spans every device.
         layout = replay.Layout(jax.device_count(), n) if layout is None else layout
 
@@ -210,6 +219,7 @@ class PerceptionLoop:
 
         self._reset = jax.jit(lambda keys: jax.vmap(env.reset)(keys))
         self._step = jax.jit(step)
+        self._demo_step = jax.jit(demo_step)
         self._set = jax.jit(jax.vmap(env.set_contours))
         self._noise = jax.jit(policy.new_noise, static_argnums=2)
         self._store = jax.jit(store, donate_argnums=0)
@@ -228,14 +238,22 @@ class PerceptionLoop:
             stats.append(s)
         out = {f"perception/{k}": float(np.mean([s[k] for s in stats])) for k in stats[0] if k != "contours_max"}
         out["perception/contours_max"] = float(max(s["contours_max"] for s in stats))
+        demos = []
+        for k in range(self.cfg.demo_episodes):  # logged apart: the perception/* stats stay the learner's
+            ts, s = self.episode(ts, jax.random.fold_in(ts.key, 0xDE70 + k), demo=True)
+            demos.append(s)
+        for k in ("return", "revealed", "contour_gain", "blowup_rate") if demos else ():
+            out[f"perception/demo/{k}"] = float(np.mean([s[k] for s in demos]))
         sec = self.perception.seconds
         out.update({f"perception/{k}_s": float(sec[k]) for k in ("render", "hed", "count")})
         out["perception/total_s"] = time.perf_counter() - t0
         return ts, out
 
-    def episode(self, ts, key, explore: bool | None = None):
-        """One measured episode in every env slot; returns (ts with the episodes stored, stats)."""
+    def episode(self, ts, key, explore: bool | None = None, demo: bool = False):
+        """One measured episode in every env slot, of the behaviour policy or (``demo``) of the scripted sweep;
+        returns (ts with the episodes stored, stats)."""
         explore = self.cfg.perceive_explore if explore is None else explore
+        step = self._demo_step if demo else self._step
         k_reset, k_noise, k_steps, k_her = jax.random.split(key, 4)
         states = self._reset(jax.random.split(k_reset, self.n))
         start = self.perception.measure(states)
@@ -245,7 +263,7 @@ class PerceptionLoop:
         obs, us, infos = [states.obs], [], []
         end = start
         for t, k in enumerate(jax.random.split(k_steps, self.horizon)):
-            states, u = self._step(ts, states, noise, k, jnp.asarray(explore))
+            states, u = step(ts, states, noise, k, jnp.asarray(explore))
             if self.cfg.measure == "step" or t == self.horizon - 1:
                 end = self.perception.measure(states)
                 states = self._set(states, jnp.asarray(end.source(src)))

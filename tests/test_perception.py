@@ -201,6 +201,34 @@ def test_count_source_visible_writes_the_ground_truth(env, trainer_state, percep
     assert (stored != visible).any()
 
 
+def test_demo_episodes_store_the_sweep(env, trainer_state, perception):
+    """--demo-episodes: after the learner's measured episodes, the loop plays the scripted sweep in every slot,
+    measures it the same way and stores it: its actions are the sweep's response to the stored observations."""
+    from types import SimpleNamespace
+    from mjx_declutter import play
+    trainer, ts = trainer_state
+    loop = PerceptionLoop(env, TCFG, PerceptionConfig(render_height=H, render_width=W, demo_episodes=1),
+                          perception=perception)
+    ts = jax.tree.map(jnp.copy, ts)
+    at, steps = int(ts.replay.insert_at), int(ts.env_steps)
+    perception.log.clear()
+    ts, out = loop(env, ts)
+    assert len(perception.log) == 4  # reset and end renders of the learner's episode, then of the demo
+    assert int(ts.replay.insert_at) == at + 2 * N and int(ts.env_steps) == steps + 2 * N * T
+    demo = _stored(ts, at + N)
+    sweep = play.sweep_policy(env)
+    for t in range(T):
+        seen = SimpleNamespace(obs={"observation": jnp.asarray(demo.obs[:, t])}, info={"t": jnp.full(N, t)})
+        np.testing.assert_allclose(demo.u[:, t], np.asarray(sweep(seen, None)) * TCFG.max_u, atol=1e-6)
+    learner = _stored(ts, at)
+    assert not np.allclose(learner.u, demo.u)  # the first slot holds the learner's episode, not a second sweep
+    # the demo's own stats are logged apart, from its own renders
+    assert out["perception/demo/revealed"] == pytest.approx((perception.log[3].visible
+                                                             - perception.log[2].visible).mean())
+    assert out["perception/revealed"] == pytest.approx((perception.log[1].visible - perception.log[0].visible).mean())
+    np.testing.assert_array_equal(demo.info["contours_start"][:, 0], perception.log[2].counts.astype(np.float32))
+
+
 def _config_checkpoint(logdir, perception=None):
     import orbax.checkpoint as ocp
     values = {"env": json.loads(json.dumps(config.preset("single").__dict__)), "train": {"epochs": 2}}
@@ -235,6 +263,7 @@ def test_count_source_is_saved_and_restored(tmp_path, capsys):
 @pytest.mark.parametrize("argv,message", [
     ("--render-height 4", "render size"),
     ("--perceived-episodes 0", "perceived_episodes"),
+    ("--demo-episodes -1", "demo_episodes must be >= 0"),
     ("--contour-threshold 1.5", "threshold"),
     ("--measure sometimes", "invalid choice"),
     ("--count-source oracle", "invalid choice"),
