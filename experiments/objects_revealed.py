@@ -12,6 +12,8 @@ differences against the trained policy, and a plot.
                                                                       # -> docs/results/objects_revealed
 
 Without --checkpoint only the three baselines run. The aim (issue 5): trained >= 2x random, and > sweep.
+--baselines DIR reuses the random/sweep/noop rows of an earlier run's folder instead of playing them again; that
+run must have played the same scenes (scenes, preset, episode length, render size and registered objects).
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from mjx_declutter import cli
 PROG = "experiments/objects_revealed.py"
 HELD_OUT_KEY = 0x5EED_0B5  # root of the evaluation scenes; never a training --seed
 POLICIES = ("trained", "random", "sweep", "noop")
+COLUMNS = ("visible_start", "visible_end", "contours_start", "contours_end", "blowup", "off_table")  # per scene
 
 
 def parser():
@@ -37,6 +40,8 @@ def parser():
     p.add_argument("--policies", nargs="+", choices=POLICIES, default=POLICIES,
                    help="policies to compare (trained needs --checkpoint)")
     p.add_argument("--batch", type=int, default=128, help="scenes rolled out at once (vmapped)")
+    p.add_argument("--baselines", metavar="DIR", help="reuse the baseline rows of an earlier run's folder "
+                                                       "(same scenes) instead of playing them again")
     p.add_argument("--preset", default="multi", help="EnvConfig preset of the scenes")
     p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: the preset's, "
                                                                      "quick 4)")
@@ -47,6 +52,7 @@ def parser():
 
 # EnvConfig fields that shape the policy's observation and goal: taken from the checkpoint's run.
 POLICY_VIEW = ("obs_goal", "goal_side", "n_registered", "n_registered_occluded", "reward", "near_threshold")
+SCENE_FIELDS = ("n_registered", "n_registered_occluded")  # the POLICY_VIEW fields that also shape the scenes
 
 
 def bootstrap_ci(x, n_boot: int = 10000, seed: int = 0):
@@ -65,7 +71,7 @@ def evaluate(env, act, perception, n: int, batch: int):
     import numpy as np
     from mjx_declutter import play
     keys = jax.random.split(jax.random.PRNGKey(HELD_OUT_KEY), (n + batch - 1) // batch)
-    out = {k: [] for k in ("visible_start", "visible_end", "contours_start", "contours_end", "blowup", "off_table")}
+    out = {k: [] for k in COLUMNS}
     for i, key in enumerate(keys):
         m = min(batch, n - i * batch)
         blown, off = np.zeros(m, bool), np.zeros(m)
@@ -84,6 +90,31 @@ def evaluate(env, act, perception, n: int, batch: int):
         out["blowup"] += blown.tolist()
         out["off_table"] += off.tolist()
     return {k: np.asarray(v) for k, v in out.items()}
+
+
+def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
+    """The baseline policies' per-scene results in an earlier output folder, as evaluate() returns them;
+    ValueError unless that run played the scenes described by ``want`` (card.json fields)."""
+    import numpy as np
+    try:
+        with open(os.path.join(folder, "card.json")) as f:
+            card = json.load(f)
+        with open(os.path.join(folder, "objects_revealed.csv")) as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--baselines {folder}: cannot read its card.json and objects_revealed.csv ({e})") from None
+    seen = {**{k: card.get(k) for k in want}, **{k: card.get("policy_view", {}).get(k) for k in scene_view}}
+    for k, v in {**want, **scene_view}.items():
+        if seen[k] != v:
+            raise ValueError(f"--baselines {folder} played other scenes: its {k} is {seen[k]}, this run's {v}")
+    out = {}
+    for name in POLICIES[1:]:
+        rs = sorted((r for r in rows if r["policy"] == name), key=lambda r: int(r["scene"]))
+        if len(rs) == want["scenes"]:
+            out[name] = {k: np.array([r[k] == "True" if k == "blowup" else int(r[k]) for r in rs]) for k in COLUMNS}
+    if not out:
+        raise ValueError(f"--baselines {folder} holds no baseline policy of {want['scenes']} scenes")
+    return out
 
 
 def main(argv=None):
@@ -114,10 +145,16 @@ def main(argv=None):
                                  f"{trained_env.goal_size}, the {a.preset} scenes give {env.obs_size}/{env.goal_size}")
             policies = {"trained": play.trained_policy(env, train_cfg, ts), **policies}
         policies = {k: v for k, v in policies.items() if k in a.policies}
+        results = {}
+        if a.baselines:
+            want = {"scenes": n, "preset": a.preset, "episode_length": env.episode_length, "render": [h, w],
+                    "held_out_key": HELD_OUT_KEY}
+            loaded = load_baselines(a.baselines, want, {k: getattr(env.cfg, k) for k in SCENE_FIELDS})
+            results = {k: v for k, v in loaded.items() if k in a.policies}
+            policies = {k: v for k, v in policies.items() if k not in results}
         perception = Perception(env, PerceptionConfig(render_height=h, render_width=w))
     except (ValueError, hed_flax.WeightsError) as e:
         cli.fail(PROG, e)
-    results = {}
     try:
         for name, act in policies.items():
             results[name] = evaluate(env, act, perception, n, min(a.batch, n))
@@ -128,6 +165,7 @@ def main(argv=None):
                   file=sys.stderr, flush=True)
     finally:
         perception.close()
+    results = {k: results[k] for k in POLICIES if k in results}  # the table's order, played or loaded
     report(out, results, a, n, (h, w), env)
 
 
@@ -180,6 +218,7 @@ def report(out, results, a, n, size, env):
                       f"(ratio {verdict['trained_over_random']}); beats the sweep: **{verdict['aim_beats_sweep']}**."]
     card = {**common.card(), "quick": a.quick, "scenes": n, "preset": a.preset, "checkpoint": a.checkpoint,
             "episode_length": env.episode_length, "render": size, "held_out_key": HELD_OUT_KEY,
+            "baselines_from": a.baselines,
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]
     with open(os.path.join(out, "objects_revealed.md"), "w") as f:

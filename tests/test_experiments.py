@@ -122,6 +122,22 @@ def test_objects_revealed_quick_noop(tmp_path, capsys):
     text = open(os.path.join(out, "objects_revealed.md")).read()
     assert "| noop | +0.000 [+0.000, +0.000]" in text
     assert os.path.getsize(os.path.join(out, "objects_revealed.png")) > 5_000
+    # --baselines: the same scenes' rows come back from the folder instead of being played again
+    again = str(tmp_path / "again")
+    capsys.readouterr()
+    objects_revealed.main(["--quick", "--preset", "single", "--policies", "noop", "--scenes", "2",
+                           "--baselines", out, "--out", again])
+    assert _rows(os.path.join(again, "objects_revealed.csv")) == rows
+    assert "noop: revealed" not in capsys.readouterr().err  # nothing was rolled out
+    table = lambda d: [line for line in open(os.path.join(d, "objects_revealed.md")) if line.startswith("|")]
+    assert table(again) == table(out)
+    with open(os.path.join(again, "card.json")) as f:
+        assert json.load(f)["baselines_from"] == out
+    with pytest.raises(SystemExit) as e:  # other scenes: refused in one line
+        objects_revealed.main(["--quick", "--preset", "single", "--policies", "noop", "--scenes", "3",
+                               "--baselines", out, "--out", str(tmp_path / "other")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "played other scenes: its scenes is 2, this run's 3" in err, err
 
 
 def test_bootstrap_ci():
