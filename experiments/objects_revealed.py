@@ -92,6 +92,12 @@ def evaluate(env, act, perception, n: int, batch: int):
     return {k: np.asarray(v) for k, v in out.items()}
 
 
+def scenes_card(n: int, preset: str, env, size) -> dict:
+    """The card.json fields that name the scenes played: report() writes them, --baselines checks them."""
+    return {"scenes": n, "preset": preset, "episode_length": env.episode_length, "render": list(size),
+            "held_out_key": HELD_OUT_KEY}
+
+
 def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
     """The baseline policies' per-scene results in an earlier output folder, as evaluate() returns them;
     ValueError unless that run played the scenes described by ``want`` (card.json fields)."""
@@ -147,12 +153,11 @@ def main(argv=None):
         policies = {k: v for k, v in policies.items() if k in a.policies}
         results = {}
         if a.baselines:
-            want = {"scenes": n, "preset": a.preset, "episode_length": env.episode_length, "render": [h, w],
-                    "held_out_key": HELD_OUT_KEY}
-            loaded = load_baselines(a.baselines, want, {k: getattr(env.cfg, k) for k in SCENE_FIELDS})
+            loaded = load_baselines(a.baselines, scenes_card(n, a.preset, env, (h, w)),
+                                    {k: getattr(env.cfg, k) for k in SCENE_FIELDS})
             results = {k: v for k, v in loaded.items() if k in a.policies}
             policies = {k: v for k, v in policies.items() if k not in results}
-        perception = Perception(env, PerceptionConfig(render_height=h, render_width=w))
+        perception = Perception(env, PerceptionConfig(render_height=h, render_width=w)) if policies else None
     except (ValueError, hed_flax.WeightsError) as e:
         cli.fail(PROG, e)
     try:
@@ -164,7 +169,8 @@ def main(argv=None):
                   f"off the table {(r['off_table'] > 0).mean():.2f}",
                   file=sys.stderr, flush=True)
     finally:
-        perception.close()
+        if perception is not None:
+            perception.close()
     results = {k: results[k] for k in POLICIES if k in results}  # the table's order, played or loaded
     report(out, results, a, n, (h, w), env)
 
@@ -216,8 +222,7 @@ def report(out, results, a, n, size, env):
     if verdict:
         lines += ["", f"Aim: trained >= 2x random: **{verdict['aim_2x_random']}** "
                       f"(ratio {verdict['trained_over_random']}); beats the sweep: **{verdict['aim_beats_sweep']}**."]
-    card = {**common.card(), "quick": a.quick, "scenes": n, "preset": a.preset, "checkpoint": a.checkpoint,
-            "episode_length": env.episode_length, "render": size, "held_out_key": HELD_OUT_KEY,
+    card = {**common.card(), "quick": a.quick, **scenes_card(n, a.preset, env, size), "checkpoint": a.checkpoint,
             "baselines_from": a.baselines,
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]

@@ -1,7 +1,8 @@
 # Issue 5's experiment grids on one GPU, cut down to fit a call: every variant of each experiment in EXPS trains
 # at once (`--jobs`, one process per variant, all sharing the card), 1 seed, 128 envs x 10 cycles per epoch
 # (64k env steps, 400 updates), stopped by --max-minutes after the epoch that passes MINUTES. exp6 (no training)
-# runs beside them. Needs the HED weights staged (bench/GPU_PLAN.md).
+# runs beside them. --jobs 16 exceeds every grid's runs, so all start at once; MEM sets each one's memory
+# share. Needs the HED weights staged (bench/GPU_PLAN.md).
 #   EXPS="exp1_rewards exp2_obs_goal exp3_her exp4_noise" MINUTES=1.5 bash bench/gpu/experiments_gpu.sh  (17 runs)
 R=$OUT/r; mkdir -p $R
 export JAX_COMPILATION_CACHE_DIR=$HOME/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
@@ -12,8 +13,7 @@ FLAGS="--num-envs 128 --n-cycles 10 --epochs 100 --keep-checkpoints 1 --hed-batc
 for e in $EXPS; do
   case $e in
     exp6*) timeout ${LIMIT:-300} python experiments/$e.py --out $HOME/x/$e > $R/$e.log 2>&1 & ;;
-    *) n=$(python -c "import sys; sys.path.insert(0, 'experiments'); import $e as m; print(len(getattr(m, 'VARIANTS', {})) or 5)")
-       timeout ${LIMIT:-300} python experiments/$e.py --seeds 1 --jobs $n --out $HOME/x/$e -- $FLAGS > $R/$e.log 2>&1 & ;;
+    *) timeout ${LIMIT:-300} python experiments/$e.py --seeds 1 --jobs 16 --out $HOME/x/$e -- $FLAGS > $R/$e.log 2>&1 & ;;
   esac
 done
 wait
