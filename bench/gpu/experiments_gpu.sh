@@ -1,9 +1,10 @@
-# Issue 5's experiment grids on one GPU, cut down to fit a call: every variant of each experiment in EXPS trains
-# at once (`--jobs`, one process per variant, all sharing the card), 1 seed, 128 envs x 10 cycles per epoch
-# (64k env steps, 400 updates), stopped by --max-minutes after the epoch that passes MINUTES. exp6 (no training)
-# runs beside them. --jobs 16 exceeds every grid's runs, so all start at once; MEM sets each one's memory
-# share. Needs the HED weights staged (bench/GPU_PLAN.md).
-#   EXPS="exp1_rewards exp2_obs_goal exp3_her exp4_noise" MINUTES=1.5 bash bench/gpu/experiments_gpu.sh  (17 runs)
+# Issue 5's experiment grids on one GPU, cut down to fit a call: the variants of each experiment in EXPS train
+# JOBS at a time (default 2; `--jobs`, one process per variant), 1 seed, 128 envs x 10 cycles per epoch (70k env
+# steps, 400 updates), each stopped by --max-minutes after the epoch that passes MINUTES. The experiments in EXPS
+# run side by side, and exp6 (no training) beside them. MEM sets each process's memory share. 2026-12-14, H100:
+# ten runs at once each got 640-930 env steps/s and 1-2 epochs in 4 minutes, against 9,000 for one run nearly
+# alone, so keep JOBS x len(EXPS) small. Needs the HED weights staged (bench/GPU_PLAN.md).
+#   EXPS="exp1_rewards exp4_noise" JOBS=2 MINUTES=1 bash bench/gpu/experiments_gpu.sh
 R=$OUT/r; mkdir -p $R
 export JAX_COMPILATION_CACHE_DIR=$HOME/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 export MJX_DECLUTTER_CACHE=${MJX_DECLUTTER_CACHE:-$HOME/.mjxd} XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM:-0.05}
@@ -13,7 +14,7 @@ FLAGS="--num-envs 128 --n-cycles 10 --epochs 100 --keep-checkpoints 1 --hed-batc
 for e in $EXPS; do
   case $e in
     exp6*) timeout ${LIMIT:-300} python experiments/$e.py --out $HOME/x/$e > $R/$e.log 2>&1 & ;;
-    *) timeout ${LIMIT:-300} python experiments/$e.py --seeds 1 --jobs 16 --out $HOME/x/$e -- $FLAGS > $R/$e.log 2>&1 & ;;
+    *) timeout ${LIMIT:-300} python experiments/$e.py --seeds 1 --jobs ${JOBS:-2} --out $HOME/x/$e -- $FLAGS > $R/$e.log 2>&1 & ;;
   esac
 done
 wait
@@ -23,3 +24,4 @@ for e in $EXPS; do  # CSV, PNG, card and each run's log; the checkpoints stay be
     -o -name metrics.jsonl -o -name train.log \) -not -path '*/checkpoints/*' -print0 | tar --null -cf - -T - \
     | tar -xf - -C $R/$e)
 done
+(cd $R && for e in $EXPS; do tar -czf $e.tgz $e && rm -rf $e; done)  # the device tool drops folders this deep
