@@ -50,6 +50,9 @@ class EnvConfig:
   near_threshold: float = 0.1  # "distance to registered object < 0.1" (thesis Table 7.1), m
   off_table_penalty: float = 5.0  # declutter: reward -this per object that leaves the table (it is parked out of view)
   # at that step; 5 is one contour at exp6's scale, 0 turns it off (docs/design.md, "Objects that leave the table")
+  ray_count: int = 0  # declutter: > 0, the env counts the objects the scene camera sees (raycount.py, a grid of
+  # this many ray rows) at reset and after every step, as its contour count: a dense ground-truth oracle that the
+  # perception loop does not overwrite (docs/perception.md, "Ray-cast count"); 0: counts come from perception
   distance_threshold: float = 0.05  # reach/push success radius (Fetch), m
   target_range: float = 0.15  # reach/push goal offset range around the initial gripper (Fetch), m
   obj_range: float = 0.15  # push object offset range around the initial gripper (Fetch), m
@@ -78,6 +81,8 @@ class EnvConfig:
     _check(self.goal_side in GOAL_SIDES, f"goal_side must be one of {GOAL_SIDES}, got {self.goal_side!r}")
     _check(self.impl in IMPLS, f"impl must be one of {IMPLS}, got {self.impl!r}")
     _check(self.off_table_penalty >= 0, f"off_table_penalty must be >= 0, got {self.off_table_penalty}")
+    _check(self.ray_count == 0 or (self.ray_count >= 3 and self.task == "declutter"),
+           f"ray_count must be 0 or >= 3 ray rows (task declutter), got {self.ray_count} (task {self.task!r})")
     _check(self.impl != "warp" or warp_installed(),
            "impl 'warp' needs warp-lang: pip install 'mjx-declutter[warp]' (or use --impl jax)")
     for name in ("nconmax", "njmax"):

@@ -19,7 +19,7 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):  # MJX prints "Failed to import warp" when warp-lang is absent
   from mujoco import mjx
 
-from mjx_declutter import config, scene
+from mjx_declutter import config, raycount, scene
 from mjx_declutter.config import EnvConfig
 
 # Reward scales per thesis Table 7.1 over the raw terms of `DeclutterEnv._reward_terms`.
@@ -91,6 +91,7 @@ class DeclutterEnv:
     self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in scene.ARM_JOINTS], np.int32)
     self._finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
     self._finger_qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
+    self._rays = raycount.RayCounter(m, self._obj_geom, cfg.ray_count) if cfg.ray_count else None
     self._shape = np.array([["box", "sphere", "capsule"].index(s.shape) for s in self.slots], np.int32)
     self._grid, self._cell = scene.grid(cfg)
     self._layout_ids()
@@ -345,7 +346,8 @@ class DeclutterEnv:
       qpos = qpos.at[adr + jnp.arange(3)].set(pos).at[adr + 3 + jnp.arange(4)].set(quat)
     data = data.replace(qpos=qpos.astype(ftype), mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu, ftype))
     # Kinematics is all the observation needs; mjx.step runs the full forward pass before integrating.
-    data = self._kinematics(self._model(scene_params), data)
+    model = self._model(scene_params)
+    data = self._kinematics(model, data)
     zero = jnp.zeros(())
     info = {
         "rng": k_rng, "t": jnp.zeros((), jnp.int32), "goal": goal, "scene": scene_params,
@@ -354,6 +356,8 @@ class DeclutterEnv:
         "contours_start": zero, "contours_max": zero, "contours_measured": jnp.zeros((), bool),
         "parked": jnp.zeros(self.n_objects, bool), "off_table": zero,
     }
+    if self._rays is not None:  # the starting count of the episode
+      info = _with_count(info, self._rays(model, data))
     obs = self._obs(data, info)
     metrics = {"blowup": zero, "off_table": zero, "overflow": zero, "is_success": zero, "reward": zero,
                **{f"reward/{k}": zero for k in self.reward_terms}}
@@ -394,6 +398,8 @@ class DeclutterEnv:
     truncated = t >= cfg.episode_length
     info = {**state.info, "t": t, "blowup": blowup, "overflow": overflow, "truncated": truncated,
             "prev_grip": grip, "parked": parked, "off_table": off_table}
+    if self._rays is not None:  # poses one substep behind qpos, as mjx.step leaves them (parked ones current)
+      info = _with_count(info, self._rays(model, data))
     obs = self._obs(data, info)
     reward, terms = self._reward_and_terms(obs["achieved_goal"], obs["desired_goal"], info)
     success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
@@ -546,15 +552,7 @@ class DeclutterEnv:
     The first measurement after reset sets current, previous, starting and max to `counts`; later ones
     shift current into previous and raise max. The observation is refreshed; the reward is not.
     """
-    info = state.info
-    c = jnp.asarray(counts, jnp.float32).reshape(())
-    measured = info["contours_measured"]
-    info = {**info,
-            "contours": c,
-            "contours_prev": jnp.where(measured, info["contours"], c),
-            "contours_start": jnp.where(measured, info["contours_start"], c),
-            "contours_max": jnp.where(measured, jnp.maximum(info["contours_max"], c), c),
-            "contours_measured": jnp.ones((), bool)}
+    info = _with_count(state.info, counts)
     return state.replace(info=info, obs=self._obs(state.data, info))
 
   # ---------------------------------------------------------------- host helpers
@@ -640,6 +638,19 @@ class AutoReset:
 
 
 # -------------------------------------------------------------------- backends
+def _with_count(info: Dict[str, Any], counts) -> Dict[str, Any]:
+  """info with a new contour count: the first after reset sets current, previous, starting and max; later
+  ones shift current into previous and raise max (DeclutterEnv.set_contours)."""
+  c = jnp.asarray(counts, jnp.float32).reshape(())
+  measured = info["contours_measured"]
+  return {**info,
+          "contours": c,
+          "contours_prev": jnp.where(measured, info["contours"], c),
+          "contours_start": jnp.where(measured, info["contours_start"], c),
+          "contours_max": jnp.where(measured, jnp.maximum(info["contours_max"], c), c),
+          "contours_measured": jnp.ones((), bool)}
+
+
 def resolve_impl(impl: str) -> str:
   """Host: "jax" or "warp" for cfg.impl; "auto" is warp when it is installed and device 0 is a CUDA GPU.
   (EnvConfig.validate already refused "warp" without warp-lang, in one line.)"""

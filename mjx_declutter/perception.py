@@ -197,6 +197,11 @@ class PerceptionLoop:
         tc, policy = train_cfg, self.policy
         n, horizon = train_cfg.num_envs, env.episode_length
         self.n, self.horizon = n, horizon
+        # EnvConfig.ray_count: the env counts at reset and every step itself, and the loop only observes.
+        self.env_counts = getattr(env.cfg, "ray_count", 0) > 0
+        if self.env_counts and cfg.count_source != "contours":
+            raise ValueError(f"count_source {cfg.count_source!r} and ray_count {env.cfg.ray_count} both set the "
+                             "count the reward reads; pick one")
         keys = getattr(env, "reward_info_keys", None)
         self._reward_info = (lambda info: dict(info)) if keys is None else (lambda info: {k: info[k] for k in keys})
 
@@ -258,7 +263,8 @@ class PerceptionLoop:
         states = self._reset(jax.random.split(k_reset, self.n))
         start = self.perception.measure(states)
         src = self.cfg.count_source  # what set_contours writes; the logged contour stats stay the HED counts
-        states = self._set(states, jnp.asarray(start.source(src)))
+        if not self.env_counts:
+            states = self._set(states, jnp.asarray(start.source(src)))
         noise = self._noise(ts, k_noise, self.n)
         obs, us, infos = [states.obs], [], []
         end = start
@@ -266,7 +272,8 @@ class PerceptionLoop:
             states, u = step(ts, states, noise, k, jnp.asarray(explore))
             if self.cfg.measure == "step" or t == self.horizon - 1:
                 end = self.perception.measure(states)
-                states = self._set(states, jnp.asarray(end.source(src)))
+                if not self.env_counts:
+                    states = self._set(states, jnp.asarray(end.source(src)))
             obs.append(states.obs)
             us.append(u)
             no_blowup = jnp.zeros(self.n, bool)
