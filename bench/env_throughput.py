@@ -9,6 +9,7 @@ num_envs, beside every backend.
 
   python bench/env_throughput.py --impl jax warp --out /tmp/env_throughput.json
   python bench/env_throughput.py --presets single --num-envs 1 4 --steps 5      # a CPU smoke run
+  python bench/env_throughput.py --presets multi --ray-count 0 60 --no-c          # the ray-cast count's cost
 """
 import argparse
 import dataclasses
@@ -34,6 +35,8 @@ def _args():
   p.add_argument("--steps", type=int, default=50, help="control steps per timed call (one episode)")
   p.add_argument("--repeats", type=int, default=3, help="timed calls per point; the best is reported")
   p.add_argument("--impl", nargs="+", default=["jax"], choices=config.IMPLS, help="MJX backends to measure")
+  p.add_argument("--ray-count", nargs="+", type=int, default=[0],
+                 help="EnvConfig.ray_count values to measure (0: off; >0: a ray-cast count every step)")
   p.add_argument("--no-c", action="store_true", help="skip the MuJoCo C peer")
   p.add_argument("--c-threads", type=int, default=os.cpu_count(), help="threads for mujoco.rollout")
   p.add_argument("--out", default="env_throughput.json", help="JSON output path")
@@ -100,26 +103,26 @@ def main():
   rows = []
   print(f"device {meta['device']} ({meta['platform']}), {meta['cpu_count']} CPUs, "
         f"C peer on {args.c_threads} threads")
-  header = (f"{'preset':<8}{'envs':>6}{'impl':>5}{'substeps':>9}{'MJX env st/s':>14}{'MJX phys st/s':>15}"
+  header = (f"{'preset':<8}{'envs':>6}{'impl':>5}{'rays':>5}{'substeps':>9}{'MJX env st/s':>14}{'MJX phys st/s':>15}"
             f"{'C env st/s':>12}{'C phys st/s':>13}{'MJX/C':>7}{'overflow':>9}{'blowup':>7}")
   print(header)
   for name in args.presets:
     for n in args.num_envs:
       c_row = {}
-      for impl in args.impl:
-        env = DeclutterEnv(config.preset(name, impl=impl), num_envs=n)  # Warp sizes its contact buffer for n
+      for impl, rays in [(i, r) for i in args.impl for r in args.ray_count]:
+        env = DeclutterEnv(config.preset(name, impl=impl, ray_count=rays), num_envs=n)  # Warp: buffer for n
         sub = env.cfg.substeps
         t_mjx, overflow, blowup = bench_mjx(env, n, args.steps, args.repeats)
         if not args.no_c and not c_row:
           t_c = bench_c(env, n, args.steps, args.repeats, args.c_threads)
           c_row = dict(c_env_steps_per_s=n * args.steps / t_c, c_physics_steps_per_s=n * args.steps * sub / t_c)
-        row = {"preset": name, "num_envs": n, "impl": env.impl, "substeps": sub, "timestep": env.cfg.timestep,
+        row = {"preset": name, "num_envs": n, "impl": env.impl, "ray_count": rays, "substeps": sub, "timestep": env.cfg.timestep,
                "nconmax": env.nconmax, "njmax": env.njmax, "overflow_envs": overflow, "blowup_envs": blowup,
                "mjx_env_steps_per_s": n * args.steps / t_mjx,
                "mjx_physics_steps_per_s": n * args.steps * sub / t_mjx, **c_row}
         rows.append(row)
         c_env, c_phys = row.get("c_env_steps_per_s", np.nan), row.get("c_physics_steps_per_s", np.nan)
-        print(f"{name:<8}{n:>6}{env.impl:>5}{sub:>9}{row['mjx_env_steps_per_s']:>14.0f}"
+        print(f"{name:<8}{n:>6}{env.impl:>5}{rays:>5}{sub:>9}{row['mjx_env_steps_per_s']:>14.0f}"
               f"{row['mjx_physics_steps_per_s']:>15.0f}{c_env:>12.0f}{c_phys:>13.0f}"
               f"{row['mjx_env_steps_per_s'] / c_env:>7.2f}{overflow:>9}{blowup:>7}", flush=True)
         with open(args.out, "w") as f:  # after every row, so a cut-off run keeps what it measured

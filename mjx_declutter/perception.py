@@ -76,6 +76,15 @@ class PerceptionConfig:
                                       mode=self.contour_mode)
 
 
+def check_count_source(env_cfg, cfg: PerceptionConfig) -> bool:
+    """Whether the env writes its own count (EnvConfig.ray_count); ValueError if the loop would write one too."""
+    env_counts = getattr(env_cfg, "ray_count", 0) > 0
+    if env_counts and cfg.count_source != "contours":
+        raise ValueError(f"count_source {cfg.count_source!r} and ray_count {env_cfg.ray_count} both set the "
+                         "count the reward reads; pick one")
+    return env_counts
+
+
 class Measurement(NamedTuple):
     counts: np.ndarray   # (N,) int32 HED contour counts
     visible: np.ndarray  # (N,) ground-truth visible objects (segmentation render)
@@ -192,16 +201,13 @@ class PerceptionLoop:
     def __init__(self, env, train_cfg, cfg: PerceptionConfig = PerceptionConfig(), params=None,
                  perception: Perception | None = None, layout: replay.Layout | None = None):
         self.env, self.train_cfg, self.cfg = env, train_cfg, cfg.validate()
+        # EnvConfig.ray_count: the env counts at reset and every step itself, and the loop only observes.
+        self.env_counts = check_count_source(env.cfg, cfg)
         self.perception = perception or Perception(env, cfg, params)
         self.policy = make_policy(env, train_cfg)
         tc, policy = train_cfg, self.policy
         n, horizon = train_cfg.num_envs, env.episode_length
         self.n, self.horizon = n, horizon
-        # EnvConfig.ray_count: the env counts at reset and every step itself, and the loop only observes.
-        self.env_counts = getattr(env.cfg, "ray_count", 0) > 0
-        if self.env_counts and cfg.count_source != "contours":
-            raise ValueError(f"count_source {cfg.count_source!r} and ray_count {env.cfg.ray_count} both set the "
-                             "count the reward reads; pick one")
         keys = getattr(env, "reward_info_keys", None)
         self._reward_info = (lambda info: dict(info)) if keys is None else (lambda info: {k: info[k] for k in keys})
 

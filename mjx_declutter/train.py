@@ -32,7 +32,7 @@ import numpy as np
 from mjx_declutter import cli, config, sharding
 from mjx_declutter.config import EnvConfig
 from mjx_declutter.ddpg_her import TrainConfig, TrainingState, make_train
-from mjx_declutter.perception import PerceptionConfig
+from mjx_declutter.perception import PerceptionConfig, check_count_source
 
 PROG = "mjx_declutter.train"
 DEFAULT_PRESET = "single"  # the preset (task declutter) trained when neither --preset nor --task is given
@@ -392,6 +392,8 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         else:
             perception_cfg = perception_config(flags)
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
+        if env_cfg.task == "declutter":
+            check_count_source(env_cfg, perception_cfg)
         if env_cfg.task == "declutter" and perception_cfg.perceive and perception_cfg.renderer == "mjx":
             from mjx_declutter import env as env_lib, render  # the env's backend, before anything is built
             render.check_mjx_renderer(env_lib.resolve_impl(env_cfg.impl))

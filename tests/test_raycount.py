@@ -99,3 +99,10 @@ def test_bad_ray_count_is_one_line():
     dataclasses.replace(config.preset("push"), ray_count=30).validate()
   with pytest.raises(ValueError, match="fixed to the world body|no camera"):
     raycount.camera_rays(DeclutterEnv(config.preset("reach")).mj_model, 4, 4, camera="nope")
+
+
+def test_ray_count_and_the_visible_oracle_are_exclusive(env):
+  from mjx_declutter import ddpg_her, perception
+  with pytest.raises(ValueError, match="pick one"):
+    perception.PerceptionLoop(env, ddpg_her.TrainConfig(num_envs=2),
+                              perception.PerceptionConfig(count_source="visible"))
