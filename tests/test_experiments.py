@@ -177,3 +177,25 @@ def test_exp6_every_clutter_level_builds_its_scene():
         cfg = exp6_static_counting.clutter(n)
         assert cfg.n_objects == n and cfg.n_stacks == n // 4
         DeclutterEnv(cfg)
+
+
+def test_exp5_static_quick_measures_the_same_episodes_at_each_scale(tmp_path):
+    out = str(tmp_path / "exp5s")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "exp5_hed_scales.py"), "--static", "--quick",
+                        "--out", out], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = _rows(os.path.join(out, "exp5_static.csv"))
+    scales = _rows(os.path.join(out, "exp5_static_scales.csv"))
+    assert [s["scale"] for s in scales] == ["60x80", "72x96"] and len(rows) == 2 * 3
+    for s in scales:  # the table is the mean of the rows of its scale
+        rs = [x for x in rows if x["scale"] == s["scale"]]
+        gain = sum(int(x["contours_end"]) - int(x["contours_start"]) for x in rs) / len(rs)
+        assert float(s["contour_gain"]) == pytest.approx(gain)
+        assert float(s["hed_ms_per_image"]) > 0 and float(s["render_ms_per_image"]) > 0
+    # The same episodes at both scales: the ground-truth visibility (area-scaled threshold) hardly depends on size.
+    vis = {s["scale"]: [int(x["visible_end"]) for x in rows if x["scale"] == s["scale"]] for s in scales}
+    assert sum(abs(a - b) for a, b in zip(vis["60x80"], vis["72x96"])) <= 1
+    assert min(vis["60x80"]) > 0
+    with open(os.path.join(out, "card.json")) as f:
+        card = json.load(f)
+    assert card["static"] is True and card["scenes"] == 3 and os.path.getsize(os.path.join(out, "exp5_static.png")) > 10_000
