@@ -60,7 +60,7 @@ def per_scale(args, rows):
     plt.close(fig)
 
 
-STATIC_SCENES, QUICK_STATIC_SCENES = 24, 3
+STATIC_SCENES, QUICK_STATIC_SCENES = 16, 3
 
 
 def static(argv):
