@@ -201,9 +201,13 @@ def report(out, results, a, n, size, env):
                 paired[f"trained - {k}"] = bootstrap_ci(rev["trained"] - rev[k])
     verdict = None
     if {"trained", "random", "sweep"} <= set(rev):
-        t, r, s = rev["trained"].mean(), rev["random"].mean(), rev["sweep"].mean()
-        verdict = {"trained_over_random": float(t / r) if r > 0 else None, "aim_2x_random": bool(t >= 2 * r and t > 0),
-                   "aim_beats_sweep": bool(t > s)}
+        # Met only where the paired 95% CI lies above 0: a ratio of two means near 0 says nothing by itself.
+        r = rev["random"].mean()
+        over_2x = bootstrap_ci(rev["trained"] - 2 * rev["random"])
+        over_sweep = paired["trained - sweep"]
+        verdict = {"trained_over_random": float(rev["trained"].mean() / r) if r > 0 else None,
+                   "trained_minus_2x_random": over_2x, "aim_2x_random": bool(over_2x[1] > 0),
+                   "aim_beats_sweep": bool(over_sweep[1] > 0)}
     lines = [f"# Objects revealed: {n} held-out `{a.preset}` scenes, {env.episode_length} steps, "
              f"{size[0]}x{size[1]}", "",
              "Revealed = ground-truth visible objects (segmentation) at episode end minus at start; "
@@ -220,8 +224,11 @@ def report(out, results, a, n, size, env):
         lines += ["", "| paired difference (same scenes) | revealed |", "|---|---|"]
         lines += [f"| {k} | {fmt(c)} |" for k, c in paired.items()]
     if verdict:
-        lines += ["", f"Aim: trained >= 2x random: **{verdict['aim_2x_random']}** "
-                      f"(ratio {verdict['trained_over_random']}); beats the sweep: **{verdict['aim_beats_sweep']}**."]
+        met = lambda ok: "met" if ok else "missed"
+        lines += ["", "Aim, met where the paired 95% CI lies above 0: trained >= 2x random, "
+                      f"trained - 2 x random {fmt(verdict['trained_minus_2x_random'])}: "
+                      f"**{met(verdict['aim_2x_random'])}**; beats the sweep, trained - sweep "
+                      f"{fmt(over_sweep)}: **{met(verdict['aim_beats_sweep'])}**."]
     card = {**common.card(), "quick": a.quick, **scenes_card(n, a.preset, env, size), "checkpoint": a.checkpoint,
             "baselines_from": a.baselines,
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}

@@ -199,3 +199,30 @@ def test_exp5_static_quick_measures_the_same_episodes_at_each_scale(tmp_path):
     with open(os.path.join(out, "card.json")) as f:
         card = json.load(f)
     assert card["static"] is True and card["scenes"] == 3 and os.path.getsize(os.path.join(out, "exp5_static.png")) > 10_000
+
+
+def test_objects_revealed_aim_needs_the_paired_ci_above_zero(tmp_path):
+    """A hand-built case: 2.5x random by the means, but 3 more objects in 40 scenes is within the noise, so the
+    aim is missed; 30 in 40 meets it. Beating the sweep needs its paired CI above 0 as well."""
+    import argparse
+    import numpy as np
+    from mjx_declutter import config
+    from mjx_declutter.env import DeclutterEnv
+    env = DeclutterEnv(config.preset("single"))
+    a = argparse.Namespace(preset="single", quick=True, checkpoint=None, baselines=None)
+
+    def verdict(trained, random, sweep, name):
+        res = {}
+        for k, rev in (("trained", trained), ("random", random), ("sweep", sweep)):
+            z = np.zeros(len(rev), int)
+            res[k] = {"visible_start": z + 3, "visible_end": 3 + np.asarray(rev), "contours_start": z,
+                      "contours_end": z, "blowup": z.astype(bool), "off_table": z}
+        objects_revealed.report(str(tmp_path / name), res, a, len(trained), (60, 80), env)
+        with open(tmp_path / name / "card.json") as f:
+            return json.load(f)["verdict"]
+
+    near = verdict([1] * 5 + [0] * 35, [1] * 2 + [0] * 38, [1] * 4 + [0] * 36, "near")
+    assert near["trained_over_random"] == pytest.approx(2.5) and not near["aim_2x_random"]
+    assert not near["aim_beats_sweep"]  # ahead of the sweep by one scene in 40: a CI from 0
+    clear = verdict([1] * 30 + [0] * 10, [1] * 2 + [0] * 38, [1] * 10 + [0] * 30, "clear")
+    assert clear["aim_2x_random"] and clear["aim_beats_sweep"]
