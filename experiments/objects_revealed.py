@@ -11,7 +11,8 @@ differences against the trained policy, and a plot.
     python experiments/objects_revealed.py --checkpoint runs/declutter-multi-seed0   # 128 scenes x 50 steps
                                                                       # -> docs/results/objects_revealed
 
-Without --checkpoint only the three baselines run. The aim (issue 5): trained >= 2x random, and > sweep.
+Without --checkpoint only the three baselines run. The aim (issue 5): trained >= 2x random, and > sweep; each
+part counts as met only where its paired 95% CI (trained - 2 x random, trained - sweep) lies above 0.
 --baselines DIR reuses the random/sweep/noop rows of an earlier run's folder instead of playing them again; that
 run must have played the same scenes (scenes, preset, episode length, render size and registered objects).
 """
