@@ -13,6 +13,8 @@ NOT a library module: the scripts import it from this folder. Every script takes
                       batch leaves a GPU idle much of the time), each with XLA_PYTHON_CLIENT_MEM_FRACTION
                       min(0.75, 0.9 / N) unless set, and its output in <out>/runs/<label>-seed<seed>/train.log
     -- FLAGS          anything after -- goes to every `python -m mjx_declutter.train` run
+
+The scripts that train nothing (exp6, exp5 --static) take only --quick, --out and --only.
 """
 from __future__ import annotations
 
@@ -52,19 +54,24 @@ class Args:
     jobs: int
 
 
-def parse(name: str, doc: str, labels: Sequence[str], argv=None) -> Args:
+def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool = True) -> Args:
+    """The flags above; ``training=False`` (a script that trains nothing) has no --seeds, --jobs or ``--``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = []
+    prog = f"experiments/{name}.py"
     if "--" in argv:
         i = argv.index("--")
         argv, extra = argv[:i], argv[i + 1:]
-    prog = f"experiments/{name}.py"
+        if not training:
+            cli.fail(prog, "trains nothing, so it takes no train flags after --")
     p = cli.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
     p.add_argument("--out", default=None, help=f"output folder (default docs/results/{name})")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per variant (default 3, quick 1)")
     p.add_argument("--only", nargs="+", default=(), choices=list(labels), help="run only these variants")
-    p.add_argument("--jobs", type=int, default=1, help="trainings at once, as subprocesses (default 1: in-process)")
+    if training:
+        p.add_argument("--seeds", type=int, default=None, help="seeds per variant (default 3, quick 1)")
+        p.add_argument("--jobs", type=int, default=1, help="trainings at once, as subprocesses (default 1: in-process)")
+    p.set_defaults(seeds=None, jobs=1)
     a = p.parse_args(argv)
     seeds = a.seeds if a.seeds is not None else (1 if a.quick else 3)
     if seeds < 1:

@@ -65,7 +65,8 @@ STATIC_SCENES, QUICK_STATIC_SCENES = 16, 3
 
 def static(argv):
     """The --static experiment; returns the per-scale table."""
-    args = common.parse("exp5_hed_scales", __doc__, [f"{h}x{w}" for h, w in SIZES + QUICK_SIZES], argv)
+    args = common.parse("exp5_hed_scales", __doc__, [f"{h}x{w}" for h, w in SIZES + QUICK_SIZES], argv,
+                          training=False)
     import jax
     import numpy as np
     from mjx_declutter import cli, config, hed_flax, play

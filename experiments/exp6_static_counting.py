@@ -33,7 +33,8 @@ def clutter(n: int):
 
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = common.parse("exp6_static_counting", __doc__, [str(n) for n in LEVELS + QUICK_LEVELS], argv)
+    args = common.parse("exp6_static_counting", __doc__, [str(n) for n in LEVELS + QUICK_LEVELS], argv,
+                        training=False)
     import jax
     import numpy as np
     from mjx_declutter import contours, hed_flax

@@ -226,3 +226,14 @@ def test_objects_revealed_aim_needs_the_paired_ci_above_zero(tmp_path):
     assert not near["aim_beats_sweep"]  # ahead of the sweep by one scene in 40: a CI from 0
     clear = verdict([1] * 30 + [0] * 10, [1] * 2 + [0] * 38, [1] * 10 + [0] * 30, "clear")
     assert clear["aim_2x_random"] and clear["aim_beats_sweep"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["exp6_static_counting.py", "--jobs", "2"], "unrecognized arguments: --jobs 2"),
+    (["exp6_static_counting.py", "--", "--epochs", "2"], "trains nothing"),
+    (["exp5_hed_scales.py", "--static", "--seeds", "2"], "unrecognized arguments: --seeds 2"),
+])
+def test_scripts_that_train_nothing_refuse_train_flags(argv, message):
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", argv[0]), *argv[1:]], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
