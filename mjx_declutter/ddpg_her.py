@@ -62,6 +62,8 @@ class TrainConfig:
     norm_eps: float = 0.01  # minimum std of the obs/goal normaliser
     norm_clip: float = 5.0  # normalised inputs are clipped to ±norm_clip
     clip_obs: float = 200.0  # raw obs and goals are clipped to ±clip_obs before normalising
+    bc_weight: float = 0.0  # > 0: the actor also clones the stored demonstrations (--demo-episodes) where the critic
+    # rates the demo action above its own, bc_weight × |π(s) − a_demo|² (Q-filter, Nair et al. 2018); 0: off
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError with a one-line message for values the learner cannot use."""
@@ -70,7 +72,7 @@ class TrainConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("replay_k", "action_l2", "noise_eps", "seed", "target_every"):
+        for name in ("replay_k", "action_l2", "noise_eps", "seed", "target_every", "bc_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.polyak < 1.0:
@@ -120,12 +122,14 @@ def _wmean(x: jax.Array, w: jax.Array) -> jax.Array:
 
 
 def make_losses(pi: Callable, q: Callable, gamma: float, clip_range: tuple[float, float],
-                action_l2: float, max_u: float):
+                action_l2: float, max_u: float, bc_weight: float = 0.0):
     """DDPG losses (Lillicrap et al. 2016, eqs. 4–6; thesis Algorithm 1, steps 5–7) over weighted batches.
 
     ``pi(params, noise, og)`` and ``q(params, noise, og, u)`` apply the networks; a batch holds ``og``,
     ``og2`` (normalised obs ‖ goal at t and t+1), ``u``, ``r`` and the weights ``w``; ``noise`` holds the
-    ε of each network for this update.
+    ε of each network for this update. With ``bc_weight`` > 0 the batch also holds ``demo`` (1 for a transition
+    of a stored demonstration), and the actor loss adds Nair et al.'s (2018) Q-filtered cloning term:
+    bc_weight × the mean, over the demo transitions where Q(s, a_demo) > Q(s, π(s)), of |π(s) − a_demo|².
     """
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, noise):
         u2 = pi(target_actor_params, noise["target_actor"], batch["og2"])
@@ -139,7 +143,14 @@ def make_losses(pi: Callable, q: Callable, gamma: float, clip_range: tuple[float
         u = pi(actor_params, noise["actor"], batch["og"])
         q_pi = q(critic_params, noise["critic"], batch["og"], u)
         penalty = jnp.mean((u / max_u) ** 2, axis=-1)  # action L2 penalty of the HER reference
-        return -_wmean(q_pi, batch["w"]) + action_l2 * _wmean(penalty, batch["w"]), {}
+        loss = -_wmean(q_pi, batch["w"]) + action_l2 * _wmean(penalty, batch["w"])
+        if not bc_weight:
+            return loss, {}
+        q_demo = q(critic_params, noise["critic"], batch["og"], batch["u"])
+        keep = jax.lax.stop_gradient(batch["w"] * batch["demo"] * (q_demo > q_pi))  # the Q-filter
+        bc = _wmean(jnp.sum((u - batch["u"]) ** 2, axis=-1), keep)
+        return loss + bc_weight * bc, {"bc_loss": bc, "bc_share": jnp.sum(keep) / jnp.maximum(jnp.sum(
+            batch["w"] * batch["demo"]), 1.0)}
 
     return critic_loss, actor_loss
 
@@ -204,7 +215,10 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
     def reward_info(info):
         """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER."""
         keys = getattr(env, "reward_info_keys", None)
-        return dict(info) if keys is None else {k: info[k] for k in keys}
+        out = dict(info) if keys is None else {k: info[k] for k in keys}
+        if cfg.bc_weight > 0:  # the learner's own transitions; the perception loop's demos store 1
+            out["demo"] = jnp.zeros(jnp.shape(info["blowup"]), jnp.float32)
+        return out
 
     def pi(params, noise, og):
         return actor.apply({"params": params, "noise": noise}, og)
@@ -213,7 +227,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         return critic.apply({"params": params, "noise": noise}, og, u)
 
     critic_loss, actor_loss = make_losses(pi, q, gamma, target_clip_range(cfg, env, gamma),
-                                          cfg.action_l2, cfg.max_u)
+                                          cfg.action_l2, cfg.max_u, cfg.bc_weight)
 
     def draw(noise0, key, kind):
         return noisy.resample(noise0, key, kind) if kind else noise0
@@ -286,12 +300,12 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward, layout)
         tr = split(tr)  # data parallel: each device takes batch_size / D rows; the loss means sum over devices
         batch = {"og": normalise(ts, tr.o, tr.g), "og2": normalise(ts, tr.o2, tr.g), "u": tr.u,
-                 "r": tr.r, "w": tr.w}
+                 "r": tr.r, "w": tr.w, "demo": tr.demo}
         noise_key, k = jax.random.split(ts.noise_key)
         noise = update_noise(k)
         (c_loss, aux), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(
             ts.critic_params, ts.target_actor_params, ts.target_critic_params, batch, noise)
-        (a_loss, _), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(
+        (a_loss, a_aux), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(
             ts.actor_params, ts.critic_params, batch, noise)
         c_upd, c_opt_state = critic_opt.update(c_grad, ts.critic_opt_state)
         a_upd, a_opt_state = actor_opt.update(a_grad, ts.actor_opt_state)
@@ -299,7 +313,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
                         actor_params=optax.apply_updates(ts.actor_params, a_upd),
                         critic_opt_state=c_opt_state, actor_opt_state=a_opt_state,
                         replay=buf, noise_key=noise_key, updates=ts.updates + 1)
-        return ts, {"critic_loss": c_loss, "actor_loss": a_loss, **aux}
+        return ts, {"critic_loss": c_loss, "actor_loss": a_loss, **aux, **a_aux}
 
     def update_step(ts, i):
         ts, losses = sgd_step(ts)

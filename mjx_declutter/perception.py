@@ -283,7 +283,8 @@ class PerceptionLoop:
             obs.append(states.obs)
             us.append(u)
             no_blowup = jnp.zeros(self.n, bool)
-            infos.append({**self._reward_info(states.info), "blowup": states.info.get("blowup", no_blowup)})
+            flag = {"demo": jnp.full(self.n, float(demo))} if self.train_cfg.bc_weight > 0 else {}  # ddpg_her
+            infos.append({**self._reward_info(states.info), **flag, "blowup": states.info.get("blowup", no_blowup)})
         stack = lambda xs, axis=1: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)
         o, info = stack(obs), stack(infos)
         episodes = replay.Episodes(obs=o["observation"], ag=o["achieved_goal"], g=o["desired_goal"][:, :-1],

@@ -108,6 +108,7 @@ class Transitions:
     r: jax.Array
     w: jax.Array         # 1 for a sampled valid transition, 0 if the buffer held none
     relabelled: jax.Array
+    demo: jax.Array      # 1 for a transition of a stored demonstration (info["demo"]), else 0
 
 
 def init(capacity: int, example: Episodes, key: jax.Array) -> ReplayState:
@@ -217,8 +218,10 @@ def transitions_at(episodes: Episodes, ep: jax.Array, t: jax.Array, g: jax.Array
     """Gather transitions (ep, t) with goal g; the reward is recomputed as r(ag_{t+1}, g, info_t)."""
     ag2 = episodes.ag[ep, t + 1]
     info = jax.tree.map(lambda x: x[ep, t], episodes.info)
+    demo = info["demo"] if isinstance(info, dict) and "demo" in info else jnp.zeros(t.shape)
     return dict(o=episodes.obs[ep, t], o2=episodes.obs[ep, t + 1], ag=episodes.ag[ep, t], ag2=ag2,
-                g=g, u=episodes.u[ep, t], r=reward_fn(ag2, g, info).astype(jnp.float32))
+                g=g, u=episodes.u[ep, t], r=reward_fn(ag2, g, info).astype(jnp.float32),
+                demo=jnp.asarray(demo, jnp.float32))
 
 
 def sample(state: ReplayState, batch_size: int, strategy: Strategy, replay_k: float,

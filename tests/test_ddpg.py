@@ -293,3 +293,25 @@ def test_config_validation():
     with pytest.raises(ValueError, match="noisy_critic"):
         TrainConfig(noisy_critic=True).validate()
     assert ddpg_her.TrainConfig().validate().gamma is None
+
+
+def test_bc_loss_clones_only_the_demo_actions_the_critic_prefers():
+    """A hand-worked Q-filter (Nair et al. 2018): pi(s) = a for every state, Q(s, u) = -(u - c)^2 with c in og[1].
+
+    Row 0 is a demo whose action hits c (Q 0 > Q(pi) -1): cloned. Row 1 is a demo rated equal to pi (-0.25 both):
+    not cloned. Row 2 is the learner's own transition: never cloned. So bc = (1 - 2)^2 over one row."""
+    pi = lambda params, noise, og: params["a"] * og[..., :1]
+    q = lambda params, noise, og, u: -jnp.sum((u - og[..., 1:2]) ** 2, axis=-1)
+    batch = {"og": jnp.array([[1.0, 2.0], [1.0, 0.5], [1.0, 3.0]]), "u": jnp.array([[2.0], [0.0], [1.5]]),
+             "w": jnp.ones(3), "demo": jnp.array([1.0, 1.0, 0.0])}
+    noise = {"actor": None, "critic": None}
+    params = {"a": jnp.array(1.0)}
+    _, plain = make_losses(pi, q, 0.9, (-10.0, 0.0), action_l2=0.0, max_u=1.0)
+    _, cloned = make_losses(pi, q, 0.9, (-10.0, 0.0), action_l2=0.0, max_u=1.0, bc_weight=2.0)
+    loss0, aux0 = plain(params, None, batch, noise)
+    assert float(loss0) == pytest.approx(1.75) and aux0 == {}  # -mean(-1, -0.25, -4)
+    (loss, aux), grad = jax.value_and_grad(cloned, has_aux=True)(params, None, batch, noise)
+    assert float(loss) == pytest.approx(1.75 + 2.0 * 1.0)
+    assert float(aux["bc_loss"]) == pytest.approx(1.0) and float(aux["bc_share"]) == pytest.approx(0.5)
+    # d/da: the DDPG term mean(2(a - c)) = -5/3, the cloning term 2 x 2(a - 2) = -4; the filter has no gradient
+    assert float(grad["a"]) == pytest.approx(-5.0 / 3.0 - 4.0)

@@ -297,3 +297,20 @@ def test_train_runs_the_loop_by_default(tmp_path):
     assert last["env_steps"] == 2 * (N * T + N * T)
     env_cfg, _ = train.saved_configs(logdir)
     assert env_cfg.task == "declutter" and env_cfg.preset == "single"
+
+
+def test_bc_weight_flags_the_demos_and_clones_them(env, perception):
+    """--bc-weight: the demo episodes go into the buffer flagged 1 and the learner's 0, and an update pays the
+    Q-filtered cloning term on what it samples."""
+    tcfg = dataclasses.replace(TCFG, bc_weight=1.0)
+    trainer = make_train(env, tcfg)
+    ts = trainer.init(jax.random.PRNGKey(0))
+    loop = PerceptionLoop(env, tcfg, PerceptionConfig(render_height=H, render_width=W, demo_episodes=1),
+                          perception=perception)
+    ts, _ = loop(env, ts)
+    learner, demo = _stored(ts, 0), _stored(ts, N)
+    assert (learner.info["demo"] == 0).all() and (demo.info["demo"] == 1).all()
+    ts, m = jax.jit(trainer.update)(ts)
+    share, bc = float(m["bc_share"]), float(m["bc_loss"])
+    assert 0.0 <= share <= 1.0 and np.isfinite(bc) and bc >= 0.0
+    assert (bc > 0) == (share > 0)  # a kept demo action differs from the actor's, which starts near 0
