@@ -249,6 +249,7 @@ def resume_configs(flags: dict, logdir: str) -> tuple[EnvConfig, TrainConfig, Pe
 
 # ------------------------------------------------------------------ the loop
 LOSSES = ("q_mean", "target_mean", "actor_loss", "critic_loss")
+BC_LOSSES = ("bc_loss", "bc_share")  # with --bc-weight only
 
 
 def epoch_record(ts: TrainingState, metrics: dict, seconds: float, cfg: TrainConfig, horizon: int) -> dict:
@@ -260,7 +261,7 @@ def epoch_record(ts: TrainingState, metrics: dict, seconds: float, cfg: TrainCon
     steps = cfg.n_cycles * cfg.num_envs * horizon
     rec = {"epoch": int(sharding.fetch(ts.epoch)), "env_steps": int(sharding.fetch(ts.env_steps)),
            "success_rate": float(metrics["success_rate"]), "return": float(metrics["return"]),
-           **{k: float(metrics[k]) for k in LOSSES},
+           **{k: float(metrics[k]) for k in LOSSES + BC_LOSSES if k in metrics},
            "env_steps_per_s": steps / seconds, "updates_per_s": cfg.n_cycles * cfg.n_batches / seconds,
            "epoch_s": seconds}
     for k, v in metrics.items():
