@@ -103,8 +103,8 @@ def main():
   rows = []
   print(f"device {meta['device']} ({meta['platform']}), {meta['cpu_count']} CPUs, "
         f"C peer on {args.c_threads} threads")
-  header = (f"{'preset':<8}{'envs':>6}{'impl':>5}{'rays':>5}{'substeps':>9}{'MJX env st/s':>14}{'MJX phys st/s':>15}"
-            f"{'C env st/s':>12}{'C phys st/s':>13}{'MJX/C':>7}{'overflow':>9}{'blowup':>7}")
+  header = (f"{'preset':<8}{'envs':>6}{'impl':>5}{'rays':>5}{'substeps':>9}{'MJX env st/s':>14}"
+            f"{'MJX phys st/s':>15}{'C env st/s':>12}{'C phys st/s':>13}{'MJX/C':>7}{'overflow':>9}{'blowup':>7}")
   print(header)
   for name in args.presets:
     for n in args.num_envs:
@@ -116,8 +116,8 @@ def main():
         if not args.no_c and not c_row:
           t_c = bench_c(env, n, args.steps, args.repeats, args.c_threads)
           c_row = dict(c_env_steps_per_s=n * args.steps / t_c, c_physics_steps_per_s=n * args.steps * sub / t_c)
-        row = {"preset": name, "num_envs": n, "impl": env.impl, "ray_count": rays, "substeps": sub, "timestep": env.cfg.timestep,
-               "nconmax": env.nconmax, "njmax": env.njmax, "overflow_envs": overflow, "blowup_envs": blowup,
+        row = {"preset": name, "num_envs": n, "impl": env.impl, "ray_count": rays, "substeps": sub,
+               "timestep": env.cfg.timestep, "nconmax": env.nconmax, "njmax": env.njmax, "overflow_envs": overflow, "blowup_envs": blowup,
                "mjx_env_steps_per_s": n * args.steps / t_mjx,
                "mjx_physics_steps_per_s": n * args.steps * sub / t_mjx, **c_row}
         rows.append(row)

@@ -274,6 +274,8 @@ class PerceptionLoop:
         noise = self._noise(ts, k_noise, self.n)
         obs, us, infos = [states.obs], [], []
         end = start
+        no_blowup = jnp.zeros(self.n, bool)
+        flag = {"demo": jnp.full(self.n, float(demo))} if self.train_cfg.bc_weight > 0 else {}  # as ddpg_her stores
         for t, k in enumerate(jax.random.split(k_steps, self.horizon)):
             states, u = step(ts, states, noise, k, jnp.asarray(explore))
             if self.cfg.measure == "step" or t == self.horizon - 1:
@@ -282,8 +284,6 @@ class PerceptionLoop:
                     states = self._set(states, jnp.asarray(end.source(src)))
             obs.append(states.obs)
             us.append(u)
-            no_blowup = jnp.zeros(self.n, bool)
-            flag = {"demo": jnp.full(self.n, float(demo))} if self.train_cfg.bc_weight > 0 else {}  # ddpg_her
             infos.append({**self._reward_info(states.info), **flag, "blowup": states.info.get("blowup", no_blowup)})
         stack = lambda xs, axis=1: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)
         o, info = stack(obs), stack(infos)

@@ -22,7 +22,7 @@ from mujoco import mjx
 import jax
 import jax.numpy as jnp
 
-from mjx_declutter.render import _REF_AREA, ROBOT_GROUP, RenderConfig
+from mjx_declutter.render import _REF_AREA, ROBOT_GROUP, RenderConfig, pinhole
 
 
 def camera_rays(mj_model: mujoco.MjModel, rows: int, cols: int, camera: str = "scene_cam"):
@@ -32,10 +32,7 @@ def camera_rays(mj_model: mujoco.MjModel, rows: int, cols: int, camera: str = "s
     raise ValueError(f"scene has no camera named {camera!r}")
   if mj_model.cam_bodyid[cam] != 0 or mj_model.cam_mode[cam] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
     raise ValueError(f"camera {camera!r} must be fixed to the world body for constant rays")
-  d = mujoco.MjData(mj_model)
-  mujoco.mj_forward(mj_model, d)
-  pos, rot = d.cam_xpos[cam].copy(), d.cam_xmat[cam].reshape(3, 3)
-  f = 0.5 * rows / np.tan(np.radians(mj_model.cam_fovy[cam]) / 2)
+  pos, rot, f = pinhole(mj_model, cam, rows)
   v, u = np.meshgrid(np.arange(rows) + 0.5, np.arange(cols) + 0.5, indexing="ij")
   local = np.stack([u - cols / 2, rows / 2 - v, -np.full_like(u, f)], -1).reshape(-1, 3)  # x right, y up, -z
   world = local @ rot.T

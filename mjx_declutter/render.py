@@ -43,6 +43,15 @@ class RenderConfig:
             raise ValueError(f"render size must be at least 8x8, got {self.height}x{self.width}")
 
 
+def pinhole(model: mujoco.MjModel, camera: int, height: int):
+    """World position (3,), rotation (3, 3; columns: camera x right, y up, z back) and focal length in pixels of
+    an image `height` rows tall, for `camera` at the model's reference pose."""
+    d = mujoco.MjData(model)
+    mujoco.mj_forward(model, d)
+    f = 0.5 * height / np.tan(np.radians(model.cam_fovy[camera]) / 2)
+    return d.cam_xpos[camera].copy(), d.cam_xmat[camera].reshape(3, 3).copy(), f
+
+
 def batch_size(states) -> int:
     """Envs in a batch of states; 0 for one unbatched state."""
     return int(np.shape(states.done)[0]) if np.ndim(states.done) else 0
@@ -142,11 +151,8 @@ class BatchRenderer:
         region is the projection of the four table-top corners through the pinhole of `camera`.
         """
         from mjx_declutter import scene
-        d = mujoco.MjData(self.model)
-        mujoco.mj_forward(self.model, d)
-        pos, rot = d.cam_xpos[self.camera], d.cam_xmat[self.camera].reshape(3, 3)
         h, w = self.cfg.height, self.cfg.width
-        f = 0.5 * h / np.tan(np.radians(self.model.cam_fovy[self.camera]) / 2)
+        pos, rot, f = pinhole(self.model, self.camera, h)
         corners = []
         for sx, sy in ((-1, -1), (-1, 1), (1, 1), (1, -1)):
             world = np.array([scene.TABLE_POS[0] + sx * scene.TABLE_HALF[0],

@@ -19,9 +19,7 @@ for e in $EXPS; do
 done
 wait
 nvidia-smi --query-gpu=memory.used --format=csv,noheader >> $R/card.txt
-for e in $EXPS; do  # CSV, PNG, card and each run's log; the checkpoints stay behind
-  mkdir -p $R/$e && (cd $HOME/x/$e && find . -maxdepth 3 \( -name '*.csv' -o -name '*.png' -o -name '*.json' \
-    -o -name metrics.jsonl -o -name train.log \) -not -path '*/checkpoints/*' -print0 | tar --null -cf - -T - \
-    | tar -xf - -C $R/$e)
+for e in $EXPS; do  # CSV, PNG, card and each run's log, as one archive: the device tool drops folders this deep
+  (cd $HOME/x/$e && find . -maxdepth 3 \( -name '*.csv' -o -name '*.png' -o -name '*.json' -o -name metrics.jsonl \
+    -o -name train.log \) -not -path '*/checkpoints/*' -print0 | tar --null -czf $R/$e.tgz --transform "s#^\.#$e#" -T -)
 done
-(cd $R && for e in $EXPS; do tar -czf $e.tgz $e && rm -rf $e; done)  # the device tool drops folders this deep
