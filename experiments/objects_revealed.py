@@ -52,7 +52,10 @@ def parser():
 
 
 # EnvConfig fields that shape the policy's observation and goal: taken from the checkpoint's run.
-POLICY_VIEW = ("obs_goal", "goal_side", "n_registered", "n_registered_occluded", "reward", "near_threshold")
+# What the trained policy saw in training, so the evaluation env gives it the same observation: ray_count feeds
+# the contour entry of the observation at every step (0 would be a count it never saw), obs_time adds an entry.
+POLICY_VIEW = ("obs_goal", "goal_side", "n_registered", "n_registered_occluded", "reward", "near_threshold",
+               "ray_count", "obs_time")
 SCENE_FIELDS = ("n_registered", "n_registered_occluded")  # the POLICY_VIEW fields that also shape the scenes
 
 

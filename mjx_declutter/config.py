@@ -53,6 +53,8 @@ class EnvConfig:
   ray_count: int = 0  # declutter: > 0, the env counts the objects the scene camera sees (raycount.py, a grid of
   # this many ray rows) at reset and after every step, as its contour count: a dense ground-truth oracle that the
   # perception loop does not overwrite (docs/perception.md, "Ray-cast count"); 0: counts come from perception
+  obs_time: bool = False  # append the episode's elapsed fraction t / episode_length to the observation: the
+  # episode has a fixed horizon, so without it the state is not Markov (docs/design.md, "Time in the observation")
   distance_threshold: float = 0.05  # reach/push success radius (Fetch), m
   target_range: float = 0.15  # reach/push goal offset range around the initial gripper (Fetch), m
   obj_range: float = 0.15  # push object offset range around the initial gripper (Fetch), m

@@ -105,6 +105,7 @@ class DeclutterEnv:
     sizes = {"reach": (10, 3), "push": (25, 3)}
     r, s = self.n_registered, cfg.obs_goal
     self.obs_size, self.goal_size = sizes.get(cfg.task, (10 + 6 * r + (s >= 2), 3 * r + (s >= 2)))
+    self.obs_size += int(cfg.obs_time)
     # Declutter parks an object that leaves the table (a counted part of the episode); push ends the episode
     # as a blowup, as before: parked positions would become HER goals no push can reach.
     self._parks = cfg.task == "declutter"
@@ -501,6 +502,8 @@ class DeclutterEnv:
         ag_parts.append(info["contours"][None])
         dg_parts.append(target[None])
       obs, ag, dg = (jnp.concatenate(p) for p in (parts, ag_parts, dg_parts))
+    if cfg.obs_time:
+      obs = jnp.concatenate([obs, (info["t"] / cfg.episode_length)[None].astype(obs.dtype)])
     clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=FAR, neginf=-FAR).astype(jnp.float32)
     return {"observation": clean(obs), "achieved_goal": clean(ag), "desired_goal": clean(dg)}
 

@@ -306,3 +306,20 @@ def test_push_object_off_the_table_stays_a_blowup():
   assert float(s1.metrics["off_table"]) == 1.0 and not bool(s1.info["parked"].any())
   assert float(s1.data.qpos[int(env._obj_qpos[0])]) > scene.TABLE_POS[0] + scene.TABLE_HALF[0]  # not moved
   assert env.reward_info_keys == ()
+
+
+def test_obs_time_appends_the_elapsed_fraction():
+  # The same reach episode with and without obs_time: one extra last entry, t / episode_length, and the rest equal.
+  envs = [DeclutterEnv(config.preset("reach", obs_time=on, episode_length=4)) for on in (False, True)]
+  assert envs[1].obs_size == envs[0].obs_size + 1
+  actions = jax.random.uniform(jax.random.PRNGKey(3), (3, 4), minval=-1, maxval=1)
+  obs = []
+  for env in envs:
+    s = jax.jit(env.reset)(jax.random.PRNGKey(2))
+    step, seen = jax.jit(env.step), [s.obs["observation"]]
+    for a in actions:
+      s = step(s, a)
+      seen.append(s.obs["observation"])
+    obs.append(np.asarray(seen))
+  np.testing.assert_array_equal(obs[1][:, -1], np.arange(4) / 4)
+  np.testing.assert_allclose(obs[1][:, :-1], obs[0], atol=1e-6)

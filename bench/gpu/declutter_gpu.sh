@@ -2,6 +2,7 @@
 # revealed on 128 held-out scenes against random, sweep and no-op. Needs the HED weights staged first (a call
 # carrying .hedw: `mkdir -p $HOME/.mjxd && cp -r .hedw/hed $HOME/.mjxd/`; bench/GPU_PLAN.md). FLAGS picks the
 # reward and count source, e.g. FLAGS="--reward exp1 --count-source visible" bash bench/gpu/declutter_gpu.sh.
+# RESUME=1 continues the run that an earlier call on the same warm machine left in $HOME/declutter (same FLAGS).
 R=$OUT/r; mkdir -p $R
 export JAX_COMPILATION_CACHE_DIR=$HOME/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 export MJX_DECLUTTER_CACHE=${MJX_DECLUTTER_CACHE:-$HOME/.mjxd}
@@ -10,7 +11,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $R/card.txt
 # timeout instead, the run keeps the checkpoint of its last whole epoch (tests/test_reliability.py's kill -9 case).
 timeout ${LIMIT:-330} python -m mjx_declutter.train --preset multi --impl jax --num-envs 512 --n-cycles 10 \
   --epochs 100 --max-minutes ${MINUTES:-3} --perceived-episodes 2 $FLAGS --logdir $HOME/declutter --no-progress \
-  > $R/train.log 2>&1
+  ${RESUME:+--resume} > $R/train.log 2>&1
 cp $HOME/declutter/metrics.jsonl $R/
 timeout 150 python experiments/objects_revealed.py --checkpoint $HOME/declutter --scenes 128 --batch 128 \
   --out $R/revealed > $R/revealed.log 2>&1
