@@ -96,10 +96,11 @@ def evaluate(env, act, perception, n: int, batch: int):
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def scenes_card(n: int, preset: str, env, size) -> dict:
-    """The card.json fields that name the scenes played: report() writes them, --baselines checks them."""
-    return {"scenes": n, "preset": preset, "episode_length": env.episode_length, "render": list(size),
-            "held_out_key": HELD_OUT_KEY}
+def scenes_card(n: int, batch: int, preset: str, env, size) -> dict:
+    """The card.json fields that name the scenes played: report() writes them, --baselines checks them. The
+    scenes' keys are split per batch (evaluate), so the number of batches names them too."""
+    return {"scenes": n, "scene_batches": -(-n // batch), "preset": preset, "episode_length": env.episode_length,
+            "render": list(size), "held_out_key": HELD_OUT_KEY}
 
 
 def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
@@ -114,6 +115,8 @@ def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
     except (OSError, ValueError) as e:
         raise ValueError(f"--baselines {folder}: cannot read its card.json and objects_revealed.csv ({e})") from None
     seen = {**{k: card.get(k) for k in want}, **{k: card.get("policy_view", {}).get(k) for k in scene_view}}
+    if seen["scene_batches"] is None:  # cards before the field: every run used the default --batch, = --scenes
+        seen["scene_batches"] = 1
     for k, v in {**want, **scene_view}.items():
         if seen[k] != v:
             raise ValueError(f"--baselines {folder} played other scenes: its {k} is {seen[k]}, this run's {v}")
@@ -157,7 +160,7 @@ def main(argv=None):
         policies = {k: v for k, v in policies.items() if k in a.policies}
         results = {}
         if a.baselines:
-            loaded = load_baselines(a.baselines, scenes_card(n, a.preset, env, (h, w)),
+            loaded = load_baselines(a.baselines, scenes_card(n, a.batch, a.preset, env, (h, w)),
                                     {k: getattr(env.cfg, k) for k in SCENE_FIELDS})
             results = {k: v for k, v in loaded.items() if k in a.policies}
             policies = {k: v for k, v in policies.items() if k not in results}
@@ -233,7 +236,7 @@ def report(out, results, a, n, size, env):
                       f"trained - 2 x random {fmt(verdict['trained_minus_2x_random'])}: "
                       f"**{met(verdict['aim_2x_random'])}**; beats the sweep, trained - sweep "
                       f"{fmt(over_sweep)}: **{met(verdict['aim_beats_sweep'])}**."]
-    card = {**common.card(), "quick": a.quick, **scenes_card(n, a.preset, env, size), "checkpoint": a.checkpoint,
+    card = {**common.card(), "quick": a.quick, **scenes_card(n, a.batch, a.preset, env, size), "checkpoint": a.checkpoint,
             "baselines_from": a.baselines,
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]

@@ -64,6 +64,7 @@ class TrainConfig:
     clip_obs: float = 200.0  # raw obs and goals are clipped to ±clip_obs before normalising
     bc_weight: float = 0.0  # > 0: the actor also clones the stored demonstrations (--demo-episodes) where the critic
     # rates the demo action above its own, bc_weight × |π(s) − a_demo|² (Q-filter, Nair et al. 2018); 0: off
+    bc_q_filter: bool = True  # clone only where Q(s, a_demo) > Q(s, π(s)); off: every demo transition (plain BC)
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError with a one-line message for values the learner cannot use."""
@@ -122,7 +123,7 @@ def _wmean(x: jax.Array, w: jax.Array) -> jax.Array:
 
 
 def make_losses(pi: Callable, q: Callable, gamma: float, clip_range: tuple[float, float],
-                action_l2: float, max_u: float, bc_weight: float = 0.0):
+                action_l2: float, max_u: float, bc_weight: float = 0.0, bc_q_filter: bool = True):
     """DDPG losses (Lillicrap et al. 2016, eqs. 4–6; thesis Algorithm 1, steps 5–7) over weighted batches.
 
     ``pi(params, noise, og)`` and ``q(params, noise, og, u)`` apply the networks; a batch holds ``og``,
@@ -130,6 +131,7 @@ def make_losses(pi: Callable, q: Callable, gamma: float, clip_range: tuple[float
     ε of each network for this update. With ``bc_weight`` > 0 the batch also holds ``demo`` (1 for a transition
     of a stored demonstration), and the actor loss adds Nair et al.'s (2018) Q-filtered cloning term:
     bc_weight × the mean, over the demo transitions where Q(s, a_demo) > Q(s, π(s)), of |π(s) − a_demo|².
+    ``bc_q_filter=False`` drops the filter: the mean runs over every demo transition.
     """
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, noise):
         u2 = pi(target_actor_params, noise["target_actor"], batch["og2"])
@@ -147,7 +149,8 @@ def make_losses(pi: Callable, q: Callable, gamma: float, clip_range: tuple[float
         if not bc_weight:
             return loss, {}
         q_demo = q(critic_params, noise["critic"], batch["og"], batch["u"])
-        keep = jax.lax.stop_gradient(batch["w"] * batch["demo"] * (q_demo > q_pi))  # the Q-filter
+        better = (q_demo > q_pi) if bc_q_filter else jnp.ones_like(q_pi, bool)
+        keep = jax.lax.stop_gradient(batch["w"] * batch["demo"] * better)  # the Q-filter
         bc = _wmean(jnp.sum((u - batch["u"]) ** 2, axis=-1), keep)
         return loss + bc_weight * bc, {"bc_loss": bc, "bc_share": jnp.sum(keep) / jnp.maximum(jnp.sum(
             batch["w"] * batch["demo"]), 1.0)}
@@ -227,7 +230,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         return critic.apply({"params": params, "noise": noise}, og, u)
 
     critic_loss, actor_loss = make_losses(pi, q, gamma, target_clip_range(cfg, env, gamma),
-                                          cfg.action_l2, cfg.max_u, cfg.bc_weight)
+                                          cfg.action_l2, cfg.max_u, cfg.bc_weight, cfg.bc_q_filter)
 
     def draw(noise0, key, kind):
         return noisy.resample(noise0, key, kind) if kind else noise0

@@ -315,3 +315,9 @@ def test_bc_loss_clones_only_the_demo_actions_the_critic_prefers():
     assert float(aux["bc_loss"]) == pytest.approx(1.0) and float(aux["bc_share"]) == pytest.approx(0.5)
     # d/da: the DDPG term mean(2(a - c)) = -5/3, the cloning term 2 x 2(a - 2) = -4; the filter has no gradient
     assert float(grad["a"]) == pytest.approx(-5.0 / 3.0 - 4.0)
+    # Without the filter both demo rows are cloned: bc = ((1 - 2)^2 + (1 - 0)^2) / 2 = 1, and its gradient,
+    # 2 x mean(2(a - 2), 2(a - 0)) at a = 1, is 0: the two demos pull a both ways
+    _, unfiltered = make_losses(pi, q, 0.9, (-10.0, 0.0), action_l2=0.0, max_u=1.0, bc_weight=2.0, bc_q_filter=False)
+    (loss, aux), grad = jax.value_and_grad(unfiltered, has_aux=True)(params, None, batch, noise)
+    assert float(aux["bc_share"]) == pytest.approx(1.0) and float(aux["bc_loss"]) == pytest.approx(1.0)
+    assert float(grad["a"]) == pytest.approx(-5.0 / 3.0)

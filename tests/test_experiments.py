@@ -138,6 +138,11 @@ def test_objects_revealed_quick_noop(tmp_path, capsys):
                                "--baselines", out, "--out", str(tmp_path / "other")])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "played other scenes: its scenes is 2, this run's 3" in err, err
+    with pytest.raises(SystemExit) as e:  # the same seeds split per batch are other scenes too
+        objects_revealed.main(["--quick", "--preset", "single", "--policies", "noop", "--scenes", "2", "--batch", "1",
+                               "--baselines", out, "--out", str(tmp_path / "other")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "its scene_batches is 1, this run's 2" in err, err
 
 
 def test_bootstrap_ci():
@@ -209,7 +214,7 @@ def test_objects_revealed_aim_needs_the_paired_ci_above_zero(tmp_path):
     from mjx_declutter import config
     from mjx_declutter.env import DeclutterEnv
     env = DeclutterEnv(config.preset("single"))
-    a = argparse.Namespace(preset="single", quick=True, checkpoint=None, baselines=None)
+    a = argparse.Namespace(preset="single", quick=True, checkpoint=None, baselines=None, batch=128)
 
     def verdict(trained, random, sweep, name):
         res = {}
