@@ -65,6 +65,13 @@ class TrainConfig:
     bc_weight: float = 0.0  # > 0: the actor also clones the stored demonstrations (--demo-episodes) where the critic
     # rates the demo action above its own, bc_weight × |π(s) − a_demo|² (Q-filter, Nair et al. 2018); 0: off
     bc_q_filter: bool = True  # clone only where Q(s, a_demo) > Q(s, π(s)); off: every demo transition (plain BC)
+    demo_fraction: float = 0.0  # > 0: this share of every minibatch is drawn from the stored demo episodes (Nair
+    # et al. 2018's second buffer, here a second draw from the one buffer); 0: demos are drawn like any episode
+
+    @property
+    def flags_demos(self) -> bool:
+        """Whether stored transitions carry info['demo'] (1: a demonstration), which cloning and demo_fraction read."""
+        return self.bc_weight > 0 or self.demo_fraction > 0
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError with a one-line message for values the learner cannot use."""
@@ -80,6 +87,8 @@ class TrainConfig:
             raise ValueError(f"polyak must be in [0, 1), got {self.polyak}")
         if self.gamma is not None and not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
+        if not 0.0 <= self.demo_fraction < 1.0:
+            raise ValueError(f"demo_fraction must be in [0, 1), got {self.demo_fraction}")
         if not 0.0 <= self.random_eps <= 1.0:
             raise ValueError(f"random_eps must be in [0, 1], got {self.random_eps}")
         if self.noisy_critic and not self.noise.startswith("noisy-"):
@@ -219,7 +228,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER."""
         keys = getattr(env, "reward_info_keys", None)
         out = dict(info) if keys is None else {k: info[k] for k in keys}
-        if cfg.bc_weight > 0:  # the learner's own transitions; the perception loop's demos store 1
+        if cfg.flags_demos:  # the learner's own transitions; the perception loop's demos store 1
             out["demo"] = jnp.zeros(jnp.shape(info["blowup"]), jnp.float32)
         return out
 
@@ -300,7 +309,8 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         return episodes, blowup, stats
 
     def sgd_step(ts):
-        buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward, layout)
+        buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward, layout,
+                                cfg.demo_fraction)
         tr = split(tr)  # data parallel: each device takes batch_size / D rows; the loss means sum over devices
         batch = {"og": normalise(ts, tr.o, tr.g), "og2": normalise(ts, tr.o2, tr.g), "u": tr.u,
                  "r": tr.r, "w": tr.w, "demo": tr.demo}

@@ -275,7 +275,7 @@ class PerceptionLoop:
         obs, us, infos = [states.obs], [], []
         end = start
         no_blowup = jnp.zeros(self.n, bool)
-        flag = {"demo": jnp.full(self.n, float(demo))} if self.train_cfg.bc_weight > 0 else {}  # as ddpg_her stores
+        flag = {"demo": jnp.full(self.n, float(demo))} if self.train_cfg.flags_demos else {}  # as ddpg_her stores
         for t, k in enumerate(jax.random.split(k_steps, self.horizon)):
             states, u = step(ts, states, noise, k, jnp.asarray(explore))
             if self.cfg.measure == "step" or t == self.horizon - 1:

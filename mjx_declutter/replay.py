@@ -224,19 +224,33 @@ def transitions_at(episodes: Episodes, ep: jax.Array, t: jax.Array, g: jax.Array
                 demo=jnp.asarray(demo, jnp.float32))
 
 
+def demo_count(batch_size: int, demo_fraction: float) -> int:
+    """Rows of a minibatch drawn from the demo episodes (``sample``'s first rows)."""
+    return int(round(batch_size * demo_fraction))
+
+
 def sample(state: ReplayState, batch_size: int, strategy: Strategy, replay_k: float,
-           reward_fn: RewardFn, layout: Layout = FLAT) -> tuple[ReplayState, Transitions]:
+           reward_fn: RewardFn, layout: Layout = FLAT, demo_fraction: float = 0.0) -> tuple[ReplayState, Transitions]:
     """Draw a relabelled minibatch of transitions uniformly from the valid stored episodes.
 
-    The draws are of logical indices, so a batch does not depend on ``layout`` (nor on the device count)."""
-    key, k_ep, k_t, k_her = jax.random.split(state.key, 4)
+    With ``demo_fraction`` > 0 the first ``demo_count`` rows are drawn uniformly from the valid episodes flagged
+    ``info['demo']``, the rest from all valid episodes; demo rows weigh 0 while no demo is stored. The draws are
+    of logical indices, so a batch does not depend on ``layout`` (nor on the device count)."""
+    key, k_ep, k_t, k_her, k_demo = jax.random.split(state.key, 5)
     pool_p, any_valid = _pool_probs(state.valid)
-    horizon = state.episodes.horizon
-    ep = jax.random.choice(k_ep, pool_p.shape[0], (batch_size,), p=pool_p)
+    capacity, horizon = pool_p.shape[0], state.episodes.horizon
+    ep = jax.random.choice(k_ep, capacity, (batch_size,), p=pool_p)
+    w = (state.valid[ep] & any_valid).astype(jnp.float32)
+    n_demo = demo_count(batch_size, demo_fraction)
+    if n_demo:
+        flagged = state.episodes.info["demo"][layout.physical(jnp.arange(capacity), capacity), 0] > 0
+        demo_p, any_demo = _pool_probs(state.valid & flagged)
+        ep_demo = jax.random.choice(k_demo, capacity, (n_demo,), p=demo_p)
+        ep = ep.at[:n_demo].set(ep_demo)
+        w = w.at[:n_demo].set((state.valid[ep_demo] & flagged[ep_demo] & any_demo).astype(jnp.float32))
     t = jax.random.randint(k_t, (batch_size,), 0, horizon)
     g, relabelled = relabel(k_her, state.episodes, ep, t, strategy, her_probability(replay_k), pool_p, layout)
-    batch = transitions_at(state.episodes, layout.physical(ep, pool_p.shape[0]), t, g, reward_fn)
-    w = (state.valid[ep] & any_valid).astype(jnp.float32)
+    batch = transitions_at(state.episodes, layout.physical(ep, capacity), t, g, reward_fn)
     return state.replace(key=key), Transitions(**batch, w=w, relabelled=relabelled)
 
 

@@ -395,10 +395,11 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
         if env_cfg.task == "declutter":
             check_count_source(env_cfg, perception_cfg)
-        if train_cfg.bc_weight > 0 and not (env_cfg.task == "declutter" and perception_cfg.perceive
-                                            and perception_cfg.demo_episodes > 0):
-            raise ValueError(f"--bc-weight {train_cfg.bc_weight} clones demonstrations: it needs --demo-episodes >= 1 "
-                             "(task declutter, perception on)")
+        if train_cfg.flags_demos and not (env_cfg.task == "declutter" and perception_cfg.perceive
+                                          and perception_cfg.demo_episodes > 0):
+            flag = (f"--bc-weight {train_cfg.bc_weight}" if train_cfg.bc_weight > 0
+                    else f"--demo-fraction {train_cfg.demo_fraction}")
+            raise ValueError(f"{flag} reads demonstrations: it needs --demo-episodes >= 1 (task declutter, perception on)")
         if env_cfg.task == "declutter" and perception_cfg.perceive and perception_cfg.renderer == "mjx":
             from mjx_declutter import env as env_lib, render  # the env's backend, before anything is built
             render.check_mjx_renderer(env_lib.resolve_impl(env_cfg.impl))

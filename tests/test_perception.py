@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_declutter import config, contours, hed_flax, train
+from mjx_declutter import config, contours, hed_flax, replay, train
 from mjx_declutter.ddpg_her import TrainConfig, make_train
 from mjx_declutter.env import DeclutterEnv
 from mjx_declutter.perception import Perception, PerceptionConfig, PerceptionLoop
@@ -267,6 +267,9 @@ def test_count_source_is_saved_and_restored(tmp_path, capsys):
     ("--contour-threshold 1.5", "threshold"),
     ("--measure sometimes", "invalid choice"),
     ("--count-source oracle", "invalid choice"),
+    ("--bc-weight 1", "--bc-weight 1.0 reads demonstrations: it needs --demo-episodes >= 1"),
+    ("--demo-fraction 0.25", "--demo-fraction 0.25 reads demonstrations: it needs --demo-episodes >= 1"),
+    ("--demo-fraction 1 --demo-episodes 1", "demo_fraction must be in [0, 1)"),
 ])
 def test_bad_perception_flags_are_one_line(capsys, argv, message):
     with pytest.raises(SystemExit) as e:
@@ -314,3 +317,8 @@ def test_bc_weight_flags_the_demos_and_clones_them(env, perception):
     share, bc = float(m["bc_share"]), float(m["bc_loss"])
     assert 0.0 <= share <= 1.0 and np.isfinite(bc) and bc >= 0.0
     assert (bc > 0) == (share > 0)  # a kept demo action differs from the actor's, which starts near 0
+    # --demo-fraction reads the same flags: half of a minibatch drawn from the demo episodes
+    _, tr = replay.sample(ts.replay, 64, tcfg.her, tcfg.replay_k, env.compute_reward, trainer.layout, 0.5)
+    demo_rows = np.asarray(tr.demo)
+    assert np.all(demo_rows[:32] == 1.0) and demo_rows[32:].mean() < 1.0  # the rest: learner's and demos
+    np.testing.assert_array_equal(tr.w, 1.0)

@@ -165,3 +165,30 @@ def test_relabel_all_for_the_normaliser():
     np.testing.assert_array_equal(g[~rel], -(e[~rel] + 1.0))
     code = g[rel].round().astype(int)
     assert np.all(code // 10 == e[rel]) and np.all((code % 10 > t[rel]) & (code % 10 <= T))
+
+
+def test_demo_fraction_draws_its_rows_from_the_demo_episodes():
+    # Episodes 2, 4 and 5 are demos, and 5 blew up: the demo rows come from episodes 2 and 4, the other rows from
+    # the valid episodes {0, 1, 2, 3, 4}, uniformly. With a 2-shard layout the flags are read at the physical slots.
+    eps = _episodes(E)
+    demo = np.zeros((E, T), np.float32)
+    demo[[2, 4, 5]] = 1.0
+    blowup = eps.info["blowup"].at[5, 0].set(True)
+    eps = eps.replace(info={**eps.info, "demo": jnp.asarray(demo), "blowup": blowup})
+    n_demo = replay.demo_count(B, 0.25)
+    assert n_demo == 1024
+    for layout in (replay.FLAT, replay.Layout(shards=2, insert_size=E)):
+        # capacity 2E: under the 2-shard layout logical episode 4 sits in slot 7, so a flat read would miss it
+        state = replay.insert(replay.init(2 * E, eps, jax.random.PRNGKey(0)), eps, blowup, layout)
+        _, tr = jax.jit(lambda s: replay.sample(s, B, "future", 4, reward_fn, layout, 0.25))(state)
+        e, _, _ = _decode(tr)
+        assert set(e[:n_demo]) == {2, 4} and abs(np.mean(e[:n_demo] == 2) - 0.5) < 0.05
+        assert np.all(np.asarray(tr.demo)[:n_demo] == 1.0)
+        counts = np.bincount(e[n_demo:], minlength=E)
+        assert counts[5] == 0 and np.all(np.abs(counts[:5] / (B - n_demo) - 0.2) < 0.03), counts
+        np.testing.assert_array_equal(tr.w, 1.0)
+    # No demo stored yet: the demo rows weigh nothing, the others as before.
+    plain = eps.replace(info={**eps.info, "demo": jnp.zeros((E, T))})
+    state = replay.insert(replay.init(E, plain, jax.random.PRNGKey(0)), plain, blowup)
+    _, tr = replay.sample(state, 8, "future", 4, reward_fn, replay.FLAT, 0.5)
+    np.testing.assert_array_equal(tr.w, [0, 0, 0, 0, 1, 1, 1, 1])

@@ -15,3 +15,7 @@ timeout ${LIMIT:-330} python -m mjx_declutter.train --preset multi --impl jax --
 cp $HOME/declutter/metrics.jsonl $R/
 timeout 150 python experiments/objects_revealed.py --checkpoint $HOME/declutter --scenes 128 --batch 128 \
   --out $R/revealed > $R/revealed.log 2>&1
+# one rollout of the mean policy to look at: camera | HED map | contour overlay
+timeout 90 python -m mjx_declutter.play --checkpoint $HOME/declutter --side-by-side --out $R/play.mp4 > $R/play.log 2>&1
+# at most 8 files come back: the logs travel as one archive
+tar -czf $R/logs.tgz -C $R card.txt train.log revealed.log play.log && rm $R/card.txt $R/train.log $R/revealed.log $R/play.log
