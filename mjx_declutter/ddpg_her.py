@@ -68,10 +68,13 @@ class TrainConfig:
     demo_fraction: float = 0.0  # > 0: this share of every minibatch is drawn from the stored demo episodes (Nair
     # et al. 2018's second buffer, here a second draw from the one buffer); 0: demos are drawn like any episode
 
+    demo_envs: int = 0  # > 0: this many envs of every training rollout play the scripted demonstration (the sweep,
+    # play.sweep_policy) instead of the learner, inside the compiled epoch; stored as demos, kept out of train/ stats
+
     @property
     def flags_demos(self) -> bool:
         """Whether stored transitions carry info['demo'] (1: a demonstration), which cloning and demo_fraction read."""
-        return self.bc_weight > 0 or self.demo_fraction > 0
+        return self.bc_weight > 0 or self.demo_fraction > 0 or self.demo_envs > 0
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError with a one-line message for values the learner cannot use."""
@@ -87,6 +90,8 @@ class TrainConfig:
             raise ValueError(f"polyak must be in [0, 1), got {self.polyak}")
         if self.gamma is not None and not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
+        if not 0 <= self.demo_envs < self.num_envs:
+            raise ValueError(f"demo_envs must be in [0, num_envs={self.num_envs}), got {self.demo_envs}")
         if not 0.0 <= self.demo_fraction < 1.0:
             raise ValueError(f"demo_fraction must be in [0, 1), got {self.demo_fraction}")
         if not 0.0 <= self.random_eps <= 1.0:
@@ -182,10 +187,11 @@ def target_clip_range(cfg: TrainConfig, env, gamma: float) -> tuple[float, float
     return -jnp.inf, jnp.inf
 
 
-def _tree_mean_finite(tree: Any) -> Any:
+def _tree_mean_finite(tree: Any, w: jax.Array | float = 1.0) -> Any:
+    """Mean of the finite entries of every leaf, each entry weighted by ``w`` (broadcast against the leaf)."""
     def mean(x):
-        ok = jnp.isfinite(x)
-        return jnp.where(ok, x, 0.0).sum() / jnp.maximum(ok.sum(), 1)
+        ok = jnp.isfinite(x) * w
+        return jnp.sum(jnp.where(ok > 0, x, 0.0) * ok) / jnp.maximum(ok.sum(), 1)
     return jax.tree.map(mean, tree)
 
 
@@ -203,10 +209,14 @@ def store_episodes(ts: TrainingState, episodes, blowup, key, cfg: TrainConfig, l
                       goal_norm=ts.goal_norm.update(clip(goals), mask))
 
 
-def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) -> Trainer:
+def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
+               demo_policy: Optional[Callable] = None) -> Trainer:
     """Build the compiled DDPG+HER learner for ``env`` (the DeclutterEnv contract of docs/design.md) on ``mesh``
-    (default: all devices)."""
+    (default: all devices). ``demo_policy(states, key) -> actions in [-1, 1]`` (batched, jittable; play.py's
+    policies) is what the first ``cfg.demo_envs`` envs of every training rollout play."""
     cfg.validate()
+    if cfg.demo_envs and demo_policy is None:
+        raise ValueError(f"demo_envs {cfg.demo_envs} needs a demonstration policy (make_train's demo_policy)")
     mesh = sharding.make_mesh() if mesh is None else mesh
     sharding.check_divisible(cfg.num_envs, cfg.batch_size, mesh.size)
     horizon, n_envs = env.episode_length, cfg.num_envs
@@ -287,8 +297,13 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
             noise = split(jax.vmap(lambda k: noisy.resample(actor_noise0, k, noise_kind))(
                 jax.random.split(jax.random.fold_in(ts.noise_key, 1), n)))
 
+        demo = (jnp.arange(n) < cfg.demo_envs) & explore  # (n,): envs that play the demonstration
+
         def step(states, k):
-            u = split(act(ts, states.obs, noise, k, explore))
+            u = act(ts, states.obs, noise, k, explore)
+            if cfg.demo_envs:
+                u = jnp.where(demo[:, None], cfg.max_u * demo_policy(states, k), u)
+            u = split(u)
             nxt = split(jax.vmap(env.step)(states, u / cfg.max_u))
             return nxt, (states.obs, u, nxt.info, nxt.reward, nxt.metrics)
 
@@ -299,13 +314,20 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
             obs=with_final(obs["observation"], final.obs["observation"]),
             ag=with_final(obs["achieved_goal"], final.obs["achieved_goal"]),
             g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, reward_info(info))))
+        if cfg.demo_envs:
+            episodes = episodes.replace(info={**episodes.info, "demo": split(jnp.broadcast_to(
+                demo[:, None], (n, horizon)).astype(jnp.float32))})
         blowup = split(bt(info["blowup"]) if "blowup" in info else jnp.zeros((n, horizon), bool))
         valid = replay.episode_valid(episodes, blowup).astype(jnp.float32)
+        learner = 1.0 - demo.astype(jnp.float32)  # the stats are the learner's
+        returns = jnp.where(valid > 0, reward.sum(0), 0.0)
         success = env.is_success(final.obs["achieved_goal"], final.obs["desired_goal"])
-        stats = {"success_rate": _wmean(jnp.asarray(success, jnp.float32), valid),
-                 "return": _wmean(jnp.where(valid > 0, reward.sum(0), 0.0), valid),
-                 "blowup_rate": 1.0 - valid.mean()}
-        stats.update({f"env/{k}": v for k, v in _tree_mean_finite(metrics).items()})
+        stats = {"success_rate": _wmean(jnp.asarray(success, jnp.float32), valid * learner),
+                 "return": _wmean(returns, valid * learner),
+                 "blowup_rate": 1.0 - _wmean(valid, learner)}
+        if cfg.demo_envs:
+            stats["demo_return"] = _wmean(returns, valid * (1.0 - learner))
+        stats.update({f"env/{k}": v for k, v in _tree_mean_finite(metrics, learner).items()})
         return episodes, blowup, stats
 
     def sgd_step(ts):
@@ -373,7 +395,8 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None) 
         ts, (stats, losses) = jax.lax.scan(cycle, ts, jnp.arange(cfg.n_cycles + cfg.n_test))
         train = {**{f"train/{k}": v for k, v in stats.items()}, **losses}
         train = jax.tree.map(lambda x: jnp.mean(x[:cfg.n_cycles]), train)
-        test = jax.tree.map(lambda x: jnp.mean(x[cfg.n_cycles:]), stats)  # success_rate, return, … of the tests
+        test = jax.tree.map(lambda x: jnp.mean(x[cfg.n_cycles:]),  # success_rate, return, … of the tests
+                            {k: v for k, v in stats.items() if k != "demo_return"})
         return ts.replace(epoch=ts.epoch + 1), {**train, **test}
 
     def evaluate(ts):

@@ -94,7 +94,8 @@ def load_checkpoint(logdir: str):
         raise ValueError(f"no checkpoint in {logdir}/checkpoints (pass the --logdir of a train run)")
     env_cfg, train_cfg = train.saved_configs(logdir)
     env = DeclutterEnv(env_cfg)
-    abstract = jax.eval_shape(make_train(env, train_cfg).init, jax.random.PRNGKey(0))
+    demos = sweep_policy(env) if train_cfg.demo_envs else None
+    abstract = jax.eval_shape(make_train(env, train_cfg, demo_policy=demos).init, jax.random.PRNGKey(0))
     with train._manager(logdir, 1, read_only=True) as mngr:
         ts = mngr.restore(mngr.latest_step(), args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
     return env, train_cfg, ts["state"]

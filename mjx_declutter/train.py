@@ -289,7 +289,8 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     if env is None:
         from mjx_declutter.env import DeclutterEnv
         env = DeclutterEnv(env_cfg, num_envs=cfg.num_envs)
-    trainer = make_train(env, cfg, mesh)
+    from mjx_declutter import play  # the scripted sweep, which --demo-envs plays inside the compiled epoch
+    trainer = make_train(env, cfg, mesh, demo_policy=play.sweep_policy(env) if cfg.demo_envs else None)
     logdir = run_cfg.logdir
     os.makedirs(logdir, exist_ok=True)
     # replay_shards: the device count the buffer's episode arrays are laid out for (replay.Layout)
@@ -395,11 +396,14 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
         if env_cfg.task == "declutter":
             check_count_source(env_cfg, perception_cfg)
-        if train_cfg.flags_demos and not (env_cfg.task == "declutter" and perception_cfg.perceive
-                                          and perception_cfg.demo_episodes > 0):
+        if train_cfg.demo_envs and env_cfg.task != "declutter":
+            raise ValueError(f"--demo-envs {train_cfg.demo_envs} plays the declutter sweep: it needs --task declutter")
+        loop_demos = env_cfg.task == "declutter" and perception_cfg.perceive and perception_cfg.demo_episodes > 0
+        if (train_cfg.bc_weight > 0 or train_cfg.demo_fraction > 0) and not (loop_demos or train_cfg.demo_envs):
             flag = (f"--bc-weight {train_cfg.bc_weight}" if train_cfg.bc_weight > 0
                     else f"--demo-fraction {train_cfg.demo_fraction}")
-            raise ValueError(f"{flag} reads demonstrations: it needs --demo-episodes >= 1 (task declutter, perception on)")
+            raise ValueError(f"{flag} reads demonstrations: it needs --demo-envs >= 1, or --demo-episodes >= 1 "
+                             "(task declutter, perception on)")
         if env_cfg.task == "declutter" and perception_cfg.perceive and perception_cfg.renderer == "mjx":
             from mjx_declutter import env as env_lib, render  # the env's backend, before anything is built
             render.check_mjx_renderer(env_lib.resolve_impl(env_cfg.impl))

@@ -283,6 +283,31 @@ def test_blowups_stay_out_of_buffer_and_normaliser():
     assert np.isfinite(metrics["critic_loss"]) and np.isfinite(metrics["train/return"])
 
 
+def test_demo_envs_play_the_demonstration_inside_the_epoch():
+    """--demo-envs: the first k envs of every training rollout take the demo policy's actions (here the straight
+    line to the goal), are stored flagged 1, and are left out of the train/ stats, which stay the learner's."""
+    env = PointReach()
+    to_goal = lambda states, key: jnp.pad(jnp.clip(states.obs["observation"][:, 2:] / 0.3, -1, 1), ((0, 0), (0, 2)))
+    cfg = dataclasses.replace(TINY, n_cycles=2, n_batches=2, demo_envs=3)
+    with pytest.raises(ValueError, match="demo_policy"):
+        make_train(env, cfg)
+    trainer = make_train(env, cfg, demo_policy=to_goal)
+    ts, metrics = trainer.epoch(trainer.init(jax.random.PRNGKey(4)))
+    eps = jax.tree.map(np.asarray, ts.replay.episodes)
+    demo = eps.info["demo"][:cfg.n_cycles * cfg.num_envs].reshape(cfg.n_cycles, cfg.num_envs, -1)
+    np.testing.assert_array_equal(demo[:, :3], 1.0)
+    np.testing.assert_array_equal(demo[:, 3:], 0.0)
+    u = eps.u[:cfg.n_cycles * cfg.num_envs].reshape(cfg.n_cycles, cfg.num_envs, env.episode_length, -1)
+    want = np.pad(np.clip(eps.obs[:, :-1, 2:] / 0.3, -1, 1), ((0, 0), (0, 0), (0, 2)))
+    want = cfg.max_u * want[:cfg.n_cycles * cfg.num_envs].reshape(u.shape)
+    np.testing.assert_allclose(u[:, :3], want[:, :3], atol=1e-6)
+    assert not np.allclose(u[:, 3:], want[:, 3:], atol=1e-2)
+    # The straight line reaches the goal within 10 steps of 0.3; the untrained learner mostly does not.
+    assert metrics["train/demo_return"] > metrics["train/return"] + 2.0
+    assert "demo_return" not in metrics  # the test rollouts play no demos
+    assert cfg.flags_demos and not dataclasses.replace(cfg, demo_envs=0).flags_demos
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="num_envs"):
         TrainConfig(num_envs=0).validate()

@@ -267,8 +267,10 @@ def test_count_source_is_saved_and_restored(tmp_path, capsys):
     ("--contour-threshold 1.5", "threshold"),
     ("--measure sometimes", "invalid choice"),
     ("--count-source oracle", "invalid choice"),
-    ("--bc-weight 1", "--bc-weight 1.0 reads demonstrations: it needs --demo-episodes >= 1"),
-    ("--demo-fraction 0.25", "--demo-fraction 0.25 reads demonstrations: it needs --demo-episodes >= 1"),
+    ("--bc-weight 1", "--bc-weight 1.0 reads demonstrations: it needs --demo-envs >= 1, or --demo-episodes >= 1"),
+    ("--demo-fraction 0.25", "--demo-fraction 0.25 reads demonstrations: it needs --demo-envs"),
+    ("--task push --demo-envs 1", "--demo-envs 1 plays the declutter sweep: it needs --task declutter"),
+    ("--demo-envs 64", "demo_envs must be in [0, num_envs=64)"),
     ("--demo-fraction 1 --demo-episodes 1", "demo_fraction must be in [0, 1)"),
 ])
 def test_bad_perception_flags_are_one_line(capsys, argv, message):
