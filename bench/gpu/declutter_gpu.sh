@@ -3,10 +3,7 @@
 # carrying .hedw: `mkdir -p $HOME/.mjxd && cp -r .hedw/hed $HOME/.mjxd/`; bench/GPU_PLAN.md). FLAGS picks the
 # reward and count source, e.g. FLAGS="--reward exp1 --count-source visible" bash bench/gpu/declutter_gpu.sh.
 # RESUME=1 continues the run that an earlier call on the same warm machine left in $HOME/declutter (same FLAGS).
-R=$OUT/r; mkdir -p $R
-export JAX_COMPILATION_CACHE_DIR=$HOME/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-export MJX_DECLUTTER_CACHE=${MJX_DECLUTTER_CACHE:-$HOME/.mjxd}
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $R/card.txt
+. bench/gpu/_env.sh
 # 512 envs x 10 cycles = 256k env steps and 400 updates an epoch, for MINUTES after the compile; killed by the
 # timeout instead, the run keeps the checkpoint of its last whole epoch (tests/test_reliability.py's kill -9 case).
 timeout ${LIMIT:-330} python -m mjx_declutter.train --preset multi --impl jax --num-envs 512 --n-cycles 10 \

@@ -5,10 +5,8 @@
 # ten runs at once each got 640-930 env steps/s and 1-2 epochs in 4 minutes, against 9,000 for one run nearly
 # alone, so keep JOBS x len(EXPS) small. Needs the HED weights staged (bench/GPU_PLAN.md).
 #   EXPS="exp1_rewards exp4_noise" JOBS=2 MINUTES=1 bash bench/gpu/experiments_gpu.sh
-R=$OUT/r; mkdir -p $R
-export JAX_COMPILATION_CACHE_DIR=$HOME/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-export MJX_DECLUTTER_CACHE=${MJX_DECLUTTER_CACHE:-$HOME/.mjxd} XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM:-0.05}
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $R/card.txt
+. bench/gpu/_env.sh
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM:-0.05}
 python -c "import matplotlib" 2>> $R/card.txt || echo "no matplotlib" >> $R/card.txt
 FLAGS="--num-envs 128 --n-cycles 10 --epochs 100 --keep-checkpoints 1 --hed-batch 32 --max-minutes ${MINUTES:-2}"
 for e in $EXPS; do

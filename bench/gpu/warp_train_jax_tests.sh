@@ -1,7 +1,5 @@
 # Issue 9 under Warp, part 2 (same warm machine as part 1): the JAX backend's training throughput at the same
 # num_envs as Warp's, then the renderer tests on the GPU. About 4 minutes.
-R=$OUT/r; mkdir -p $R
-export JAX_COMPILATION_CACHE_DIR=$HOME/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $R/card.txt
+. bench/gpu/_env.sh
 timeout 150 python bench/train_throughput.py --impl jax --task push --num-envs-list 256 1024 4096 --n-cycles 5 --repeats 1 --out $R/train_jax.json > $R/train_jax.log 2>&1
 JAX_PLATFORMS=cuda timeout 100 python -m pytest -q -p no:cacheprovider tests/test_render_mjx.py > $R/pytest_render.log 2>&1
