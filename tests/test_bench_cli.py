@@ -10,6 +10,8 @@ from mjx_declutter import train
     ("train_throughput", ["--task", "lift"], "train_throughput: error: argument --task: invalid choice: 'lift'"),
     ("train_throughput", ["--preset", "single"], "train_throughput: error: task 'push' needs n_objects == 1"),
     ("scaling", ["--devices-list", "9999"], "scaling: error: --devices-list 9999:"),
+    ("clone_gap", ["--checkpoint", "/nonexistent/run"], "clone_gap: error: --checkpoint /nonexistent/run: no such"),
+    ("clone_gap", ["--checkpoint", "/tmp", "--scenes", "0"], "clone_gap: error: --scenes must be >= 1, got 0"),
 ])
 def test_bad_flag_is_one_line(name, argv, message, capsys):
   main = load_bench(name).main
@@ -48,3 +50,18 @@ def test_determinism_refuses_a_used_workdir(tmp_path, capsys):
     det.main(["--workdir", str(tmp_path)])
   assert e.value.code == 2 and "is not empty" in capsys.readouterr().err
   assert (tmp_path / "old.txt").read_text() == "keep"
+
+
+def test_clone_gap_measures_against_the_sweep():
+  """A policy that never moves: on the sweep's states its gap is the sweep's own |action|, and driving itself the
+  gripper stays where it started while the sweep's moves."""
+  import jax
+  import numpy as np
+  from mjx_declutter import config, play
+  from mjx_declutter.env import DeclutterEnv
+  env = DeclutterEnv(config.preset("single", episode_length=4))
+  res = load_bench("clone_gap").measure(env, play.noop_policy(env), play.sweep_policy(env), 2, jax.random.PRNGKey(0))
+  np.testing.assert_allclose(res["sweep"]["gap"], res["sweep"]["sweep"], atol=1e-6)
+  np.testing.assert_array_equal(res["sweep"]["policy"], 0.0)
+  z = res["policy"]["grip_z"]
+  assert np.ptp(z) < 1e-3 and np.ptp(res["sweep"]["grip_z"]) > 0.01, (z, res["sweep"]["grip_z"])
