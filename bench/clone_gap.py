@@ -68,13 +68,14 @@ def main(argv=None):
     res = measure(env, play.trained_policy(env, train_cfg, ts), play.sweep_policy(env), a.scenes,
                   jax.random.PRNGKey(SCENE_KEY))
     rows = {}
-    print(f"| driver | mean abs(policy - sweep), x y z grip | abs(policy) | abs(sweep) | gap by quarter | grip z by quarter |")
+    print("| driver | mean abs(policy - sweep), x y z grip | abs(policy) | abs(sweep) | gap by quarter | grip z by quarter |")
     print("|---|---|---|---|---|---|")
     for driver, r in res.items():
         quarters = lambda x: [round(float(q.mean()), 3) for q in np.array_split(x, 4)]
-        row = {"gap": r["gap"].mean(0).round(3).tolist(), "policy": r["policy"].mean(0).round(3).tolist(),
-               "sweep": r["sweep"].mean(0).round(3).tolist(), "gap_quarters": quarters(r["gap"]),
-               "grip_z_quarters": quarters(r["grip_z"]), "gap_t0": r["gap"][0].round(3).tolist()}
+        per_dim = lambda x: [round(float(v), 3) for v in x]
+        row = {"gap": per_dim(r["gap"].mean(0)), "policy": per_dim(r["policy"].mean(0)),
+               "sweep": per_dim(r["sweep"].mean(0)), "gap_quarters": quarters(r["gap"]),
+               "grip_z_quarters": quarters(r["grip_z"]), "gap_t0": per_dim(r["gap"][0])}
         rows[driver] = row
         print(f"| {driver} | {row['gap']} | {row['policy']} | {row['sweep']} | {row['gap_quarters']} | "
               f"{row['grip_z_quarters']} |")
