@@ -61,14 +61,16 @@ def main(argv=None):
             raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
         env, train_cfg, ts = play.load_checkpoint(a.checkpoint)
         if env.cfg.task != "declutter":
-            raise ValueError(f"--checkpoint {a.checkpoint} trained task {env.cfg.task!r}; the sweep is a declutter policy")
+            raise ValueError(f"--checkpoint {a.checkpoint} trained task {env.cfg.task!r}; the sweep is a "
+                             "declutter policy")
     except (ValueError, hed_flax.WeightsError) as e:
         cli.fail(PROG, e)
     import jax
     res = measure(env, play.trained_policy(env, train_cfg, ts), play.sweep_policy(env), a.scenes,
                   jax.random.PRNGKey(SCENE_KEY))
     rows = {}
-    print("| driver | mean abs(policy - sweep), x y z grip | abs(policy) | abs(sweep) | gap by quarter | grip z by quarter |")
+    print("| driver | mean abs(policy - sweep), x y z grip | abs(policy) | abs(sweep) | gap by quarter "
+          "| grip z by quarter |")
     print("|---|---|---|---|---|---|")
     for driver, r in res.items():
         quarters = lambda x: [round(float(q.mean()), 3) for q in np.array_split(x, 4)]

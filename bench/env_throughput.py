@@ -117,7 +117,8 @@ def main():
           t_c = bench_c(env, n, args.steps, args.repeats, args.c_threads)
           c_row = dict(c_env_steps_per_s=n * args.steps / t_c, c_physics_steps_per_s=n * args.steps * sub / t_c)
         row = {"preset": name, "num_envs": n, "impl": env.impl, "ray_count": rays, "substeps": sub,
-               "timestep": env.cfg.timestep, "nconmax": env.nconmax, "njmax": env.njmax, "overflow_envs": overflow, "blowup_envs": blowup,
+               "timestep": env.cfg.timestep, "nconmax": env.nconmax, "njmax": env.njmax,
+               "overflow_envs": overflow, "blowup_envs": blowup,
                "mjx_env_steps_per_s": n * args.steps / t_mjx,
                "mjx_physics_steps_per_s": n * args.steps * sub / t_mjx, **c_row}
         rows.append(row)

@@ -236,8 +236,8 @@ def report(out, results, a, n, size, env):
                       f"trained - 2 x random {fmt(verdict['trained_minus_2x_random'])}: "
                       f"**{met(verdict['aim_2x_random'])}**; beats the sweep, trained - sweep "
                       f"{fmt(over_sweep)}: **{met(verdict['aim_beats_sweep'])}**."]
-    card = {**common.card(), "quick": a.quick, **scenes_card(n, a.batch, a.preset, env, size), "checkpoint": a.checkpoint,
-            "baselines_from": a.baselines,
+    card = {**common.card(), "quick": a.quick, **scenes_card(n, a.batch, a.preset, env, size),
+            "checkpoint": a.checkpoint, "baselines_from": a.baselines,
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]
     with open(os.path.join(out, "objects_revealed.md"), "w") as f:

@@ -234,12 +234,13 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
     layout = replay.Layout(mesh.size, n_envs)
     split = lambda tree: sharding.constrain(tree, mesh)  # axis 0 over the devices
 
-    def reward_info(info):
-        """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER."""
+    def reward_info(info, demo=False):
+        """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER, with
+        the demo flag (``demo``: per env, broadcast over the leading axes; the perception loop's demos store 1)."""
         keys = getattr(env, "reward_info_keys", None)
         out = dict(info) if keys is None else {k: info[k] for k in keys}
-        if cfg.flags_demos:  # the learner's own transitions; the perception loop's demos store 1
-            out["demo"] = jnp.zeros(jnp.shape(info["blowup"]), jnp.float32)
+        if cfg.flags_demos:
+            out["demo"] = jnp.broadcast_to(jnp.asarray(demo, jnp.float32), jnp.shape(info["blowup"]))
         return out
 
     def pi(params, noise, og):
@@ -313,10 +314,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
         episodes = split(replay.Episodes(
             obs=with_final(obs["observation"], final.obs["observation"]),
             ag=with_final(obs["achieved_goal"], final.obs["achieved_goal"]),
-            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, reward_info(info))))
-        if cfg.demo_envs:
-            episodes = episodes.replace(info={**episodes.info, "demo": split(jnp.broadcast_to(
-                demo[:, None], (n, horizon)).astype(jnp.float32))})
+            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, reward_info(info, demo))))
         blowup = split(bt(info["blowup"]) if "blowup" in info else jnp.zeros((n, horizon), bool))
         valid = replay.episode_valid(episodes, blowup).astype(jnp.float32)
         learner = 1.0 - demo.astype(jnp.float32)  # the stats are the learner's
