@@ -3,6 +3,7 @@
     python -m mjx_declutter.train --num-envs 64
     python -m mjx_declutter.train --task reach --epochs 5 --logdir runs/reach
     python -m mjx_declutter.train --logdir runs/reach --resume --epochs 10
+    python -m mjx_declutter.train --logdir runs/reach-ft --init-from runs/reach --epochs 20 --action-l2 0.1
 
 The flags are generated from ``EnvConfig`` (config.py), ``TrainConfig`` (ddpg_her.py) and ``RunConfig``
 (here); ``--help`` lists them. ``--preset`` picks the EnvConfig preset and the other environment flags
@@ -38,6 +39,10 @@ PROG = "mjx_declutter.train"
 DEFAULT_PRESET = "single"  # the preset (task declutter) trained when neither --preset nor --task is given
 # may differ on --resume (hed_batch: images per HED call, memory, not behaviour)
 RESUMABLE = ("epochs", "logdir", "resume", "progress", "keep_checkpoints", "hed_batch")
+# may also differ on --init-from (a fine-tuning stage in a new logdir): the loss terms and what the rollouts play,
+# none of which changes the shape of the training state
+FINETUNABLE = RESUMABLE + ("init_from", "bc_weight", "bc_q_filter", "demo_fraction", "demo_envs", "action_l2",
+                           "noise_eps", "random_eps")
 ENV_CHOICES = {"task": config.TASKS, "preset": config.PRESETS, "reward": config.REWARDS,
                "obs_goal": (1, 2, 3), "impl": config.IMPLS,
                "goal_side": config.GOAL_SIDES, "shapes": config.SHAPES}
@@ -51,6 +56,8 @@ class RunConfig:
     keep_checkpoints: int = 3  # checkpoints kept in logdir/checkpoints (one per epoch)
     progress: bool = True  # show a progress bar over epochs
     max_minutes: Optional[float] = None  # stop after the epoch ending past this wall-clock (compile excluded)
+    init_from: Optional[str] = None  # a fine-tuning stage: start this new logdir from the latest checkpoint of that
+    # run (networks, optimisers, normaliser, replay, counters); only the learner flags in FINETUNABLE may differ
 
 
 def parser() -> cli.ArgumentParser:
@@ -231,20 +238,26 @@ def saved_configs(logdir: str, with_perception: bool = False):
                                   "choose another --logdir") from None
 
 
-def resume_configs(flags: dict, logdir: str) -> tuple[EnvConfig, TrainConfig, PerceptionConfig]:
-    """The checkpointed run's configs; explicit flags may only change what RESUMABLE lists. Perception fields an
-    old checkpoint did not save come from the flags."""
+def resume_configs(flags: dict, logdir: str, allowed: Sequence[str] = RESUMABLE,
+                   verb: str = "--resume") -> tuple[EnvConfig, TrainConfig, PerceptionConfig]:
+    """The checkpointed run's configs; explicit flags may only change what ``allowed`` lists (RESUMABLE, or
+    FINETUNABLE for --init-from). Perception fields an old checkpoint did not save come from the flags."""
     env_cfg, train_cfg, perception = saved_configs(logdir, with_perception=True)
     saved = {**dataclasses.asdict(env_cfg), **dataclasses.asdict(train_cfg), **perception}
     for name, value in flags.items():
-        if name not in RESUMABLE and name in saved and saved[name] != value:
+        if name not in allowed and name in saved and saved[name] != value:
             raise ValueError(f"--{name.replace('_', '-')} {value} differs from the checkpointed run's "
-                             f"{saved[name]}; only {', '.join('--' + r.replace('_', '-') for r in RESUMABLE)} "
-                             "may change on --resume")
-    if "epochs" in flags:
-        train_cfg = dataclasses.replace(train_cfg, epochs=flags["epochs"]).validate()
-    # every flag that reaches here either equals the saved value, is resumable, or was not saved
-    return env_cfg, train_cfg, PerceptionConfig(**{**perception, **cli.split(flags, PerceptionConfig)}).validate()
+                             f"{saved[name]}; only {', '.join('--' + r.replace('_', '-') for r in allowed)} "
+                             f"may change on {verb}")
+    changed = {k: v for k, v in cli.split(flags, TrainConfig).items() if k in allowed}
+    new_cfg = dataclasses.replace(train_cfg, **changed).validate()
+    if new_cfg.flags_demos != train_cfg.flags_demos:  # the replay buffer's per-transition info gains or loses a key
+        raise ValueError(f"{verb} {logdir}: its replay buffer {'stores' if train_cfg.flags_demos else 'has no'} "
+                         "demo flags, so --bc-weight, --demo-fraction and --demo-envs must "
+                         f"{'keep one' if train_cfg.flags_demos else 'all stay'} "
+                         f"{'above 0' if train_cfg.flags_demos else 'at 0'}")
+    # every flag that reaches here either equals the saved value, is allowed to change, or was not saved
+    return env_cfg, new_cfg, PerceptionConfig(**{**perception, **cli.split(flags, PerceptionConfig)}).validate()
 
 
 # ------------------------------------------------------------------ the loop
@@ -303,15 +316,23 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     with contextlib.ExitStack() as stack:
         mngr = stack.enter_context(_manager(logdir, run_cfg.keep_checkpoints))
         ts = trainer.init(jax.random.PRNGKey(cfg.seed))
-        if run_cfg.resume:  # restored straight onto this run's shardings, then laid out for its device count
-            step = mngr.latest_step()
+        if run_cfg.resume or run_cfg.init_from:  # restored onto this run's shardings, laid out for its devices
+            source = logdir if run_cfg.resume else run_cfg.init_from
+            src = mngr if run_cfg.resume else stack.enter_context(_manager(source, 1, read_only=True))
+            step = src.latest_step()
             try:
-                saved = mngr.restore(step, args=ocp.args.Composite(
+                saved = src.restore(step, args=ocp.args.Composite(
                     state=ocp.args.StandardRestore(sharding.abstract(ts)), config=ocp.args.JsonRestore()))
             except Exception as e:  # a tree or shapes of another version, or a damaged step: one line
-                raise CheckpointError(f"cannot restore checkpoint {step} in {logdir}/checkpoints into this run's "
+                raise CheckpointError(f"cannot restore checkpoint {step} in {source}/checkpoints into this run's "
                                       f"training state ({type(e).__name__}: {e})") from None
             ts = trainer.relayout(saved["state"], saved["config"].get("replay_shards", 1))
+            # the fine-tuning stages this run started from, kept with every checkpoint it writes
+            stages = saved["config"].get("init_from", [])
+            if run_cfg.init_from:
+                stages = stages + [{"logdir": os.path.abspath(source), "epoch": int(step)}]
+            if stages:
+                saved_config["init_from"] = stages
         start = int(ts.epoch)
         writer = log = None
         if main:  # the log restarts after the restored epoch: no gaps, no duplicates (trim_log)
@@ -319,7 +340,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
             trim_log(log_path, start)
             log = stack.enter_context(open(log_path, "a"))
             # TensorBoard hides the events logged after the checkpoint (steps are env steps)
-            purge = int(sharding.fetch(ts.env_steps)) + 1 if start else None
+            purge = int(sharding.fetch(ts.env_steps)) + 1 if run_cfg.resume and start else None
             writer = stack.enter_context(SummaryWriter(os.path.join(logdir, "tb"), purge_step=purge))
         if main:  # the first compile takes minutes on a CPU; say so before the progress bar starts
             print(f"{PROG}: compiling the training epoch ({env_cfg.task}, num_envs {cfg.num_envs}, "
@@ -346,7 +367,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
                 hook_s = time.perf_counter() - t1
                 extra = {**extra, "epoch_end_s": hook_s, "epoch_end_share": hook_s / (seconds + hook_s)}
             rec = {**epoch_record(ts, metrics, seconds, cfg, env.episode_length), **extra}
-            if not records and start == 0:
+            if not records and (start == 0 or run_cfg.init_from):
                 rec["compile_s"] = compile_s
             if main:  # the line goes first: a kill before the checkpoint completes leaves a line that trim_log drops
                 log.write(json.dumps(rec) + "\n")
@@ -384,6 +405,14 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         env_cfg, train_cfg, run_cfg = configs(flags)
         cli.check_logdir(run_cfg.logdir)
         latest = latest_epoch(run_cfg.logdir)
+        if run_cfg.resume and run_cfg.init_from:
+            raise ValueError("--resume continues the run in --logdir and --init-from starts a new one from another "
+                             "run: pass one of them")
+        if run_cfg.init_from:
+            if os.path.abspath(run_cfg.init_from) == os.path.abspath(run_cfg.logdir):
+                raise ValueError(f"--init-from {run_cfg.init_from} is --logdir itself: pass --resume to continue it")
+            if latest_epoch(run_cfg.init_from) is None:
+                raise ValueError(f"--init-from {run_cfg.init_from}: no checkpoint in {run_cfg.init_from}/checkpoints")
         if run_cfg.resume:
             if latest is None:
                 raise ValueError(f"--resume: no checkpoint in {run_cfg.logdir}/checkpoints")
@@ -391,6 +420,12 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         elif latest is not None:
             raise ValueError(f"{run_cfg.logdir} already holds checkpoints (latest epoch {latest}); pass --resume "
                              "to continue that run or choose another --logdir")
+        elif run_cfg.init_from:
+            env_cfg, train_cfg, perception_cfg = resume_configs(flags, run_cfg.init_from, FINETUNABLE, "--init-from")
+            start = latest_epoch(run_cfg.init_from)
+            if train_cfg.epochs <= start:
+                raise ValueError(f"--epochs {train_cfg.epochs} counts from the start of {run_cfg.init_from}, which "
+                                 f"ended at epoch {start}: pass --epochs above {start}")
         else:
             perception_cfg = perception_config(flags)
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())

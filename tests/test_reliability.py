@@ -6,6 +6,7 @@ The bad-input tests fail before any env is built. The training runs share one ti
 (bench/kill_resume.py's TINY), so that after the first compile every run hits the persistent compile cache
 (tests/conftest.py); the full 10-kill version is ``python bench/kill_resume.py``.
 """
+import dataclasses
 import json
 import os
 import shutil
@@ -342,6 +343,55 @@ def test_checkpoint_of_an_incompatible_state(capsys, runs, tmp_path):
     after = snapshot(logdir)
     assert {k: v[0] for k, v in after.items() if not k.startswith("tb")} == \
         {k: v[0] for k, v in before.items() if not k.startswith("tb")}
+
+
+# ------------------------------------------------------------------ --init-from: a fine-tuning stage
+def test_init_from_refusals(capsys, tmp_path):
+    """What --init-from cannot do is refused in one line before anything is built, and the source is untouched."""
+    src, ft = str(tmp_path / "src"), str(tmp_path / "ft")
+    _config_only_checkpoint(src, json.loads(json.dumps(config.preset("reach").__dict__)),
+                            dataclasses.asdict(TrainConfig(epochs=2)), step=2)
+    before = snapshot(tmp_path)
+    for argv, message in [
+            (["--init-from", str(tmp_path / "none")], f"--init-from {tmp_path / 'none'}: no checkpoint in"),
+            (["--init-from", src, "--logdir", src], f"--init-from {src} is --logdir itself: pass --resume"),
+            (["--init-from", src, "--resume"], "pass one of them"),
+            (["--init-from", src, "--epochs", "2"], f"which ended at epoch 2: pass --epochs above 2"),
+            (["--init-from", src, "--epochs", "4", "--hidden", "32"],
+             "--hidden 32 differs from the checkpointed run's 256; only --epochs"),
+            (["--init-from", src, "--epochs", "4", "--bc-weight", "1"],
+             f"--init-from {src}: its replay buffer has no demo flags, so --bc-weight, --demo-fraction and "
+             "--demo-envs must all stay at 0")]:
+        err = exit_2(capsys, ["--logdir", ft, *argv] if "--logdir" not in argv else argv)
+        assert message in err, (argv, err)
+        assert "may change on --init-from" in err or "--hidden" not in argv
+    assert snapshot(tmp_path) == before and not os.path.exists(ft)
+
+
+@pytest.mark.slow
+def test_init_from_continues_the_run_and_takes_new_loss_flags(runs, tmp_path):
+    """A fine-tuning stage with unchanged flags is the uninterrupted run: from run a's twin stopped at epoch 2,
+    epochs 3 and 4 equal run a's. With another --action-l2 they differ, the source is left as it was, and the
+    stage's checkpoints record where it started."""
+    src, same, l2 = tmp_path / "src", tmp_path / "same", tmp_path / "l2"
+    assert subprocess.run(kill_resume.train_cmd(str(src), 2, False), cwd=REPO, env=kill_resume.child_env(),
+                          capture_output=True).returncode == 0
+    before = snapshot(src)
+    procs = [subprocess.Popen(kill_resume.train_cmd(str(d), EPOCHS, False, extra=["--init-from", str(src), *x]),
+                              cwd=REPO, env=kill_resume.child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for d, x in ((same, []), (l2, ["--action-l2", "3.0"]))]
+    for p in procs:
+        assert _wait(p) == 0
+    reference = [kill_resume.strip(x) for x in kill_resume.jsonl(str(runs["a"]))]
+    assert [kill_resume.strip(x) for x in kill_resume.jsonl(str(src))] == reference[:2]
+    assert [kill_resume.strip(x) for x in kill_resume.jsonl(str(same))] == reference[2:]
+    changed = [kill_resume.strip(x) for x in kill_resume.jsonl(str(l2))]
+    assert [x["epoch"] for x in changed] == [3, 4] and changed[0]["env_steps"] == reference[2]["env_steps"]
+    assert changed[0]["actor_loss"] != reference[2]["actor_loss"]
+    assert snapshot(src) == before
+    with train._manager(str(l2), 1, read_only=True) as mngr:
+        saved = mngr.restore(EPOCHS, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+    assert saved["init_from"] == [{"logdir": str(src), "epoch": 2}] and saved["train"]["action_l2"] == 3.0
 
 
 # ------------------------------------------------------------------ physics blow-ups
