@@ -67,20 +67,30 @@ def check_logdir(path: str) -> None:
 
 
 def field_comments(cls: type) -> dict[str, str]:
-    """Trailing ``# comment`` of each ``name: type = default`` line in a dataclass's source."""
+    """Trailing ``# comment`` of each ``name: type = default`` line in a dataclass's source, with the comment-only
+    lines right below it that continue it."""
     try:
         source = inspect.getsource(cls)
     except (OSError, TypeError):
         return {}
     out, line_start = {}, {}
+    last = None  # (field, line) of the comment being continued
     tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
     for i, tok in enumerate(tokens):
         if tok.type == tokenize.NAME and i + 1 < len(tokens) and tokens[i + 1].string == ":":
             prev = tokens[i - 1] if i else None
             if prev is None or prev.type in (tokenize.INDENT, tokenize.NEWLINE, tokenize.NL, tokenize.DEDENT):
                 line_start.setdefault(tok.start[0], tok.string)
-        elif tok.type == tokenize.COMMENT and tok.start[0] in line_start:
-            out.setdefault(line_start[tok.start[0]], tok.string.lstrip("#").strip())
+        elif tok.type == tokenize.COMMENT:
+            text = tok.string.lstrip("#").strip()
+            if tok.start[0] in line_start and line_start[tok.start[0]] not in out:
+                last = (line_start[tok.start[0]], tok.start[0])
+                out[last[0]] = text
+            elif last and tok.start[0] == last[1] + 1 and tok.line.lstrip().startswith("#"):
+                last = (last[0], tok.start[0])
+                out[last[0]] += " " + text
+            else:
+                last = None
     return out
 
 

@@ -57,7 +57,8 @@ class RunConfig:
     progress: bool = True  # show a progress bar over epochs
     max_minutes: Optional[float] = None  # stop after the epoch ending past this wall-clock (compile excluded)
     init_from: Optional[str] = None  # a fine-tuning stage: start this new logdir from the latest checkpoint of that
-    # run (networks, optimisers, normaliser, replay, counters); only the learner flags in FINETUNABLE may differ
+    # run (networks, optimisers, normaliser, replay, counters); of the learner flags only --bc-*, --demo-*,
+    # --action-l2, --noise-eps and --random-eps may differ
 
 
 def parser() -> cli.ArgumentParser:

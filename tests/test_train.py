@@ -66,6 +66,11 @@ def test_field_comments():
     assert comments["replay_k"].startswith("relabelled : original goals")
     assert comments["gamma"] == "discount; none: 1 − 1/T"
     assert len(comments) == len(dataclasses.fields(TrainConfig))
+    # a comment continued on the lines below its field is read whole; the blank line after it ends it
+    assert comments["demo_fraction"].endswith("here a second draw from the one buffer); 0: demos are drawn like "
+                                              "any episode")
+    assert comments["demo_envs"].startswith("> 0: this many envs") and comments["demo_envs"].endswith(
+        "kept out of train/ stats")
 
 
 def test_configs_from_flags():
