@@ -70,11 +70,19 @@ class TrainConfig:
 
     demo_envs: int = 0  # > 0: this many envs of every training rollout play the scripted demonstration (the sweep,
     # play.sweep_policy) instead of the learner, inside the compiled epoch; stored as demos, kept out of train/ stats
+    dagger: bool = False  # with --bc-weight: the scripted demonstration also labels every state the learner visits
+    # (its action is stored with each transition) and the cloning term follows the labels on all transitions, the
+    # learner's own included (DAgger, Ross et al. 2011); off: only the demo transitions are cloned
 
     @property
     def flags_demos(self) -> bool:
         """Whether stored transitions carry info['demo'] (1: a demonstration), which cloning and demo_fraction read."""
         return self.bc_weight > 0 or self.demo_fraction > 0 or self.demo_envs > 0
+
+    @property
+    def plays_demo(self) -> bool:
+        """Whether the compiled epoch runs the demonstration policy (make_train's demo_policy)."""
+        return self.demo_envs > 0 or self.dagger
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError with a one-line message for values the learner cannot use."""
@@ -92,6 +100,8 @@ class TrainConfig:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
         if not 0 <= self.demo_envs < self.num_envs:
             raise ValueError(f"demo_envs must be in [0, num_envs={self.num_envs}), got {self.demo_envs}")
+        if self.dagger and not self.bc_weight > 0:
+            raise ValueError("dagger labels are followed by the cloning term: it needs bc_weight > 0")
         if not 0.0 <= self.demo_fraction < 1.0:
             raise ValueError(f"demo_fraction must be in [0, 1), got {self.demo_fraction}")
         if not 0.0 <= self.random_eps <= 1.0:
@@ -137,15 +147,18 @@ def _wmean(x: jax.Array, w: jax.Array) -> jax.Array:
 
 
 def make_losses(pi: Callable, q: Callable, gamma: float, clip_range: tuple[float, float],
-                action_l2: float, max_u: float, bc_weight: float = 0.0, bc_q_filter: bool = True):
+                action_l2: float, max_u: float, bc_weight: float = 0.0, bc_q_filter: bool = True,
+                dagger: bool = False):
     """DDPG losses (Lillicrap et al. 2016, eqs. 4–6; thesis Algorithm 1, steps 5–7) over weighted batches.
 
     ``pi(params, noise, og)`` and ``q(params, noise, og, u)`` apply the networks; a batch holds ``og``,
     ``og2`` (normalised obs ‖ goal at t and t+1), ``u``, ``r`` and the weights ``w``; ``noise`` holds the
     ε of each network for this update. With ``bc_weight`` > 0 the batch also holds ``demo`` (1 for a transition
-    of a stored demonstration), and the actor loss adds Nair et al.'s (2018) Q-filtered cloning term:
-    bc_weight × the mean, over the demo transitions where Q(s, a_demo) > Q(s, π(s)), of |π(s) − a_demo|².
-    ``bc_q_filter=False`` drops the filter: the mean runs over every demo transition.
+    of a stored demonstration) and ``label`` (the demonstration's action: the stored action, or with DAgger
+    labels the demonstration policy's action at that state), and the actor loss adds Nair et al.'s (2018)
+    Q-filtered cloning term: bc_weight × the mean, over the demo transitions where Q(s, a_demo) > Q(s, π(s)),
+    of |π(s) − a_demo|². ``bc_q_filter=False`` drops the filter: the mean runs over every demo transition.
+    ``dagger`` clones the labels of every transition, not only the demo ones.
     """
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch, noise):
         u2 = pi(target_actor_params, noise["target_actor"], batch["og2"])
@@ -162,12 +175,13 @@ def make_losses(pi: Callable, q: Callable, gamma: float, clip_range: tuple[float
         loss = -_wmean(q_pi, batch["w"]) + action_l2 * _wmean(penalty, batch["w"])
         if not bc_weight:
             return loss, {}
-        q_demo = q(critic_params, noise["critic"], batch["og"], batch["u"])
+        label = batch.get("label", batch["u"])
+        q_demo = q(critic_params, noise["critic"], batch["og"], label)
         better = (q_demo > q_pi) if bc_q_filter else jnp.ones_like(q_pi, bool)
-        keep = jax.lax.stop_gradient(batch["w"] * batch["demo"] * better)  # the Q-filter
-        bc = _wmean(jnp.sum((u - batch["u"]) ** 2, axis=-1), keep)
-        return loss + bc_weight * bc, {"bc_loss": bc, "bc_share": jnp.sum(keep) / jnp.maximum(jnp.sum(
-            batch["w"] * batch["demo"]), 1.0)}
+        cloned = batch["w"] if dagger else batch["w"] * batch["demo"]  # the transitions with a demo action
+        keep = jax.lax.stop_gradient(cloned * better)  # the Q-filter
+        bc = _wmean(jnp.sum((u - label) ** 2, axis=-1), keep)
+        return loss + bc_weight * bc, {"bc_loss": bc, "bc_share": jnp.sum(keep) / jnp.maximum(jnp.sum(cloned), 1.0)}
 
     return critic_loss, actor_loss
 
@@ -213,10 +227,12 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
                demo_policy: Optional[Callable] = None) -> Trainer:
     """Build the compiled DDPG+HER learner for ``env`` (the DeclutterEnv contract of docs/design.md) on ``mesh``
     (default: all devices). ``demo_policy(states, key) -> actions in [-1, 1]`` (batched, jittable; play.py's
-    policies) is what the first ``cfg.demo_envs`` envs of every training rollout play."""
+    policies) is what the first ``cfg.demo_envs`` envs of every training rollout play, and with ``cfg.dagger``
+    it labels every state of the training rollouts."""
     cfg.validate()
-    if cfg.demo_envs and demo_policy is None:
-        raise ValueError(f"demo_envs {cfg.demo_envs} needs a demonstration policy (make_train's demo_policy)")
+    if cfg.plays_demo and demo_policy is None:
+        raise ValueError(f"{'dagger' if cfg.dagger else f'demo_envs {cfg.demo_envs}'} needs a demonstration policy "
+                         "(make_train's demo_policy)")
     mesh = sharding.make_mesh() if mesh is None else mesh
     sharding.check_divisible(cfg.num_envs, cfg.batch_size, mesh.size)
     horizon, n_envs = env.episode_length, cfg.num_envs
@@ -234,13 +250,16 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
     layout = replay.Layout(mesh.size, n_envs)
     split = lambda tree: sharding.constrain(tree, mesh)  # axis 0 over the devices
 
-    def reward_info(info, demo=False):
+    def reward_info(info, demo=False, label=None):
         """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER, with
-        the demo flag (``demo``: per env, broadcast over the leading axes; the perception loop's demos store 1)."""
+        the demo flag (``demo``: per env, broadcast over the leading axes; the perception loop's demos store 1)
+        and, with DAgger labels, the demonstration's action ``label``."""
         keys = getattr(env, "reward_info_keys", None)
         out = dict(info) if keys is None else {k: info[k] for k in keys}
         if cfg.flags_demos:
             out["demo"] = jnp.broadcast_to(jnp.asarray(demo, jnp.float32), jnp.shape(info["blowup"]))
+        if cfg.dagger:
+            out["label"] = label
         return out
 
     def pi(params, noise, og):
@@ -250,7 +269,8 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
         return critic.apply({"params": params, "noise": noise}, og, u)
 
     critic_loss, actor_loss = make_losses(pi, q, gamma, target_clip_range(cfg, env, gamma),
-                                          cfg.action_l2, cfg.max_u, cfg.bc_weight, cfg.bc_q_filter)
+                                          cfg.action_l2, cfg.max_u, cfg.bc_weight, cfg.bc_q_filter,
+                                          cfg.dagger)
 
     def draw(noise0, key, kind):
         return noisy.resample(noise0, key, kind) if kind else noise0
@@ -302,19 +322,21 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
 
         def step(states, k):
             u = act(ts, states.obs, noise, k, explore)
+            label = cfg.max_u * demo_policy(states, k) if cfg.plays_demo else None  # the demo's action here
             if cfg.demo_envs:
-                u = jnp.where(demo[:, None], cfg.max_u * demo_policy(states, k), u)
+                u = jnp.where(demo[:, None], label, u)
             u = split(u)
             nxt = split(jax.vmap(env.step)(states, u / cfg.max_u))
-            return nxt, (states.obs, u, nxt.info, nxt.reward, nxt.metrics)
+            return nxt, (states.obs, u, label, nxt.info, nxt.reward, nxt.metrics)
 
-        final, (obs, u, info, reward, metrics) = jax.lax.scan(step, states, jax.random.split(k_steps, horizon))
+        final, (obs, u, label, info, reward, metrics) = jax.lax.scan(step, states,
+                                                                     jax.random.split(k_steps, horizon))
         bt = lambda x: jnp.swapaxes(x, 0, 1)  # (T, n, …) -> (n, T, …)
         with_final = lambda seq, last: jnp.concatenate([bt(seq), last[:, None]], axis=1)
         episodes = split(replay.Episodes(
             obs=with_final(obs["observation"], final.obs["observation"]),
             ag=with_final(obs["achieved_goal"], final.obs["achieved_goal"]),
-            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, reward_info(info, demo))))
+            g=bt(obs["desired_goal"]), u=bt(u), info=jax.tree.map(bt, reward_info(info, demo, label))))
         blowup = split(bt(info["blowup"]) if "blowup" in info else jnp.zeros((n, horizon), bool))
         valid = replay.episode_valid(episodes, blowup).astype(jnp.float32)
         learner = 1.0 - demo.astype(jnp.float32)  # the stats are the learner's
@@ -333,7 +355,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
                                 cfg.demo_fraction)
         tr = split(tr)  # data parallel: each device takes batch_size / D rows; the loss means sum over devices
         batch = {"og": normalise(ts, tr.o, tr.g), "og2": normalise(ts, tr.o2, tr.g), "u": tr.u,
-                 "r": tr.r, "w": tr.w, "demo": tr.demo}
+                 "r": tr.r, "w": tr.w, "demo": tr.demo, "label": tr.label}
         noise_key, k = jax.random.split(ts.noise_key)
         noise = update_noise(k)
         (c_loss, aux), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(
@@ -417,7 +439,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
             g=jax.ShapeDtypeStruct((1, horizon, env.goal_size), jnp.float32),
             u=jax.ShapeDtypeStruct((1, horizon, env.action_size), jnp.float32),
             info=jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, horizon, *x.shape), x.dtype),
-                              reward_info(step_shape.info)))
+                              reward_info(step_shape.info, label=u0)))
         return TrainingState(
             actor_params=a_params, critic_params=c_params,
             target_actor_params=a_params, target_critic_params=c_params,

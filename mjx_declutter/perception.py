@@ -211,15 +211,15 @@ class PerceptionLoop:
         keys = getattr(env, "reward_info_keys", None)
         self._reward_info = (lambda info: dict(info)) if keys is None else (lambda info: {k: info[k] for k in keys})
 
-        def step(ts, states, noise, key, explore):
-            u = policy.act(ts, states.obs, noise, key, explore)
-            return jax.vmap(env.step)(states, u / policy.max_u), u
-
         sweep = play.sweep_policy(env)
+
+        def step(ts, states, noise, key, explore):  # -> (next states, action, the sweep's action: a DAgger label)
+            u = policy.act(ts, states.obs, noise, key, explore)
+            return jax.vmap(env.step)(states, u / policy.max_u), u, sweep(states, key) * policy.max_u
 
         def demo_step(ts, states, noise, key, explore):  # the scripted sweep, its actions in the learner's units
             a = sweep(states, key)
-            return jax.vmap(env.step)(states, a), a * policy.max_u
+            return jax.vmap(env.step)(states, a), a * policy.max_u, a * policy.max_u
 
         # The trainer's replay layout (Trainer.layout); make_train's default mesh spans every device.
         layout = replay.Layout(jax.device_count(), n) if layout is None else layout
@@ -277,14 +277,16 @@ class PerceptionLoop:
         no_blowup = jnp.zeros(self.n, bool)
         flag = {"demo": jnp.full(self.n, float(demo))} if self.train_cfg.flags_demos else {}  # as ddpg_her stores
         for t, k in enumerate(jax.random.split(k_steps, self.horizon)):
-            states, u = step(ts, states, noise, k, jnp.asarray(explore))
+            states, u, label = step(ts, states, noise, k, jnp.asarray(explore))
             if self.cfg.measure == "step" or t == self.horizon - 1:
                 end = self.perception.measure(states)
                 if not self.env_counts:
                     states = self._set(states, jnp.asarray(end.source(src)))
             obs.append(states.obs)
             us.append(u)
-            infos.append({**self._reward_info(states.info), **flag, "blowup": states.info.get("blowup", no_blowup)})
+            labels = {"label": label} if self.train_cfg.dagger else {}  # as ddpg_her stores
+            infos.append({**self._reward_info(states.info), **flag, **labels,
+                          "blowup": states.info.get("blowup", no_blowup)})
         stack = lambda xs, axis=1: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)
         o, info = stack(obs), stack(infos)
         episodes = replay.Episodes(obs=o["observation"], ag=o["achieved_goal"], g=o["desired_goal"][:, :-1],

@@ -72,6 +72,11 @@ def sweep_policy(env) -> Act:
     return act
 
 
+def demo_policy(env, train_cfg) -> Act | None:
+    """What make_train's demonstrations play (--demo-envs, --dagger): the sweep, or None if the learner plays none."""
+    return sweep_policy(env) if train_cfg.plays_demo else None
+
+
 def trained_policy(env, train_cfg, ts) -> Act:
     """The learner's mean policy (no exploration) from a training state."""
     from mjx_declutter.perception import make_policy
@@ -94,8 +99,8 @@ def load_checkpoint(logdir: str):
         raise ValueError(f"no checkpoint in {logdir}/checkpoints (pass the --logdir of a train run)")
     env_cfg, train_cfg = train.saved_configs(logdir)
     env = DeclutterEnv(env_cfg)
-    demos = sweep_policy(env) if train_cfg.demo_envs else None
-    abstract = jax.eval_shape(make_train(env, train_cfg, demo_policy=demos).init, jax.random.PRNGKey(0))
+    abstract = jax.eval_shape(make_train(env, train_cfg, demo_policy=demo_policy(env, train_cfg)).init,
+                              jax.random.PRNGKey(0))
     with train._manager(logdir, 1, read_only=True) as mngr:
         ts = mngr.restore(mngr.latest_step(), args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
     return env, train_cfg, ts["state"]

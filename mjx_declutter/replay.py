@@ -109,6 +109,7 @@ class Transitions:
     w: jax.Array         # 1 for a sampled valid transition, 0 if the buffer held none
     relabelled: jax.Array
     demo: jax.Array      # 1 for a transition of a stored demonstration (info["demo"]), else 0
+    label: jax.Array     # the demonstration's action: info["label"] where stored (DAgger labels), else u
 
 
 def init(capacity: int, example: Episodes, key: jax.Array) -> ReplayState:
@@ -218,10 +219,11 @@ def transitions_at(episodes: Episodes, ep: jax.Array, t: jax.Array, g: jax.Array
     """Gather transitions (ep, t) with goal g; the reward is recomputed as r(ag_{t+1}, g, info_t)."""
     ag2 = episodes.ag[ep, t + 1]
     info = jax.tree.map(lambda x: x[ep, t], episodes.info)
-    demo = info["demo"] if isinstance(info, dict) and "demo" in info else jnp.zeros(t.shape)
+    u = episodes.u[ep, t]
+    extra = info if isinstance(info, dict) else {}
     return dict(o=episodes.obs[ep, t], o2=episodes.obs[ep, t + 1], ag=episodes.ag[ep, t], ag2=ag2,
-                g=g, u=episodes.u[ep, t], r=reward_fn(ag2, g, info).astype(jnp.float32),
-                demo=jnp.asarray(demo, jnp.float32))
+                g=g, u=u, r=reward_fn(ag2, g, info).astype(jnp.float32),
+                demo=jnp.asarray(extra.get("demo", jnp.zeros(t.shape)), jnp.float32), label=extra.get("label", u))
 
 
 def demo_count(batch_size: int, demo_fraction: float) -> int:

@@ -303,8 +303,8 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     if env is None:
         from mjx_declutter.env import DeclutterEnv
         env = DeclutterEnv(env_cfg, num_envs=cfg.num_envs)
-    from mjx_declutter import play  # the scripted sweep, which --demo-envs plays inside the compiled epoch
-    trainer = make_train(env, cfg, mesh, demo_policy=play.sweep_policy(env) if cfg.demo_envs else None)
+    from mjx_declutter import play  # the scripted sweep, which --demo-envs and --dagger play in the compiled epoch
+    trainer = make_train(env, cfg, mesh, demo_policy=play.demo_policy(env, cfg))
     logdir = run_cfg.logdir
     os.makedirs(logdir, exist_ok=True)
     # replay_shards: the device count the buffer's episode arrays are laid out for (replay.Layout)
@@ -432,11 +432,13 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
         if env_cfg.task == "declutter":
             check_count_source(env_cfg, perception_cfg)
-        if train_cfg.demo_envs and env_cfg.task != "declutter":
-            raise ValueError(f"--demo-envs {train_cfg.demo_envs} plays the declutter sweep: it needs --task declutter")
+        if train_cfg.plays_demo and env_cfg.task != "declutter":
+            flag = "--dagger" if train_cfg.dagger else f"--demo-envs {train_cfg.demo_envs}"
+            raise ValueError(f"{flag} plays the declutter sweep: it needs --task declutter")
         loop_demos = env_cfg.task == "declutter" and perception_cfg.perceive and perception_cfg.demo_episodes > 0
-        if (train_cfg.bc_weight > 0 or train_cfg.demo_fraction > 0) and not (loop_demos or train_cfg.demo_envs):
-            flag = (f"--bc-weight {train_cfg.bc_weight}" if train_cfg.bc_weight > 0
+        if (train_cfg.demo_fraction > 0 or (train_cfg.bc_weight > 0 and not train_cfg.dagger)) and not (
+                loop_demos or train_cfg.demo_envs):
+            flag = (f"--bc-weight {train_cfg.bc_weight}" if train_cfg.bc_weight > 0 and not train_cfg.dagger
                     else f"--demo-fraction {train_cfg.demo_fraction}")
             raise ValueError(f"{flag} reads demonstrations: it needs --demo-envs >= 1, or --demo-episodes >= 1 "
                              "(task declutter, perception on)")

@@ -308,6 +308,31 @@ def test_demo_envs_play_the_demonstration_inside_the_epoch():
     assert cfg.flags_demos and not dataclasses.replace(cfg, demo_envs=0).flags_demos
 
 
+def test_dagger_labels_every_state_with_the_demonstration():
+    """--dagger: every stored transition, the learner's own included, carries the demo policy's action at its
+    state (the straight line to the goal, recomputed here from the stored observations); the demo envs' label is
+    the action they took, and the learner's actions are not the labels."""
+    env = PointReach()
+    to_goal = lambda states, key: jnp.pad(jnp.clip(states.obs["observation"][:, 2:] / 0.3, -1, 1), ((0, 0), (0, 2)))
+    with pytest.raises(ValueError, match="dagger labels are followed by the cloning term: it needs bc_weight > 0"):
+        dataclasses.replace(TINY, dagger=True).validate()
+    for demo_envs in (0, 2):
+        cfg = dataclasses.replace(TINY, n_cycles=2, n_batches=2, demo_envs=demo_envs, dagger=True, bc_weight=1.0)
+        with pytest.raises(ValueError, match="dagger needs a demonstration policy"):
+            make_train(env, cfg) if not demo_envs else make_train(env, dataclasses.replace(cfg, demo_envs=0))
+        trainer = make_train(env, cfg, demo_policy=to_goal)
+        ts, metrics = trainer.epoch(trainer.init(jax.random.PRNGKey(5)))
+        n = cfg.n_cycles * cfg.num_envs
+        eps = jax.tree.map(lambda x: np.asarray(x)[:n], ts.replay.episodes)
+        want = cfg.max_u * np.pad(np.clip(eps.obs[:, :-1, 2:] / 0.3, -1, 1), ((0, 0), (0, 0), (0, 2)))
+        np.testing.assert_allclose(eps.info["label"], want, atol=1e-6)
+        learner = eps.info["demo"][:, 0] == 0
+        assert learner.sum() == n - cfg.n_cycles * demo_envs
+        np.testing.assert_allclose(eps.u[~learner], eps.info["label"][~learner], atol=1e-6)
+        assert not np.allclose(eps.u[learner], eps.info["label"][learner], atol=1e-2)
+        assert np.isfinite(metrics["bc_loss"]) and float(metrics["bc_share"]) > 0
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="num_envs"):
         TrainConfig(num_envs=0).validate()
@@ -346,3 +371,12 @@ def test_bc_loss_clones_only_the_demo_actions_the_critic_prefers():
     (loss, aux), grad = jax.value_and_grad(unfiltered, has_aux=True)(params, None, batch, noise)
     assert float(aux["bc_share"]) == pytest.approx(1.0) and float(aux["bc_loss"]) == pytest.approx(1.0)
     assert float(grad["a"]) == pytest.approx(-5.0 / 3.0)
+    # DAgger labels: every row is cloned toward its label, the learner's row 2 too (label 3 = c: Q 0 > Q(pi) -4),
+    # still Q-filtered (row 1's label 0 is rated equal to pi: not cloned). bc = ((1 - 2)^2 + (1 - 3)^2) / 2 = 2.5,
+    # and its gradient 2 x mean(2(a - 2), 2(a - 3)) = -6
+    labelled = {**batch, "label": jnp.array([[2.0], [0.0], [3.0]])}
+    _, dagger = make_losses(pi, q, 0.9, (-10.0, 0.0), action_l2=0.0, max_u=1.0, bc_weight=2.0, dagger=True)
+    (loss, aux), grad = jax.value_and_grad(dagger, has_aux=True)(params, None, labelled, noise)
+    assert float(aux["bc_loss"]) == pytest.approx(2.5) and float(aux["bc_share"]) == pytest.approx(2.0 / 3.0)
+    assert float(loss) == pytest.approx(1.75 + 2.0 * 2.5)
+    assert float(grad["a"]) == pytest.approx(-5.0 / 3.0 - 6.0)

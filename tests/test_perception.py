@@ -8,13 +8,14 @@ the contour terms alone; and `python -m mjx_declutter.train` runs the loop by de
 import dataclasses
 import json
 import os
+import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_declutter import config, contours, hed_flax, replay, train
+from mjx_declutter import config, contours, hed_flax, play, replay, train
 from mjx_declutter.ddpg_her import TrainConfig, make_train
 from mjx_declutter.env import DeclutterEnv
 from mjx_declutter.perception import Perception, PerceptionConfig, PerceptionLoop
@@ -324,3 +325,22 @@ def test_bc_weight_flags_the_demos_and_clones_them(env, perception):
     demo_rows = np.asarray(tr.demo)
     assert np.all(demo_rows[:32] == 1.0) and demo_rows[32:].mean() < 1.0  # the rest: learner's and demos
     np.testing.assert_array_equal(tr.w, 1.0)
+
+
+def test_dagger_labels_the_measured_episodes_with_the_sweep(env, perception):
+    """--dagger through the perception loop: each stored step of the learner's measured episode carries the
+    sweep's action at that state (the sweep recomputed from the stored observation and step), and the demo
+    episode's labels are the actions it took."""
+    tcfg = dataclasses.replace(TCFG, bc_weight=1.0, dagger=True)
+    ts = make_train(env, tcfg, demo_policy=play.sweep_policy(env)).init(jax.random.PRNGKey(0))
+    loop = PerceptionLoop(env, tcfg, PerceptionConfig(render_height=H, render_width=W, demo_episodes=1),
+                          perception=perception)
+    ts, _ = loop(env, ts)
+    learner, demo = _stored(ts, 0), _stored(ts, N)
+    sweep = play.sweep_policy(env)
+    for t in range(T):
+        states = types.SimpleNamespace(info={"t": jnp.full(N, t)}, obs={"observation": jnp.asarray(learner.obs[:, t])})
+        want = tcfg.max_u * np.asarray(sweep(states, jax.random.PRNGKey(0)))
+        np.testing.assert_allclose(learner.info["label"][:, t], want, atol=1e-6)
+    np.testing.assert_allclose(demo.info["label"], demo.u, atol=1e-6)
+    assert not np.allclose(learner.info["label"], learner.u, atol=1e-2)
