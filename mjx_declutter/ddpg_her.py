@@ -129,6 +129,19 @@ class TrainingState:
     epoch: jax.Array
 
 
+@flax.struct.dataclass
+class PolicyState:
+    """What the learner's policy acts from (perception.make_policy): the part of a TrainingState that train.py
+    also saves on its own, in logdir/policy, small enough to copy off the machine that trained it."""
+    actor_params: Any
+    obs_norm: Normaliser
+    goal_norm: Normaliser
+
+    @classmethod
+    def of(cls, ts) -> "PolicyState":
+        return cls(actor_params=ts.actor_params, obs_norm=ts.obs_norm, goal_norm=ts.goal_norm)
+
+
 class Trainer(NamedTuple):
     init: Callable[[jax.Array], TrainingState]
     epoch: Callable[[TrainingState], tuple[TrainingState, dict]]

@@ -90,20 +90,28 @@ def trained_policy(env, train_cfg, ts) -> Act:
 
 
 def load_checkpoint(logdir: str):
-    """(env_cfg, train_cfg, ts) of the newest checkpoint in a train logdir. NOT jittable (host)."""
+    """(env, train_cfg, policy state) of the newest epoch of a train logdir. NOT jittable (host).
+
+    Reads logdir/policy (the actor and normalisers alone) where it holds that epoch, or where the logdir has no
+    full checkpoints (a copy of logdir/policy from another machine); else restores the full checkpoint."""
     import orbax.checkpoint as ocp
     from mjx_declutter import train
-    from mjx_declutter.ddpg_her import make_train
+    from mjx_declutter.ddpg_her import PolicyState, make_train
     from mjx_declutter.env import DeclutterEnv
-    if train.latest_epoch(logdir) is None:
-        raise ValueError(f"no checkpoint in {logdir}/checkpoints (pass the --logdir of a train run)")
-    env_cfg, train_cfg = train.saved_configs(logdir)
+    full, small = train.latest_epoch(logdir), train.latest_epoch(logdir, train.POLICY)
+    if full is None and small is None:
+        raise ValueError(f"no checkpoint in {logdir}/checkpoints or {logdir}/{train.POLICY} (pass the --logdir of "
+                         "a train run)")
+    sub = train.POLICY if small is not None and (full is None or small == full) else "checkpoints"
+    env_cfg, train_cfg = train.saved_configs(logdir, sub=sub)
     env = DeclutterEnv(env_cfg)
     abstract = jax.eval_shape(make_train(env, train_cfg, demo_policy=demo_policy(env, train_cfg)).init,
                               jax.random.PRNGKey(0))
-    with train._manager(logdir, 1, read_only=True) as mngr:
+    if sub == train.POLICY:
+        abstract = PolicyState.of(abstract)
+    with train._manager(logdir, 1, read_only=True, sub=sub) as mngr:
         ts = mngr.restore(mngr.latest_step(), args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-    return env, train_cfg, ts["state"]
+    return env, train_cfg, PolicyState.of(ts["state"])
 
 
 # ---------------------------------------------------------------------------------- episodes

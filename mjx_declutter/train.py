@@ -32,7 +32,7 @@ import numpy as np
 
 from mjx_declutter import cli, config, sharding
 from mjx_declutter.config import EnvConfig
-from mjx_declutter.ddpg_her import TrainConfig, TrainingState, make_train
+from mjx_declutter.ddpg_her import PolicyState, TrainConfig, TrainingState, make_train
 from mjx_declutter.perception import PerceptionConfig, check_count_source
 
 PROG = "mjx_declutter.train"
@@ -131,7 +131,10 @@ class CheckpointError(ValueError):
     """A checkpoint that this code cannot restore (another version or config, or damaged); one-line message."""
 
 
-def _manager(logdir: str, keep: int, read_only: bool = False):
+POLICY = "policy"  # logdir/policy: the latest epoch's PolicyState and configs alone (play.load_checkpoint)
+
+
+def _manager(logdir: str, keep: int, read_only: bool = False, sub: str = "checkpoints"):
     """Orbax writes each step into ``<step>.orbax-checkpoint-tmp`` and renames it when complete, so a killed save
     leaves no step behind; cleanup_tmp_directories removes such leftovers. Old steps are renamed into TRASH
     rather than deleted file by file, so a kill during the deletion never leaves a half-deleted step either."""
@@ -139,12 +142,13 @@ def _manager(logdir: str, keep: int, read_only: bool = False):
     writable = {} if read_only else {"cleanup_tmp_directories": True, "todelete_subdir": TRASH}
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only, read_only=read_only,
                                            enable_async_checkpointing=False, **writable)
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(logdir, "checkpoints")), options=options)
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(logdir, sub)), options=options)
 
 
 def _empty_trash(logdir: str) -> None:
     import shutil
-    shutil.rmtree(os.path.join(logdir, "checkpoints", TRASH), ignore_errors=True)
+    for sub in ("checkpoints", POLICY):
+        shutil.rmtree(os.path.join(logdir, sub, TRASH), ignore_errors=True)
 
 
 def release_host_memory() -> None:
@@ -187,11 +191,11 @@ def trim_log(path: str, epoch: int) -> None:
     os.replace(tmp, path)
 
 
-def latest_epoch(logdir: str) -> Optional[int]:
-    """The epoch of the newest checkpoint in logdir, or None."""
-    if not os.path.isdir(os.path.join(logdir, "checkpoints")):
+def latest_epoch(logdir: str, sub: str = "checkpoints") -> Optional[int]:
+    """The epoch of the newest checkpoint in logdir/``sub``, or None."""
+    if not os.path.isdir(os.path.join(logdir, sub)):
         return None
-    with _manager(logdir, 1, read_only=True) as mngr:
+    with _manager(logdir, 1, read_only=True, sub=sub) as mngr:
         return mngr.latest_step()
 
 
@@ -216,12 +220,12 @@ def _config_from(cls, values: dict):
     return cli.from_dict(cls, values).validate()
 
 
-def saved_configs(logdir: str, with_perception: bool = False):
-    """The configs of the newest checkpoint, (EnvConfig, TrainConfig); CheckpointError if this version cannot read
-    or accept them. ``with_perception`` adds a third item, the saved PerceptionConfig values as a dict:
-    LEGACY_PERCEPTION_DEFAULTS alone where the checkpoint predates saving them."""
+def saved_configs(logdir: str, with_perception: bool = False, sub: str = "checkpoints"):
+    """The configs of the newest checkpoint (in logdir/``sub``), (EnvConfig, TrainConfig); CheckpointError if this
+    version cannot read or accept them. ``with_perception`` adds a third item, the saved PerceptionConfig values
+    as a dict: LEGACY_PERCEPTION_DEFAULTS alone where the checkpoint predates saving them."""
     import orbax.checkpoint as ocp
-    with _manager(logdir, 1, read_only=True) as mngr:
+    with _manager(logdir, 1, read_only=True, sub=sub) as mngr:
         step = mngr.latest_step()
         try:
             saved = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
@@ -234,7 +238,7 @@ def saved_configs(logdir: str, with_perception: bool = False):
                           if "perception" in saved else dict(LEGACY_PERCEPTION_DEFAULTS))
             return (*configs, perception)
         except Exception as e:  # whatever orbax or the dataclasses raise: one line, no traceback
-            raise CheckpointError(f"checkpoint {step} in {logdir}/checkpoints has a config this version cannot use "
+            raise CheckpointError(f"checkpoint {step} in {logdir}/{sub} has a config this version cannot use "
                                   f"({type(e).__name__}: {e}); resume it with the version that wrote it or "
                                   "choose another --logdir") from None
 
@@ -316,6 +320,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     main = sharding.is_main()
     with contextlib.ExitStack() as stack:
         mngr = stack.enter_context(_manager(logdir, run_cfg.keep_checkpoints))
+        policy_mngr = stack.enter_context(_manager(logdir, 1, sub=POLICY))
         ts = trainer.init(jax.random.PRNGKey(cfg.seed))
         if run_cfg.resume or run_cfg.init_from:  # restored onto this run's shardings, laid out for its devices
             source = logdir if run_cfg.resume else run_cfg.init_from
@@ -379,6 +384,9 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
                         writer.add_scalar(k, v, rec["env_steps"])
             mngr.save(rec["epoch"], args=ocp.args.Composite(state=ocp.args.StandardSave(ts),
                                                             config=ocp.args.JsonSave(saved_config)))
+            # after the full checkpoint: a kill between the two leaves the policy one epoch behind, never ahead
+            policy_mngr.save(rec["epoch"], args=ocp.args.Composite(state=ocp.args.StandardSave(PolicyState.of(ts)),
+                                                                   config=ocp.args.JsonSave(saved_config)))
             release_host_memory()
             if main:
                 _empty_trash(logdir)
@@ -394,6 +402,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
                                     f"of {cfg.epochs}; --resume continues", sys.stderr)
                 break
         mngr.wait_until_finished()
+        policy_mngr.wait_until_finished()
     return records
 
 

@@ -345,6 +345,27 @@ def test_checkpoint_of_an_incompatible_state(capsys, runs, tmp_path):
         {k: v[0] for k, v in before.items() if not k.startswith("tb")}
 
 
+@pytest.mark.slow
+def test_the_policy_alone_loads_like_the_full_checkpoint(runs, tmp_path):
+    """logdir/policy holds the last epoch's actor and normalisers: a copy of it alone, a fraction of the full
+    checkpoint's size, gives play.load_checkpoint the same policy as the full checkpoint does."""
+    from mjx_declutter import play
+    a = runs["a"]
+    small, full = tmp_path / "small", tmp_path / "full"
+    shutil.copytree(a / train.POLICY, small / train.POLICY)
+    shutil.copytree(a / "checkpoints", full / "checkpoints")
+    assert train.latest_epoch(str(small), train.POLICY) == EPOCHS and train.latest_epoch(str(small)) is None
+    size = lambda d: sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(d) for f in fs)
+    assert size(small) < size(full) / 3
+    (_, cfg_s, ps), (_, cfg_f, pf) = play.load_checkpoint(str(small)), play.load_checkpoint(str(full))
+    assert cfg_s == cfg_f
+    ls, lf = jax.tree_util.tree_leaves_with_path(ps), jax.tree.leaves(pf)
+    assert len(ls) == len(lf) > 3
+    for (path, x), y in zip(ls, lf):
+        assert np.array_equal(np.asarray(x), np.asarray(y)), jax.tree_util.keystr(path)
+    assert float(pf.obs_norm.count) > 0  # trained normalisers, not a fresh init's
+
+
 # ------------------------------------------------------------------ --init-from: a fine-tuning stage
 def test_init_from_refusals(capsys, tmp_path):
     """What --init-from cannot do is refused in one line before anything is built, and the source is untouched."""

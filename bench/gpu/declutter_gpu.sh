@@ -17,5 +17,7 @@ timeout 150 python experiments/objects_revealed.py --checkpoint $D --scenes 128 
   --out $R/revealed > $R/revealed.log 2>&1
 # one rollout of the mean policy to look at: camera | HED map | contour overlay
 timeout 90 python -m mjx_declutter.play --checkpoint $D --side-by-side --out $R/play.mp4 > $R/play.log 2>&1
+# the policy alone (logdir/policy, under 1 MB): play.load_checkpoint and objects_revealed.py read it on another machine
+tar -czf $R/policy.tgz -C $D policy metrics.jsonl
 # at most 8 files come back: the logs travel as one archive
 tar -czf $R/logs.tgz -C $R card.txt train.log revealed.log play.log && rm $R/card.txt $R/train.log $R/revealed.log $R/play.log
