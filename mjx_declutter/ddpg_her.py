@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 from typing import Any, Callable, Literal, NamedTuple, Optional
 
 import flax.struct
@@ -236,6 +237,20 @@ def store_episodes(ts: TrainingState, episodes, blowup, key, cfg: TrainConfig, l
                       goal_norm=ts.goal_norm.update(clip(goals), mask))
 
 
+def stored_info(env, cfg: TrainConfig, info: dict, demo=False, label=None) -> dict:
+    """What a stored transition keeps of the env's info: the part that compute_reward reads
+    (env.reward_info_keys), for HER, with the demo flag (``demo``: per env, broadcast over the leading axes) and,
+    with DAgger labels, the demonstration's action ``label``. The compiled epoch and the perception loop both
+    store through this, so their episodes share one tree."""
+    keys = getattr(env, "reward_info_keys", None)
+    out = dict(info) if keys is None else {k: info[k] for k in keys}
+    if cfg.flags_demos:
+        out["demo"] = jnp.broadcast_to(jnp.asarray(demo, jnp.float32), jnp.shape(info["blowup"]))
+    if cfg.dagger:
+        out["label"] = label
+    return out
+
+
 def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
                demo_policy: Optional[Callable] = None) -> Trainer:
     """Build the compiled DDPG+HER learner for ``env`` (the DeclutterEnv contract of docs/design.md) on ``mesh``
@@ -263,17 +278,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
     layout = replay.Layout(mesh.size, n_envs)
     split = lambda tree: sharding.constrain(tree, mesh)  # axis 0 over the devices
 
-    def reward_info(info, demo=False, label=None):
-        """The part of info that compute_reward reads (env.reward_info_keys), kept per transition for HER, with
-        the demo flag (``demo``: per env, broadcast over the leading axes; the perception loop's demos store 1)
-        and, with DAgger labels, the demonstration's action ``label``."""
-        keys = getattr(env, "reward_info_keys", None)
-        out = dict(info) if keys is None else {k: info[k] for k in keys}
-        if cfg.flags_demos:
-            out["demo"] = jnp.broadcast_to(jnp.asarray(demo, jnp.float32), jnp.shape(info["blowup"]))
-        if cfg.dagger:
-            out["label"] = label
-        return out
+    reward_info = functools.partial(stored_info, env, cfg)
 
     def pi(params, noise, og):
         return actor.apply({"params": params, "noise": noise}, og)

@@ -208,14 +208,13 @@ class PerceptionLoop:
         tc, policy = train_cfg, self.policy
         n, horizon = train_cfg.num_envs, env.episode_length
         self.n, self.horizon = n, horizon
-        keys = getattr(env, "reward_info_keys", None)
-        self._reward_info = (lambda info: dict(info)) if keys is None else (lambda info: {k: info[k] for k in keys})
 
         sweep = play.sweep_policy(env)
 
-        def step(ts, states, noise, key, explore):  # -> (next states, action, the sweep's action: a DAgger label)
+        def step(ts, states, noise, key, explore):  # -> (next states, action, with --dagger the sweep's action)
             u = policy.act(ts, states.obs, noise, key, explore)
-            return jax.vmap(env.step)(states, u / policy.max_u), u, sweep(states, key) * policy.max_u
+            label = sweep(states, key) * policy.max_u if tc.dagger else None
+            return jax.vmap(env.step)(states, u / policy.max_u), u, label
 
         def demo_step(ts, states, noise, key, explore):  # the scripted sweep, its actions in the learner's units
             a = sweep(states, key)
@@ -275,7 +274,6 @@ class PerceptionLoop:
         obs, us, infos = [states.obs], [], []
         end = start
         no_blowup = jnp.zeros(self.n, bool)
-        flag = {"demo": jnp.full(self.n, float(demo))} if self.train_cfg.flags_demos else {}  # as ddpg_her stores
         for t, k in enumerate(jax.random.split(k_steps, self.horizon)):
             states, u, label = step(ts, states, noise, k, jnp.asarray(explore))
             if self.cfg.measure == "step" or t == self.horizon - 1:
@@ -284,8 +282,7 @@ class PerceptionLoop:
                     states = self._set(states, jnp.asarray(end.source(src)))
             obs.append(states.obs)
             us.append(u)
-            labels = {"label": label} if self.train_cfg.dagger else {}  # as ddpg_her stores
-            infos.append({**self._reward_info(states.info), **flag, **labels,
+            infos.append({**ddpg_her.stored_info(self.env, self.train_cfg, states.info, demo, label),
                           "blowup": states.info.get("blowup", no_blowup)})
         stack = lambda xs, axis=1: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)
         o, info = stack(obs), stack(infos)

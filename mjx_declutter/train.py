@@ -418,10 +418,11 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         if run_cfg.resume and run_cfg.init_from:
             raise ValueError("--resume continues the run in --logdir and --init-from starts a new one from another "
                              "run: pass one of them")
+        source_epoch = latest_epoch(run_cfg.init_from) if run_cfg.init_from else None
         if run_cfg.init_from:
             if os.path.abspath(run_cfg.init_from) == os.path.abspath(run_cfg.logdir):
                 raise ValueError(f"--init-from {run_cfg.init_from} is --logdir itself: pass --resume to continue it")
-            if latest_epoch(run_cfg.init_from) is None:
+            if source_epoch is None:
                 raise ValueError(f"--init-from {run_cfg.init_from}: no checkpoint in {run_cfg.init_from}/checkpoints")
         if run_cfg.resume:
             if latest is None:
@@ -432,10 +433,9 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
                              "to continue that run or choose another --logdir")
         elif run_cfg.init_from:
             env_cfg, train_cfg, perception_cfg = resume_configs(flags, run_cfg.init_from, FINETUNABLE, "--init-from")
-            start = latest_epoch(run_cfg.init_from)
-            if train_cfg.epochs <= start:
+            if train_cfg.epochs <= source_epoch:
                 raise ValueError(f"--epochs {train_cfg.epochs} counts from the start of {run_cfg.init_from}, which "
-                                 f"ended at epoch {start}: pass --epochs above {start}")
+                                 f"ended at epoch {source_epoch}: pass --epochs above {source_epoch}")
         else:
             perception_cfg = perception_config(flags)
         sharding.check_divisible(train_cfg.num_envs, train_cfg.batch_size, jax.device_count())
