@@ -12,6 +12,7 @@ NOT a library module: the scripts import it from this folder. Every script takes
                       seed as a `python -m mjx_declutter.train` subprocess, up to N sharing the device (a small MJX
                       batch leaves a GPU idle much of the time), each with XLA_PYTHON_CLIENT_MEM_FRACTION
                       min(0.75, 0.9 / N) unless set, and its output in <out>/runs/<label>-seed<seed>/train.log
+                      A SIGTERM to the script stops every running child (each resumes with --resume).
     -- FLAGS          anything after -- goes to every `python -m mjx_declutter.train` run
 
 The scripts that train nothing (exp6, exp5 --static) take only --quick, --out and --only.
@@ -25,8 +26,10 @@ import dataclasses
 import datetime
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from typing import Callable, Sequence
 
@@ -117,27 +120,56 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
 
 def _train_jobs(args: Args, runs: list[tuple]) -> tuple[list[dict], list[str]]:
     """Up to args.jobs runs at once, each a `python -m mjx_declutter.train` subprocess writing <logdir>/train.log;
-    the rows are read back from each run's metrics.jsonl, which holds the records train.command returns."""
+    the rows are read back from each run's metrics.jsonl, which holds the records train.command returns.
+
+    A SIGTERM to this process (`timeout`, a scheduler) goes on to every running child and starts no more runs,
+    then ends in one line with status 143: each child keeps its last epoch's checkpoint for --resume."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (_ROOT, os.environ.get("PYTHONPATH"))))}
     # JAX preallocates 75% of the GPU per process: N processes must share it
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.75, 0.9 / args.jobs):.3f}")
+    live: set[subprocess.Popen] = set()
+    lock = threading.Lock()
+    stopped = threading.Event()
 
-    def one(run) -> int:
+    def one(run) -> int | None:
         label, seed, logdir, argv = run
         os.makedirs(logdir, exist_ok=True)
         log_path = os.path.join(logdir, "train.log")
-        print(f"{args.prog}: {label} seed {seed}: started, log {log_path}: python -m mjx_declutter.train "
-              f"{' '.join(argv)}", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
-        with open(log_path, "w") as log:
-            code = subprocess.run([sys.executable, "-m", "mjx_declutter.train", *argv], stdin=subprocess.DEVNULL,
-                                  stdout=log, stderr=subprocess.STDOUT, env=env).returncode
+        with lock:  # a SIGTERM handled after this block sees the child, and one handled before starts none
+            if stopped.is_set():
+                return None
+            print(f"{args.prog}: {label} seed {seed}: started, log {log_path}: python -m mjx_declutter.train "
+                  f"{' '.join(argv)}", file=sys.stderr, flush=True)
+            with open(log_path, "w") as log:
+                child = subprocess.Popen([sys.executable, "-m", "mjx_declutter.train", *argv],
+                                         stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
+            live.add(child)
+        code = child.wait()
+        with lock:
+            live.discard(child)
         print(f"{args.prog}: {label} seed {seed}: ended after {time.perf_counter() - t0:.0f} s, exit status {code}",
               file=sys.stderr, flush=True)
         return code
 
-    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-        codes = list(pool.map(one, runs))  # in the runs' order, so the rows come as with --jobs 1
+    def on_term(signum, frame):
+        with lock:
+            stopped.set()
+            for child in live:
+                child.terminate()
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+            codes = list(pool.map(one, runs))  # in the runs' order, so the rows come as with --jobs 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stopped.is_set():
+        ended = sum(code is not None for code in codes)
+        print(f"{args.prog}: stopped by SIGTERM: {ended} run(s) ended early, {len(runs) - ended} never started; "
+              f"each started run resumes with `python -m mjx_declutter.train --resume` and its flags",
+              file=sys.stderr, flush=True)
+        sys.exit(128 + signal.SIGTERM)
     rows, failed = [], []
     for (label, seed, logdir, _), code in zip(runs, codes):
         if code != 0:

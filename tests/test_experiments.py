@@ -5,8 +5,10 @@ quick run has the same flags as test_perception's end-to-end run, so its compile
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -77,6 +79,51 @@ def test_jobs_failed_runs_end_in_one_line(tmp_path, capsys):
         log = os.path.join(out, "runs", f"{label}-seed0", "train.log")
         assert log in last and "--no-such-flag" in open(log).read()
     assert not os.path.exists(os.path.join(out, "exp1_rewards.csv"))  # no run succeeded: nothing to write
+
+
+def _procs_naming(text):
+    """The pids of live processes whose command line holds ``text``."""
+    pids = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                if text in f.read().decode(errors="replace"):
+                    pids.append(int(pid))
+        except OSError:  # ended while we looked
+            pass
+    return pids
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
+def test_jobs_sigterm_reaches_every_child(tmp_path):
+    """A SIGTERM to a --jobs parent (as `timeout` sends) stops its running children and starts no more."""
+    out = str(tmp_path / "exp1")
+    parent = subprocess.Popen([sys.executable, os.path.join(ROOT, "experiments", "exp1_rewards.py"), "--quick",
+                               "--only", "exp4", "exp5", "exp6", "--jobs", "2", "--out", out, "--", "--epochs", "1000"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _sigterm_parent(parent, out)
+    finally:  # a failure must not leave trainings behind
+        for pid in _procs_naming(out):
+            os.kill(pid, signal.SIGKILL)
+
+
+def _sigterm_parent(parent, out):
+    deadline = time.monotonic() + 120
+    while len([p for p in _procs_naming(out) if p != parent.pid]) < 2:  # both train runs started
+        assert parent.poll() is None and time.monotonic() < deadline, parent.stderr.read() if parent.poll() else ""
+        time.sleep(0.2)
+    parent.send_signal(signal.SIGTERM)
+    err = parent.communicate(timeout=60)[1]
+    assert parent.returncode == 128 + signal.SIGTERM, err
+    assert err.splitlines()[-1].startswith(
+        "experiments/exp1_rewards.py: stopped by SIGTERM: 2 run(s) ended early, 1 never started"), err
+    while _procs_naming(out):  # no training is left running on its own
+        assert time.monotonic() < deadline, f"children survive: {_procs_naming(out)}"
+        time.sleep(0.2)
+    started = [d for d in ("exp4-seed0", "exp5-seed0", "exp6-seed0")
+               if os.path.exists(os.path.join(out, "runs", d, "train.log"))]
+    assert len(started) == 2 and not os.path.exists(os.path.join(out, "exp1_rewards.csv"))
 
 
 def test_exp6_quick_counts(tmp_path):
