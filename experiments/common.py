@@ -12,7 +12,8 @@ NOT a library module: the scripts import it from this folder. Every script takes
                       seed as a `python -m mjx_declutter.train` subprocess, up to N sharing the device (a small MJX
                       batch leaves a GPU idle much of the time), each with XLA_PYTHON_CLIENT_MEM_FRACTION
                       min(0.75, 0.9 / N) unless set, and its output in <out>/runs/<label>-seed<seed>/train.log
-                      A SIGTERM to the script stops every running child (each resumes with --resume).
+                      A SIGTERM to the script stops every running child (each resumes with --resume), writes the
+                      CSV and PNG of the epochs they logged, and exits with status 143.
     -- FLAGS          anything after -- goes to every `python -m mjx_declutter.train` run
 
 The scripts that train nothing (exp6, exp5 --static) take only --quick, --out and --only.
@@ -94,9 +95,11 @@ def card() -> dict:
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 
-def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> tuple[list[dict], list[str]]:
-    """Train each variant x seed. Returns one row per (variant, seed, epoch) with every logged metric, and one note
-    per failed run: with --jobs 1 a failure ends the program at once, with more the other runs finish first."""
+def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]
+                   ) -> tuple[list[dict], list[str], bool]:
+    """Train each variant x seed. Returns one row per (variant, seed, epoch) with every logged metric, one note
+    per failed run, and whether a SIGTERM stopped the runs (--jobs > 1 only; their epochs so far are in the rows):
+    with --jobs 1 a failure ends the program at once, with more the other runs finish first."""
     from mjx_declutter import train
     size = QUICK if args.quick else FULL
     runs = []  # (label, seed, logdir, argv)
@@ -115,15 +118,15 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
             print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
                   file=sys.stderr, flush=True)
             rows += [{"variant": label, "seed": seed, **rec} for rec in train.command(argv)]
-    return (rows, []) if args.jobs == 1 else _train_jobs(args, runs)
+    return (rows, [], False) if args.jobs == 1 else _train_jobs(args, runs)
 
 
-def _train_jobs(args: Args, runs: list[tuple]) -> tuple[list[dict], list[str]]:
+def _train_jobs(args: Args, runs: list[tuple]) -> tuple[list[dict], list[str], bool]:
     """Up to args.jobs runs at once, each a `python -m mjx_declutter.train` subprocess writing <logdir>/train.log;
     the rows are read back from each run's metrics.jsonl, which holds the records train.command returns.
 
-    A SIGTERM to this process (`timeout`, a scheduler) goes on to every running child and starts no more runs,
-    then ends in one line with status 143: each child keeps its last epoch's checkpoint for --resume."""
+    A SIGTERM to this process (`timeout`, a scheduler) goes on to every running child and starts no more runs;
+    the epochs the stopped runs logged are still read back, and each keeps its last checkpoint for --resume."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (_ROOT, os.environ.get("PYTHONPATH"))))}
     # JAX preallocates 75% of the GPU per process: N processes must share it
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.75, 0.9 / args.jobs):.3f}")
@@ -133,12 +136,12 @@ def _train_jobs(args: Args, runs: list[tuple]) -> tuple[list[dict], list[str]]:
 
     def one(run) -> int | None:
         label, seed, logdir, argv = run
-        os.makedirs(logdir, exist_ok=True)
         log_path = os.path.join(logdir, "train.log")
         t0 = time.perf_counter()
         with lock:  # a SIGTERM handled after this block sees the child, and one handled before starts none
             if stopped.is_set():
                 return None
+            os.makedirs(logdir, exist_ok=True)
             print(f"{args.prog}: {label} seed {seed}: started, log {log_path}: python -m mjx_declutter.train "
                   f"{' '.join(argv)}", file=sys.stderr, flush=True)
             with open(log_path, "w") as log:
@@ -164,20 +167,23 @@ def _train_jobs(args: Args, runs: list[tuple]) -> tuple[list[dict], list[str]]:
             codes = list(pool.map(one, runs))  # in the runs' order, so the rows come as with --jobs 1
     finally:
         signal.signal(signal.SIGTERM, previous)
-    if stopped.is_set():
-        ended = sum(code is not None for code in codes)
-        print(f"{args.prog}: stopped by SIGTERM: {ended} run(s) ended early, {len(runs) - ended} never started; "
-              f"each started run resumes with `python -m mjx_declutter.train --resume` and its flags",
-              file=sys.stderr, flush=True)
-        sys.exit(128 + signal.SIGTERM)
     rows, failed = [], []
     for (label, seed, logdir, _), code in zip(runs, codes):
+        if code is None:
+            continue
         if code != 0:
             failed.append(f"{label} seed {seed} (exit status {code}, {os.path.join(logdir, 'train.log')})")
-            continue
-        with open(os.path.join(logdir, "metrics.jsonl")) as f:
-            rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
-    return rows, failed
+            if not stopped.is_set():
+                continue
+        metrics = os.path.join(logdir, "metrics.jsonl")
+        if os.path.exists(metrics):
+            with open(metrics) as f:
+                rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
+    if stopped.is_set():
+        ended = sum(code is not None for code in codes)
+        failed = [f"stopped by SIGTERM: {ended} run(s) ended or stopped, {len(runs) - ended} never started; a stopped "
+                  f"run resumes with `python -m mjx_declutter.train --resume` and its flags"]
+    return rows, failed, stopped.is_set()
 
 
 def write_csv(path: str, rows: list[dict]) -> None:
@@ -245,9 +251,12 @@ def sweep(name: str, doc: str, title: str, base: Sequence[str], variants: dict[s
           argv=None, extra_plot: Callable | None = None) -> list[dict]:
     """The whole script for a one-flag comparison."""
     args = parse(name, doc, list(variants), argv)
-    rows, failed = train_variants(args, base, variants)
-    if rows or not failed:  # what the runs that succeeded measured is written even when others failed
+    rows, failed, stopped = train_variants(args, base, variants)
+    if rows or not failed:  # what the runs measured is written even when others failed or a SIGTERM stopped them
         finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
+    if stopped:
+        print(f"{args.prog}: {failed[0]}", file=sys.stderr, flush=True)
+        sys.exit(128 + signal.SIGTERM)
     if failed:
         cli.fail(args.prog, f"{len(failed)} run(s) failed: {'; '.join(failed)}")
     return rows

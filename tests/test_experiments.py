@@ -44,12 +44,17 @@ def test_exp1_quick_writes_csv_png_card(tmp_path):
     assert os.path.isdir(os.path.join(out, "runs", "exp6-seed0", "checkpoints"))
 
 
-@pytest.mark.slow
-def test_exp1_quick_jobs_trains_in_subprocesses(tmp_path, monkeypatch, capsys):
+def _cached_children(monkeypatch):
+    """The children compile through conftest's persistent cache too."""
     import jax
     for name in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-                 "jax_persistent_cache_min_entry_size_bytes"):  # the children compile through conftest's cache too
+                 "jax_persistent_cache_min_entry_size_bytes"):
         monkeypatch.setenv(name.upper(), str(getattr(jax.config, name)))
+
+
+@pytest.mark.slow
+def test_exp1_quick_jobs_trains_in_subprocesses(tmp_path, monkeypatch, capsys):
+    _cached_children(monkeypatch)
     out = str(tmp_path / "exp1")
     rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
                         argv=["--quick", "--only", "exp5", "exp6", "--jobs", "2", "--out", out])
@@ -94,36 +99,51 @@ def _procs_naming(text):
     return pids
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
-def test_jobs_sigterm_reaches_every_child(tmp_path):
-    """A SIGTERM to a --jobs parent (as `timeout` sends) stops its running children and starts no more."""
+def test_jobs_sigterm_stops_every_child_and_keeps_their_epochs(tmp_path, monkeypatch):
+    """A SIGTERM to a --jobs parent (as `timeout` sends) stops its running children, starts no more, and still
+    writes the CSV of the epochs they logged."""
+    _cached_children(monkeypatch)
     out = str(tmp_path / "exp1")
     parent = subprocess.Popen([sys.executable, os.path.join(ROOT, "experiments", "exp1_rewards.py"), "--quick",
-                               "--only", "exp4", "exp5", "exp6", "--jobs", "2", "--out", out, "--", "--epochs", "1000"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                               "--only", "exp5", "exp6", "--seeds", "2", "--jobs", "2", "--out", out, "--",
+                               "--epochs", "1000"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        _sigterm_parent(parent, out)
+        _sigterm_after_an_epoch(parent, out)
     finally:  # a failure must not leave trainings behind
         for pid in _procs_naming(out):
             os.kill(pid, signal.SIGKILL)
 
 
-def _sigterm_parent(parent, out):
-    deadline = time.monotonic() + 120
-    while len([p for p in _procs_naming(out) if p != parent.pid]) < 2:  # both train runs started
+def _epochs_logged(logdir):
+    try:
+        with open(os.path.join(logdir, "metrics.jsonl")) as f:
+            return [json.loads(line)["epoch"] for line in f]
+    except FileNotFoundError:
+        return []
+
+
+def _sigterm_after_an_epoch(parent, out):
+    started = [os.path.join(out, "runs", f"exp5-seed{seed}") for seed in (0, 1)]  # the first two of four runs
+    deadline = time.monotonic() + 600
+    while not all(_epochs_logged(d) for d in started):
         assert parent.poll() is None and time.monotonic() < deadline, parent.stderr.read() if parent.poll() else ""
         time.sleep(0.2)
     parent.send_signal(signal.SIGTERM)
-    err = parent.communicate(timeout=60)[1]
+    err = parent.communicate(timeout=120)[1]
     assert parent.returncode == 128 + signal.SIGTERM, err
     assert err.splitlines()[-1].startswith(
-        "experiments/exp1_rewards.py: stopped by SIGTERM: 2 run(s) ended early, 1 never started"), err
+        "experiments/exp1_rewards.py: stopped by SIGTERM: 2 run(s) ended or stopped, 2 never started"), err
     while _procs_naming(out):  # no training is left running on its own
         assert time.monotonic() < deadline, f"children survive: {_procs_naming(out)}"
         time.sleep(0.2)
-    started = [d for d in ("exp4-seed0", "exp5-seed0", "exp6-seed0")
-               if os.path.exists(os.path.join(out, "runs", d, "train.log"))]
-    assert len(started) == 2 and not os.path.exists(os.path.join(out, "exp1_rewards.csv"))
+    rows = _rows(os.path.join(out, "exp1_rewards.csv"))
+    for seed, logdir in enumerate(started):  # each stopped run's epochs, as far as it got, and none of exp6
+        mine = [int(r["epoch"]) for r in rows if r["variant"] == "exp5" and int(r["seed"]) == seed]
+        assert mine == _epochs_logged(logdir) and mine[0] == 1 and mine[-1] < 1000, (seed, mine)
+    assert {r["variant"] for r in rows} == {"exp5"}
+    assert not any(os.path.exists(os.path.join(out, "runs", f"exp6-seed{seed}")) for seed in (0, 1))
 
 
 def test_exp6_quick_counts(tmp_path):
