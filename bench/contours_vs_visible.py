@@ -35,147 +35,147 @@ from mjx_declutter.render import BatchRenderer, RenderConfig  # noqa: E402
 
 
 def _args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  p.add_argument("--levels", nargs="+", type=int, default=[3, 6, 9, 12, 18, 24, 30], help="objects per scene")
-  p.add_argument("--scenes", type=int, default=12, help="random scenes per level")
-  p.add_argument("--height", type=int, default=240)
-  p.add_argument("--width", type=int, default=320)
-  p.add_argument("--canny", nargs=2, type=int, default=[50, 150], help="Canny low/high thresholds")
-  p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--cache-dir", default=None, help="HED weight cache (see hed_flax)")
-  p.add_argument("--out", default="docs/results/contours_vs_visible", help="output prefix (.csv, .png, ...)")
-  args = p.parse_args(argv)
-  if args.scenes < 1 or min(args.levels) < 1:
-    p.error("--scenes and every --levels value must be >= 1")
-  return args
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--levels", nargs="+", type=int, default=[3, 6, 9, 12, 18, 24, 30], help="objects per scene")
+    p.add_argument("--scenes", type=int, default=12, help="random scenes per level")
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--canny", nargs=2, type=int, default=[50, 150], help="Canny low/high thresholds")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache-dir", default=None, help="HED weight cache (see hed_flax)")
+    p.add_argument("--out", default="docs/results/contours_vs_visible", help="output prefix (.csv, .png, ...)")
+    args = p.parse_args(argv)
+    if args.scenes < 1 or min(args.levels) < 1:
+        p.error("--scenes and every --levels value must be >= 1")
+    return args
 
 
 def level_config(n: int) -> config.EnvConfig:
-  """n objects: up to 12 on the `multi` layout (n // 4 stacks of two), more on the `dense` one (n // 5 stacks of
-  three); one object hidden behind each stack where there are free objects to spare."""
-  name, height, stacks = ("multi", 2, n // 4) if n <= 12 else ("dense", 3, n // 5)
-  free = n - height * stacks
-  return config.preset(name, n_objects=n, n_stacks=stacks, n_behind=min(stacks, free),
-                       n_registered=min(3, n), n_registered_occluded=min(2, stacks * (height - 1)))
+    """n objects: up to 12 on the `multi` layout (n // 4 stacks of two), more on the `dense` one (n // 5 stacks of
+    three); one object hidden behind each stack where there are free objects to spare."""
+    name, height, stacks = ("multi", 2, n // 4) if n <= 12 else ("dense", 3, n // 5)
+    free = n - height * stacks
+    return config.preset(name, n_objects=n, n_stacks=stacks, n_behind=min(stacks, free),
+                         n_registered=min(3, n), n_registered_occluded=min(2, stacks * (height - 1)))
 
 
 def canny_counts(rgb: np.ndarray, low: int, high: int, cfg: contours.ContourConfig, roi) -> np.ndarray:
-  """Contours of Canny edges, counted with the same region, findContours mode and min_area as HED's."""
-  edges = np.stack([cv2.Canny(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), low, high) for im in rgb])
-  return contours.count_contours(edges.astype(np.float32) / 255.0, cfg, roi)
+    """Contours of Canny edges, counted with the same region, findContours mode and min_area as HED's."""
+    edges = np.stack([cv2.Canny(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), low, high) for im in rgb])
+    return contours.count_contours(edges.astype(np.float32) / 255.0, cfg, roi)
 
 
 def spearman(x, y) -> float:
-  """Spearman's rank correlation with average ranks for ties."""
-  def ranks(v):
-    v = np.asarray(v, np.float64)
-    order = np.argsort(v, kind="mergesort")
-    r = np.empty_like(v)
-    r[order] = np.arange(len(v))
-    for u in np.unique(v):  # average the ranks of ties
-      r[v == u] = r[v == u].mean()
-    return r
-  rx, ry = ranks(x), ranks(y)
-  if rx.std() == 0 or ry.std() == 0:
-    return float("nan")
-  return float(np.corrcoef(rx, ry)[0, 1])
+    """Spearman's rank correlation with average ranks for ties."""
+    def ranks(v):
+        v = np.asarray(v, np.float64)
+        order = np.argsort(v, kind="mergesort")
+        r = np.empty_like(v)
+        r[order] = np.arange(len(v))
+        for u in np.unique(v):  # average the ranks of ties
+            r[v == u] = r[v == u].mean()
+        return r
+    rx, ry = ranks(x), ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(rx, ry)[0, 1])
 
 
 def panel(rgb, prob, overlay, seg, path: Path, title: str) -> None:
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-  fig, axes = plt.subplots(1, 4, figsize=(13, 2.9))
-  for ax, im, name in zip(axes, (rgb, prob, overlay, seg), ("camera", "HED", "HED contours", "segmentation")):
-    ax.imshow(im, cmap="gray" if name == "HED" else ("tab20" if name == "segmentation" else None))
-    ax.set_title(name, fontsize=9)
-    ax.axis("off")
-  fig.suptitle(title, fontsize=9)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 4, figsize=(13, 2.9))
+    for ax, im, name in zip(axes, (rgb, prob, overlay, seg), ("camera", "HED", "HED contours", "segmentation")):
+        ax.imshow(im, cmap="gray" if name == "HED" else ("tab20" if name == "segmentation" else None))
+        ax.set_title(name, fontsize=9)
+        ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def scatter(rows, rho_hed, rho_canny, path: Path, title: str) -> None:
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-  vis = np.array([r["visible"] for r in rows])
-  jitter = np.random.default_rng(0).uniform(-0.15, 0.15, len(vis))
-  fig, ax = plt.subplots(figsize=(5.5, 4.2))
-  ax.scatter(vis + jitter, [r["hed_contours"] for r in rows], s=12, label=f"HED contours (ρ = {rho_hed:.2f})")
-  ax.scatter(vis + jitter, [r["canny_contours"] for r in rows], s=12, marker="x",
-             label=f"Canny contours (ρ = {rho_canny:.2f})")
-  lim = max(vis.max(), 1) + 1
-  ax.plot([0, lim], [0, lim], ls=":", c="gray", lw=1, label="count = visible")
-  ax.set_xlabel("ground-truth visible objects (segmentation)")
-  ax.set_ylabel("contours counted")
-  ax.set_title(title, fontsize=9)
-  ax.legend(fontsize=8)
-  fig.tight_layout()
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    vis = np.array([r["visible"] for r in rows])
+    jitter = np.random.default_rng(0).uniform(-0.15, 0.15, len(vis))
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    ax.scatter(vis + jitter, [r["hed_contours"] for r in rows], s=12, label=f"HED contours (ρ = {rho_hed:.2f})")
+    ax.scatter(vis + jitter, [r["canny_contours"] for r in rows], s=12, marker="x",
+               label=f"Canny contours (ρ = {rho_canny:.2f})")
+    lim = max(vis.max(), 1) + 1
+    ax.plot([0, lim], [0, lim], ls=":", c="gray", lw=1, label="count = visible")
+    ax.set_xlabel("ground-truth visible objects (segmentation)")
+    ax.set_ylabel("contours counted")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main(argv=None):
-  args = _args(argv)
-  try:
-    params = hed_flax.load_params(args.cache_dir)
-  except hed_flax.WeightsError as e:
-    sys.exit(f"contours_vs_visible: error: {e}")
-  hed = hed_flax.make_hed_fn(params)
-  ccfg = contours.ContourConfig()
-  rcfg = RenderConfig(height=args.height, width=args.width)
-  rows, worst, render_s, hed_s, n_frames = [], None, 0.0, 0.0, 0
-  key = jax.random.PRNGKey(args.seed)
-  for n in args.levels:
-    env = DeclutterEnv(level_config(n))
-    key, sub = jax.random.split(key)
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(sub, args.scenes))
-    with BatchRenderer(env, rcfg) as renderer:
-      t0 = time.perf_counter()
-      rgb, seg = renderer.render(states)
-      render_s += time.perf_counter() - t0
-      n_frames += len(rgb)
-      visible = renderer.visible_objects(seg)
-      roi = renderer.table_roi()
-    t0 = time.perf_counter()
-    prob = np.asarray(jax.block_until_ready(hed(rgb)))
-    hed_s += time.perf_counter() - t0
-    hed_n = contours.count_contours(prob, ccfg, roi)
-    canny_n = canny_counts(rgb, *args.canny, ccfg, roi)
-    for i in range(args.scenes):
-      rows.append({"objects": n, "scene": i, "visible": int(visible[i]), "hidden": n - int(visible[i]),
-                   "hed_contours": int(hed_n[i]), "canny_contours": int(canny_n[i])})
-      if worst is None or n - visible[i] > worst[0]:
-        worst = (n - int(visible[i]), n, rgb[i], prob[i], seg[i], roi)
-    print(f"objects {n:>3}: visible {visible.mean():5.2f}  hidden {n - visible.mean():5.2f}  "
-          f"HED {hed_n.mean():5.2f}  Canny {canny_n.mean():5.2f}", flush=True)
-  out = Path(args.out)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  with open(out.with_suffix(".csv"), "w", newline="") as f:
-    w = csv.DictWriter(f, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
-  vis = [r["visible"] for r in rows]
-  rho_hed, rho_canny = spearman(vis, [r["hed_contours"] for r in rows]), spearman(vis, [r["canny_contours"]
-                                                                                         for r in rows])
-  device = jax.devices()[0].device_kind
-  scatter(rows, rho_hed, rho_canny, out.with_suffix(".png"),
-          f"{len(rows)} scenes, {args.height}×{args.width}, HED float32 on {device}")
-  hidden, n, rgb, prob, seg, roi = worst
-  overlay = contours.draw_overlay(rgb, contours.find_contours(prob, ccfg, roi))
-  panel(rgb, prob, overlay, np.where(seg < 0, np.nan, seg), out.with_name(out.name + "_panel.png"),
-        f"{n} objects, {hidden} hidden from the camera")
-  summary = {"device": device, "scenes": len(rows), "levels": args.levels, "size": [args.height, args.width],
-             "spearman_hed_vs_visible": rho_hed, "spearman_canny_vs_visible": rho_canny,
-             "render_ms_per_frame": 1e3 * render_s / n_frames, "hed_ms_per_frame": 1e3 * hed_s / n_frames,
-             "contour_config": vars(ccfg) if hasattr(ccfg, "__dict__") else str(ccfg), "canny": args.canny}
-  out.with_suffix(".json").write_text(json.dumps(summary, indent=1, default=str))
-  print(f"Spearman vs visible objects: HED {rho_hed:.3f}, Canny {rho_canny:.3f}; render "
-        f"{summary['render_ms_per_frame']:.1f} ms/frame (RGB + segmentation)")
-  print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.png')}, {out.name}_panel.png, .json")
+    args = _args(argv)
+    try:
+        params = hed_flax.load_params(args.cache_dir)
+    except hed_flax.WeightsError as e:
+        sys.exit(f"contours_vs_visible: error: {e}")
+    hed = hed_flax.make_hed_fn(params)
+    ccfg = contours.ContourConfig()
+    rcfg = RenderConfig(height=args.height, width=args.width)
+    rows, worst, render_s, hed_s, n_frames = [], None, 0.0, 0.0, 0
+    key = jax.random.PRNGKey(args.seed)
+    for n in args.levels:
+        env = DeclutterEnv(level_config(n))
+        key, sub = jax.random.split(key)
+        states = jax.jit(jax.vmap(env.reset))(jax.random.split(sub, args.scenes))
+        with BatchRenderer(env, rcfg) as renderer:
+            t0 = time.perf_counter()
+            rgb, seg = renderer.render(states)
+            render_s += time.perf_counter() - t0
+            n_frames += len(rgb)
+            visible = renderer.visible_objects(seg)
+            roi = renderer.table_roi()
+        t0 = time.perf_counter()
+        prob = np.asarray(jax.block_until_ready(hed(rgb)))
+        hed_s += time.perf_counter() - t0
+        hed_n = contours.count_contours(prob, ccfg, roi)
+        canny_n = canny_counts(rgb, *args.canny, ccfg, roi)
+        for i in range(args.scenes):
+            rows.append({"objects": n, "scene": i, "visible": int(visible[i]), "hidden": n - int(visible[i]),
+                         "hed_contours": int(hed_n[i]), "canny_contours": int(canny_n[i])})
+            if worst is None or n - visible[i] > worst[0]:
+                worst = (n - int(visible[i]), n, rgb[i], prob[i], seg[i], roi)
+        print(f"objects {n:>3}: visible {visible.mean():5.2f}  hidden {n - visible.mean():5.2f}  "
+              f"HED {hed_n.mean():5.2f}  Canny {canny_n.mean():5.2f}", flush=True)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    vis = [r["visible"] for r in rows]
+    rho_hed, rho_canny = spearman(vis, [r["hed_contours"] for r in rows]), spearman(vis, [r["canny_contours"]
+                                                                                           for r in rows])
+    device = jax.devices()[0].device_kind
+    scatter(rows, rho_hed, rho_canny, out.with_suffix(".png"),
+            f"{len(rows)} scenes, {args.height}×{args.width}, HED float32 on {device}")
+    hidden, n, rgb, prob, seg, roi = worst
+    overlay = contours.draw_overlay(rgb, contours.find_contours(prob, ccfg, roi))
+    panel(rgb, prob, overlay, np.where(seg < 0, np.nan, seg), out.with_name(out.name + "_panel.png"),
+          f"{n} objects, {hidden} hidden from the camera")
+    summary = {"device": device, "scenes": len(rows), "levels": args.levels, "size": [args.height, args.width],
+               "spearman_hed_vs_visible": rho_hed, "spearman_canny_vs_visible": rho_canny,
+               "render_ms_per_frame": 1e3 * render_s / n_frames, "hed_ms_per_frame": 1e3 * hed_s / n_frames,
+               "contour_config": vars(ccfg) if hasattr(ccfg, "__dict__") else str(ccfg), "canny": args.canny}
+    out.with_suffix(".json").write_text(json.dumps(summary, indent=1, default=str))
+    print(f"Spearman vs visible objects: HED {rho_hed:.3f}, Canny {rho_canny:.3f}; render "
+          f"{summary['render_ms_per_frame']:.1f} ms/frame (RGB + segmentation)")
+    print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.png')}, {out.name}_panel.png, .json")
 
 
 if __name__ == "__main__":
-  main()
+    main()

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 with contextlib.redirect_stdout(io.StringIO()):  # MJX prints "Failed to import warp" when warp-lang is absent
-  from mujoco import mjx
+    from mujoco import mjx
 
 from mjx_declutter import config, raycount, scene
 from mjx_declutter.config import EnvConfig
@@ -44,656 +44,656 @@ WARP_BUDGET_BITS = (1 << 0) | (1 << 1) | (1 << 2) | (1 << 3) | (1 << 4) | (1 << 
 
 @flax.struct.dataclass
 class State:
-  data: mjx.Data
-  obs: Dict[str, jax.Array]
-  reward: jax.Array
-  done: jax.Array
-  metrics: Dict[str, jax.Array]
-  info: Dict[str, Any]
+    data: mjx.Data
+    obs: Dict[str, jax.Array]
+    reward: jax.Array
+    done: jax.Array
+    metrics: Dict[str, jax.Array]
+    info: Dict[str, Any]
 
 
 class DeclutterEnv:
-  """Fetch-style arm on a cluttered table; tasks `reach`, `push` and `declutter` (cfg.task).
+    """Fetch-style arm on a cluttered table; tasks `reach`, `push` and `declutter` (cfg.task).
 
-  `num_envs` matters only under the Warp backend, where all vmapped envs share one contact buffer of
-  nconmax x num_envs slots: pass the batch size that reset/step will be vmapped over.
-  """
-
-  def __init__(self, cfg: EnvConfig, num_envs: int = 1):
-    self.cfg = cfg.validate()
-    self.impl = resolve_impl(cfg.impl)  # "jax" or "warp"; cfg.impl may say "auto"
-    self.num_envs = num_envs
-    self.nconmax, self.njmax = config.budget(cfg)
-    self.slots = scene.slots(cfg)
-    self.mjcf = scene.build_mjcf(cfg)
-    self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
-    self.mx = mjx.put_model(self.mj_model, impl=self.impl)
-    # XLA:CPU runs MJX's vmapped kinematics ~100x slower per env than one env at a time, so on a CPU the
-    # JAX backend's physics maps over a vmapped batch instead (docs/design.md, "Batching on the CPU").
-    mapped = self.impl == "jax" and jax.default_backend() == "cpu"
-    self._physics = _sequential_under_vmap(self._substeps) if mapped else self._substeps
-    self._kinematics = _sequential_under_vmap(mjx.kinematics) if mapped else mjx.kinematics
-    # Warp's make_data takes the MjModel and the budgets; build it once and copy it in reset.
-    self._data0 = None if self.impl == "jax" else mjx.make_data(
-        self.mj_model, impl="warp", naconmax=self.nconmax * num_envs, njmax=self.njmax)
-    m = self.mj_model
-    self.n_objects = cfg.n_objects
-    self.n_registered = {"declutter": cfg.n_registered, "push": 1, "reach": 0}[cfg.task]
-    self.episode_length = cfg.episode_length
-    self.action_size = 4
-    self._gripper = m.body("gripper").id
-    self._obj_body = np.array([m.body(f"obj{i}").id for i in range(self.n_objects)], np.int32)
-    self._obj_geom = np.array([m.geom(f"obj{i}_geom").id for i in range(self.n_objects)], np.int32)
-    self._obj_qpos = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
-    self._obj_qvel = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
-    self._obj_dofs = (self._obj_qvel[:, None] + np.arange(6)).astype(np.int32)
-    self._subtreemass0 = m.body_subtreemass.copy()  # compiled values; write_mujoco may edit mj_model
-    self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in scene.ARM_JOINTS], np.int32)
-    self._finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
-    self._finger_qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
-    self._rays = raycount.RayCounter(m, self._obj_geom, cfg.ray_count) if cfg.ray_count else None
-    self._shape = np.array([["box", "sphere", "capsule"].index(s.shape) for s in self.slots], np.int32)
-    self._grid, self._cell = scene.grid(cfg)
-    self._layout_ids()
-    self._grip_init = np.array(scene.GRIPPER_INIT[cfg.task], np.float32)
-    self._grip_lo = np.array([scene.TABLE_POS[0] - scene.TABLE_HALF[0] - 0.1,
-                              scene.TABLE_POS[1] - scene.TABLE_HALF[1] - 0.1,
-                              scene.TABLE_TOP + scene.FINGER_HALF_LENGTH + 0.003], np.float32)
-    self._grip_hi = np.array([scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1,
-                              scene.TABLE_POS[1] + scene.TABLE_HALF[1] + 0.1, scene.TABLE_TOP + 0.6], np.float32)
-    self._qpos0 = self._settled_qpos()
-    sizes = {"reach": (10, 3), "push": (25, 3)}
-    r, s = self.n_registered, cfg.obs_goal
-    self.obs_size, self.goal_size = sizes.get(cfg.task, (10 + 6 * r + (s >= 2), 3 * r + (s >= 2)))
-    self.obs_size += int(cfg.obs_time)
-    # Declutter parks an object that leaves the table (a counted part of the episode); push ends the episode
-    # as a blowup, as before: parked positions would become HER goals no push can reach.
-    self._parks = cfg.task == "declutter"
-    self._park_xy = scene.park_xy(self.n_objects).astype(np.float32)
-    # Raw reward terms (logged as metrics): off_table only with a penalty, so that runs without one store, and
-    # checkpoints of runs from before the field restore, the same per-transition info as before.
-    self.reward_terms = ()
-    if cfg.task == "declutter":
-      self.reward_terms = REWARD_TERMS + ((OFF_TABLE_TERM,) if cfg.off_table_penalty else ())
-    # The info keys compute_reward reads; a learner keeps these per transition for HER.
-    self.reward_info_keys = ("contours", "contours_prev", "contours_start") if cfg.task == "declutter" else ()
-    if cfg.task == "declutter" and cfg.off_table_penalty:
-      self.reward_info_keys += ("off_table",)
-
-  # ---------------------------------------------------------------- setup (host)
-  def _settled_qpos(self) -> np.ndarray:
-    """Arm joint angles holding the gripper at its start pose: 1 s of MuJoCo C from an elbow-up guess."""
-    m, d = self.mj_model, mujoco.MjData(self.mj_model)
-    d.qpos[self._arm_qpos] = scene.ARM_QPOS_GUESS
-    d.mocap_pos[0] = self._grip_init
-    for i, q in zip(self._obj_qpos, range(self.n_objects)):
-      d.qpos[i:i + 3] = (3.0 + 0.2 * q, 0.0, 0.1)  # parked, out of the way
-    for _ in range(int(1.0 / m.opt.timestep)):
-      mujoco.mj_step(m, d)
-    return d.qpos.copy()
-
-  # ---------------------------------------------------------------- per-episode scene
-  def _layout_ids(self) -> None:
-    """Host lookups for the per-episode layout: size draws per slot and which slot goes where."""
-    cfg, sl = self.cfg, self.slots
-    rng = [scene.draw_range(cfg, x) for x in sl]
-    self._size_lo = np.array([r[0] for r in rng], np.float32).reshape(-1, 3)
-    self._size_hi = np.array([r[1] for r in rng], np.float32).reshape(-1, 3)
-    self._is_cover = np.array([scene.size_kind(cfg, x) == "cover" for x in sl], bool)
-    bases = {x.stack: i for i, x in enumerate(sl) if x.stack >= 0 and x.level == 0}
-    self._base_of = np.array([bases.get(x.stack, 0) for x in sl], np.int32)
-    self._stacked = np.array([i for i, x in enumerate(sl) if x.stack >= 0], np.int32)
-    self._stack_of = np.array([sl[i].stack for i in self._stacked], np.int32)
-    self._member = np.zeros((cfg.n_stacks, len(sl)), bool)  # [stack, slot]
-    self._member[self._stack_of, self._stacked] = True
-    self._open = np.array([i for i, x in enumerate(sl) if x.role == "free"], np.int32)
-    behind = sorted((x.anchor, i) for i, x in enumerate(sl) if x.role == "behind")
-    self._behind = np.array([i for _, i in behind], np.int32)
-    self._anchor = np.array([a for a, _ in behind], np.int32)
-    # Unit per slot (one yaw each): stacks 0..S-1, then free objects, then objects behind stacks.
-    unit = np.zeros(len(sl), np.int32)
-    unit[self._stacked] = self._stack_of
-    unit[self._open] = cfg.n_stacks + np.arange(len(self._open))
-    unit[self._behind] = cfg.n_stacks + len(self._open) + np.arange(len(self._behind))
-    self._unit = unit
-    self._plain = cfg.stack_cover == 0 and len(self._behind) == 0
-    if cfg.task == "declutter" and not self._plain:
-      self._pairs, self._singles = scene.tiling(cfg)
-      self._ny = len(self._grid) // len(np.unique(self._grid[:, 0]))
-
-  # ---------------------------------------------------------------- per-episode scene
-  def _sample_scene(self, key: jax.Array) -> Dict[str, jax.Array]:
-    """Per-object size, rgba, mass and diagonal inertia for one episode (scene randomisation).
-
-    Each slot draws from its role's range (scene.draw_range). A stack's level-1 box covers the flat bottom
-    box: its half footprint is the bottom's plus stack_cover x the bottom's height.
+    `num_envs` matters only under the Warp backend, where all vmapped envs share one contact buffer of
+    nconmax x num_envs slots: pass the batch size that reset/step will be vmapped over.
     """
-    cfg, n = self.cfg, self.n_objects
-    k_size, k_col = jax.random.split(key)
-    if cfg.randomize_size:
-      u = jax.random.uniform(k_size, (n, 3))
-    else:
-      u = jnp.full((n, 3), 0.5)
-    raw = jnp.asarray(self._size_lo) + u * jnp.asarray(self._size_hi - self._size_lo)
-    shape = jnp.asarray(self._shape)[:, None]
-    # box: half extents; sphere: radius; capsule: 0.75 * (radius, half-length) so footprints fit a cell.
-    size = jnp.where(shape == 0, raw, jnp.where(shape == 1, raw[:, :1] * jnp.array([1.0, 0.0, 0.0]),
-                                                0.75 * raw * jnp.array([1.0, 1.0, 0.0])))
-    if self._is_cover.any():
-      base = size[self._base_of]
-      cover = jnp.concatenate([base[:, :2] + 2 * cfg.stack_cover * base[:, 2:], raw[:, 2:]], -1)
-      size = jnp.where(jnp.asarray(self._is_cover)[:, None], cover, size)
-    mass, inertia = _mass_inertia(self._shape, size, cfg.density)
-    if cfg.randomize_color:
-      hsv = jax.random.uniform(k_col, (n, 3), minval=jnp.array([0.0, 0.5, 0.5]), maxval=1.0)
-      rgb = _hsv_to_rgb(hsv)
-    else:
-      rgb = jnp.asarray(_PALETTE)[jnp.arange(n) % len(_PALETTE)]
-    rgba = jnp.concatenate([rgb, jnp.ones((n, 1))], -1)
-    return {"size": size, "rgba": rgba, "mass": mass, "inertia": inertia}
 
-  def _model(self, scene_params: Dict[str, jax.Array]) -> mjx.Model:
-    """The MJX model with this env's per-episode object fields (batched under vmap)."""
-    if self.n_objects == 0:
-      return self.mx
-    g, b, v = self._obj_geom, self._obj_body, self._obj_dofs
-    body_iw, dof_iw = _invweight(scene_params["mass"], scene_params["inertia"])
-    return self.mx.tree_replace({
-        "geom_size": self.mx.geom_size.at[g].set(scene_params["size"]),
-        "geom_rgba": self.mx.geom_rgba.at[g].set(scene_params["rgba"]),
-        "body_mass": self.mx.body_mass.at[b].set(scene_params["mass"]),
-        "body_inertia": self.mx.body_inertia.at[b].set(scene_params["inertia"]),
-        # Constraint regularisation scales with these; stale compiled values make contacts explode.
-        "body_invweight0": self.mx.body_invweight0.at[b].set(body_iw),
-        "dof_invweight0": self.mx.dof_invweight0.at[v].set(dof_iw),
-        "dof_M0": self.mx.dof_M0.at[v].set(_dof_m0(scene_params["mass"], scene_params["inertia"])),
-        "body_subtreemass": self._subtreemass(scene_params["mass"]),
-    })
+    def __init__(self, cfg: EnvConfig, num_envs: int = 1):
+        self.cfg = cfg.validate()
+        self.impl = resolve_impl(cfg.impl)  # "jax" or "warp"; cfg.impl may say "auto"
+        self.num_envs = num_envs
+        self.nconmax, self.njmax = config.budget(cfg)
+        self.slots = scene.slots(cfg)
+        self.mjcf = scene.build_mjcf(cfg)
+        self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
+        self.mx = mjx.put_model(self.mj_model, impl=self.impl)
+        # XLA:CPU runs MJX's vmapped kinematics ~100x slower per env than one env at a time, so on a CPU the
+        # JAX backend's physics maps over a vmapped batch instead (docs/design.md, "Batching on the CPU").
+        mapped = self.impl == "jax" and jax.default_backend() == "cpu"
+        self._physics = _sequential_under_vmap(self._substeps) if mapped else self._substeps
+        self._kinematics = _sequential_under_vmap(mjx.kinematics) if mapped else mjx.kinematics
+        # Warp's make_data takes the MjModel and the budgets; build it once and copy it in reset.
+        self._data0 = None if self.impl == "jax" else mjx.make_data(
+            self.mj_model, impl="warp", naconmax=self.nconmax * num_envs, njmax=self.njmax)
+        m = self.mj_model
+        self.n_objects = cfg.n_objects
+        self.n_registered = {"declutter": cfg.n_registered, "push": 1, "reach": 0}[cfg.task]
+        self.episode_length = cfg.episode_length
+        self.action_size = 4
+        self._gripper = m.body("gripper").id
+        self._obj_body = np.array([m.body(f"obj{i}").id for i in range(self.n_objects)], np.int32)
+        self._obj_geom = np.array([m.geom(f"obj{i}_geom").id for i in range(self.n_objects)], np.int32)
+        self._obj_qpos = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
+        self._obj_qvel = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
+        self._obj_dofs = (self._obj_qvel[:, None] + np.arange(6)).astype(np.int32)
+        self._subtreemass0 = m.body_subtreemass.copy()  # compiled values; write_mujoco may edit mj_model
+        self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in scene.ARM_JOINTS], np.int32)
+        self._finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
+        self._finger_qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
+        self._rays = raycount.RayCounter(m, self._obj_geom, cfg.ray_count) if cfg.ray_count else None
+        self._shape = np.array([["box", "sphere", "capsule"].index(s.shape) for s in self.slots], np.int32)
+        self._grid, self._cell = scene.grid(cfg)
+        self._layout_ids()
+        self._grip_init = np.array(scene.GRIPPER_INIT[cfg.task], np.float32)
+        self._grip_lo = np.array([scene.TABLE_POS[0] - scene.TABLE_HALF[0] - 0.1,
+                                  scene.TABLE_POS[1] - scene.TABLE_HALF[1] - 0.1,
+                                  scene.TABLE_TOP + scene.FINGER_HALF_LENGTH + 0.003], np.float32)
+        self._grip_hi = np.array([scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1,
+                                  scene.TABLE_POS[1] + scene.TABLE_HALF[1] + 0.1, scene.TABLE_TOP + 0.6], np.float32)
+        self._qpos0 = self._settled_qpos()
+        sizes = {"reach": (10, 3), "push": (25, 3)}
+        r, s = self.n_registered, cfg.obs_goal
+        self.obs_size, self.goal_size = sizes.get(cfg.task, (10 + 6 * r + (s >= 2), 3 * r + (s >= 2)))
+        self.obs_size += int(cfg.obs_time)
+        # Declutter parks an object that leaves the table (a counted part of the episode); push ends the episode
+        # as a blowup, as before: parked positions would become HER goals no push can reach.
+        self._parks = cfg.task == "declutter"
+        self._park_xy = scene.park_xy(self.n_objects).astype(np.float32)
+        # Raw reward terms (logged as metrics): off_table only with a penalty, so that runs without one store, and
+        # checkpoints of runs from before the field restore, the same per-transition info as before.
+        self.reward_terms = ()
+        if cfg.task == "declutter":
+            self.reward_terms = REWARD_TERMS + ((OFF_TABLE_TERM,) if cfg.off_table_penalty else ())
+        # The info keys compute_reward reads; a learner keeps these per transition for HER.
+        self.reward_info_keys = ("contours", "contours_prev", "contours_start") if cfg.task == "declutter" else ()
+        if cfg.task == "declutter" and cfg.off_table_penalty:
+            self.reward_info_keys += ("off_table",)
 
-  def _subtreemass(self, mass, xp=jnp):
-    """body_subtreemass with new object masses (objects are children of the world body)."""
-    base, b = self._subtreemass0, self._obj_body
-    delta = mass.sum() - base[b].sum()
-    if xp is jnp:
-      return jnp.asarray(base).at[b].set(mass).at[0].add(delta)
-    out = base.copy()
-    out[b] = mass
-    out[0] += delta
-    return out
+    # ---------------------------------------------------------------- setup (host)
+    def _settled_qpos(self) -> np.ndarray:
+        """Arm joint angles holding the gripper at its start pose: 1 s of MuJoCo C from an elbow-up guess."""
+        m, d = self.mj_model, mujoco.MjData(self.mj_model)
+        d.qpos[self._arm_qpos] = scene.ARM_QPOS_GUESS
+        d.mocap_pos[0] = self._grip_init
+        for i, q in zip(self._obj_qpos, range(self.n_objects)):
+            d.qpos[i:i + 3] = (3.0 + 0.2 * q, 0.0, 0.1)  # parked, out of the way
+        for _ in range(int(1.0 / m.opt.timestep)):
+            mujoco.mj_step(m, d)
+        return d.qpos.copy()
 
-  def _half_height(self, size: jax.Array) -> jax.Array:
-    """Vertical half extent of each object at rest (boxes upright, capsules lying)."""
-    return jnp.where(jnp.asarray(self._shape) == 0, size[:, 2], size[:, 0])
+    # ---------------------------------------------------------------- per-episode scene
+    def _layout_ids(self) -> None:
+        """Host lookups for the per-episode layout: size draws per slot and which slot goes where."""
+        cfg, sl = self.cfg, self.slots
+        rng = [scene.draw_range(cfg, x) for x in sl]
+        self._size_lo = np.array([r[0] for r in rng], np.float32).reshape(-1, 3)
+        self._size_hi = np.array([r[1] for r in rng], np.float32).reshape(-1, 3)
+        self._is_cover = np.array([scene.size_kind(cfg, x) == "cover" for x in sl], bool)
+        bases = {x.stack: i for i, x in enumerate(sl) if x.stack >= 0 and x.level == 0}
+        self._base_of = np.array([bases.get(x.stack, 0) for x in sl], np.int32)
+        self._stacked = np.array([i for i, x in enumerate(sl) if x.stack >= 0], np.int32)
+        self._stack_of = np.array([sl[i].stack for i in self._stacked], np.int32)
+        self._member = np.zeros((cfg.n_stacks, len(sl)), bool)  # [stack, slot]
+        self._member[self._stack_of, self._stacked] = True
+        self._open = np.array([i for i, x in enumerate(sl) if x.role == "free"], np.int32)
+        behind = sorted((x.anchor, i) for i, x in enumerate(sl) if x.role == "behind")
+        self._behind = np.array([i for _, i in behind], np.int32)
+        self._anchor = np.array([a for a, _ in behind], np.int32)
+        # Unit per slot (one yaw each): stacks 0..S-1, then free objects, then objects behind stacks.
+        unit = np.zeros(len(sl), np.int32)
+        unit[self._stacked] = self._stack_of
+        unit[self._open] = cfg.n_stacks + np.arange(len(self._open))
+        unit[self._behind] = cfg.n_stacks + len(self._open) + np.arange(len(self._behind))
+        self._unit = unit
+        self._plain = cfg.stack_cover == 0 and len(self._behind) == 0
+        if cfg.task == "declutter" and not self._plain:
+            self._pairs, self._singles = scene.tiling(cfg)
+            self._ny = len(self._grid) // len(np.unique(self._grid[:, 0]))
 
-  def _footprint(self, size: jax.Array, yaw: jax.Array, u: jax.Array = None) -> jax.Array:
-    """Footprint radius of each object, or with `u` (..., 2) unit directions its support along u: how far
-    the footprint reaches that way (boxes upright, capsules lying along their yaw)."""
-    shape = jnp.asarray(self._shape)
-    if u is None:
-      return jnp.where(shape == 0, jnp.hypot(size[:, 0], size[:, 1]),
-                       jnp.where(shape == 1, size[:, 0], size[:, 0] + size[:, 1]))
-    along = jnp.abs(u[..., 0] * jnp.cos(yaw) + u[..., 1] * jnp.sin(yaw))
-    across = jnp.abs(-u[..., 0] * jnp.sin(yaw) + u[..., 1] * jnp.cos(yaw))
-    return jnp.where(shape == 0, along * size[:, 0] + across * size[:, 1],
-                     jnp.where(shape == 1, size[:, 0], size[:, 0] + along * size[:, 1]))
+    # ---------------------------------------------------------------- per-episode scene
+    def _sample_scene(self, key: jax.Array) -> Dict[str, jax.Array]:
+        """Per-object size, rgba, mass and diagonal inertia for one episode (scene randomisation).
 
-  def _place_plain(self, key: jax.Array, size: jax.Array):
-    """Plain layout (stack_cover = 0, no objects behind stacks): stacks and free objects on random cells."""
-    cfg, n_s = self.cfg, self.cfg.n_stacks
-    k_cell, k_jit, k_yaw = jax.random.split(key, 3)
-    n_units = n_s + len(self._open)
-    cells = jax.random.permutation(k_cell, len(self._grid))[:n_units]
-    centres = jnp.asarray(self._grid, jnp.float32)[cells]
-    centres = centres + jax.random.uniform(k_jit, centres.shape, minval=-1.0, maxval=1.0) * cfg.cell_jitter
-    yaw = jax.random.uniform(k_yaw, (n_units,), minval=-np.pi, maxval=np.pi)[self._unit]
-    return centres[self._unit], yaw
+        Each slot draws from its role's range (scene.draw_range). A stack's level-1 box covers the flat bottom
+        box: its half footprint is the bottom's plus stack_cover x the bottom's height.
+        """
+        cfg, n = self.cfg, self.n_objects
+        k_size, k_col = jax.random.split(key)
+        if cfg.randomize_size:
+            u = jax.random.uniform(k_size, (n, 3))
+        else:
+            u = jnp.full((n, 3), 0.5)
+        raw = jnp.asarray(self._size_lo) + u * jnp.asarray(self._size_hi - self._size_lo)
+        shape = jnp.asarray(self._shape)[:, None]
+        # box: half extents; sphere: radius; capsule: 0.75 * (radius, half-length) so footprints fit a cell.
+        size = jnp.where(shape == 0, raw, jnp.where(shape == 1, raw[:, :1] * jnp.array([1.0, 0.0, 0.0]),
+                                                    0.75 * raw * jnp.array([1.0, 1.0, 0.0])))
+        if self._is_cover.any():
+            base = size[self._base_of]
+            cover = jnp.concatenate([base[:, :2] + 2 * cfg.stack_cover * base[:, 2:], raw[:, 2:]], -1)
+            size = jnp.where(jnp.asarray(self._is_cover)[:, None], cover, size)
+        mass, inertia = _mass_inertia(self._shape, size, cfg.density)
+        if cfg.randomize_color:
+            hsv = jax.random.uniform(k_col, (n, 3), minval=jnp.array([0.0, 0.5, 0.5]), maxval=1.0)
+            rgb = _hsv_to_rgb(hsv)
+        else:
+            rgb = jnp.asarray(_PALETTE)[jnp.arange(n) % len(_PALETTE)]
+        rgba = jnp.concatenate([rgb, jnp.ones((n, 1))], -1)
+        return {"size": size, "rgba": rgba, "mass": mass, "inertia": inertia}
 
-  def _place_declutter(self, key: jax.Array, size: jax.Array):
-    """Object positions and yaws (docs/design.md, "Placement and occlusion").
+    def _model(self, scene_params: Dict[str, jax.Array]) -> mjx.Model:
+        """The MJX model with this env's per-episode object fields (batched under vmap)."""
+        if self.n_objects == 0:
+            return self.mx
+        g, b, v = self._obj_geom, self._obj_body, self._obj_dofs
+        body_iw, dof_iw = _invweight(scene_params["mass"], scene_params["inertia"])
+        return self.mx.tree_replace({
+            "geom_size": self.mx.geom_size.at[g].set(scene_params["size"]),
+            "geom_rgba": self.mx.geom_rgba.at[g].set(scene_params["rgba"]),
+            "body_mass": self.mx.body_mass.at[b].set(scene_params["mass"]),
+            "body_inertia": self.mx.body_inertia.at[b].set(scene_params["inertia"]),
+            # Constraint regularisation scales with these; stale compiled values make contacts explode.
+            "body_invweight0": self.mx.body_invweight0.at[b].set(body_iw),
+            "dof_invweight0": self.mx.dof_invweight0.at[v].set(dof_iw),
+            "dof_M0": self.mx.dof_M0.at[v].set(_dof_m0(scene_params["mass"], scene_params["inertia"])),
+            "body_subtreemass": self._subtreemass(scene_params["mass"]),
+        })
 
-    Every stack takes a pair of neighbouring grid cells along x; objects behind stacks sit in the stack's
-    view shadow: along the camera ray, past the stack's far side by `behind_gap`. Free objects take the
-    remaining cells. Each unit moves randomly within its cell as far as its footprint allows.
-    """
-    cfg, cell, n_s = self.cfg, self._cell, self.cfg.n_stacks
-    if self._plain:
-      xy, yaw = self._place_plain(key, size)
-      return jnp.concatenate([xy, self._stack_z(size)[:, None]], -1), yaw
-    centres = jnp.asarray(self._grid, jnp.float32)
-    k_cell, k_jit, k_yaw = jax.random.split(key, 3)
-    k_tile, k_pair, k_free = jax.random.split(k_cell, 3)
-    k_stack, k_open = jax.random.split(k_jit)
-    # A tiling per y-row (pairs and singles are listed row by row), then a random choice of cells.
-    flip = jax.random.bernoulli(k_tile, 0.5, (self._ny,))
-    n_p, n_1 = self._pairs.shape[1], self._singles.shape[1]
-    pairs = jnp.where(jnp.repeat(flip, n_p // self._ny)[:, None], self._pairs[1], self._pairs[0])
-    singles = jnp.where(jnp.repeat(flip, n_1 // self._ny), self._singles[1], self._singles[0])
-    pairs = pairs[jax.random.permutation(k_pair, n_p)]
-    pool = jnp.concatenate([singles, pairs[n_s:].reshape(-1)])
-    free_cells = pool[jax.random.permutation(k_free, pool.shape[0])][:len(self._open)]
-    n_units = n_s + len(self._open) + len(self._behind)
-    yaw = jax.random.uniform(k_yaw, (n_units,), minval=-np.pi, maxval=np.pi)[self._unit]
-    radius = self._footprint(size, yaw)
-    # Stacks and free objects: the cell centre plus up to cell_jitter, as far as the footprint leaves 3 mm.
-    member = jnp.asarray(self._member)
-    r_stack = jnp.where(member, radius, 0.0).max(-1, initial=0.0)
-    slack = lambda r: jnp.clip(cell / 2 - r - 0.003, 0.0, cfg.cell_jitter)[:, None]
-    stack_xy = centres[pairs[:n_s, 0]] + jax.random.uniform(k_stack, (n_s, 2), minval=-1, maxval=1) * slack(r_stack)
-    open_xy = centres[free_cells] + jax.random.uniform(
-        k_open, (len(self._open), 2), minval=-1, maxval=1) * slack(radius[self._open])
-    # Behind stack a: along the ray from the camera through the stack, separated along that ray.
-    a, b = self._anchor, self._behind
-    s_xy = stack_xy[a]
-    ray = s_xy - jnp.asarray(scene.camera_pos()[:2], jnp.float32)
-    ray = ray / jnp.linalg.norm(ray, axis=-1, keepdims=True)
-    reach = self._footprint(size, yaw, ray[:, None, :])  # (n_behind, n_objects)
-    reach_stack = jnp.where(member[a], reach, 0.0).max(-1, initial=0.0)
-    reach_self = reach[jnp.arange(len(b)), b]
-    b_xy = s_xy + ray * (reach_stack + cfg.behind_gap + reach_self)[:, None]
-    # Keep stack and shadow object inside their y-row (the ray leans up to ~20° sideways).
-    row = centres[pairs[a, 0], 1]
-    lo = jnp.minimum(s_xy[:, 1] - r_stack[a], b_xy[:, 1] - radius[b])
-    hi = jnp.maximum(s_xy[:, 1] + r_stack[a], b_xy[:, 1] + radius[b])
-    shift = jnp.maximum(0.0, row - cell / 2 + 0.002 - lo) - jnp.maximum(0.0, hi - (row + cell / 2 - 0.002))
-    stack_xy = stack_xy.at[a, 1].add(shift)
-    b_xy = b_xy.at[:, 1].add(shift)
-    xy = jnp.zeros((self.n_objects, 2), jnp.float32)
-    xy = xy.at[self._stacked].set(stack_xy[self._stack_of]).at[self._open].set(open_xy).at[b].set(b_xy)
-    return jnp.concatenate([xy, self._stack_z(size)[:, None]], -1), yaw
+    def _subtreemass(self, mass, xp=jnp):
+        """body_subtreemass with new object masses (objects are children of the world body)."""
+        base, b = self._subtreemass0, self._obj_body
+        delta = mass.sum() - base[b].sum()
+        if xp is jnp:
+            return jnp.asarray(base).at[b].set(mass).at[0].add(delta)
+        out = base.copy()
+        out[b] = mass
+        out[0] += delta
+        return out
 
-  def _stack_z(self, size: jax.Array) -> jax.Array:
-    """Centre heights: table top + the heights of the objects below in the same stack + own half height."""
-    hh = self._half_height(size)
-    below = np.array([[1.0 if (p.stack == q.stack and p.stack >= 0 and p.level < q.level) else 0.0
-                       for p in self.slots] for q in self.slots], np.float32).reshape(self.n_objects, -1)
-    return scene.TABLE_TOP + jnp.asarray(below) @ (2 * hh) + hh
+    def _half_height(self, size: jax.Array) -> jax.Array:
+        """Vertical half extent of each object at rest (boxes upright, capsules lying)."""
+        return jnp.where(jnp.asarray(self._shape) == 0, size[:, 2], size[:, 0])
 
-  def _object_quat(self, yaw: jax.Array) -> jax.Array:
-    """World quaternions: yaw about z; capsules additionally lie down (their axis onto body x)."""
-    qyaw = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
-    lie = jnp.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0])
-    qlie = jax.vmap(_quat_mul, (0, None))(qyaw, lie)
-    return jnp.where((jnp.asarray(self._shape) == 2)[:, None], qlie, qyaw)
+    def _footprint(self, size: jax.Array, yaw: jax.Array, u: jax.Array = None) -> jax.Array:
+        """Footprint radius of each object, or with `u` (..., 2) unit directions its support along u: how far
+        the footprint reaches that way (boxes upright, capsules lying along their yaw)."""
+        shape = jnp.asarray(self._shape)
+        if u is None:
+            return jnp.where(shape == 0, jnp.hypot(size[:, 0], size[:, 1]),
+                             jnp.where(shape == 1, size[:, 0], size[:, 0] + size[:, 1]))
+        along = jnp.abs(u[..., 0] * jnp.cos(yaw) + u[..., 1] * jnp.sin(yaw))
+        across = jnp.abs(-u[..., 0] * jnp.sin(yaw) + u[..., 1] * jnp.cos(yaw))
+        return jnp.where(shape == 0, along * size[:, 0] + across * size[:, 1],
+                         jnp.where(shape == 1, size[:, 0], size[:, 0] + along * size[:, 1]))
 
-  # ---------------------------------------------------------------- reset / step
-  def reset(self, key: jax.Array) -> State:
-    """A fresh episode. Pure and unbatched."""
-    cfg = self.cfg
-    k_rng, k_scene, k_place, k_goal, k_obj = jax.random.split(key, 5)
-    scene_params = self._sample_scene(k_scene)
-    data = mjx.make_data(self.mx, impl="jax") if self._data0 is None else self._data0
-    ftype = data.qpos.dtype  # float32 unless jax_enable_x64
-    qpos = jnp.asarray(self._qpos0, ftype)
-    grip0 = jnp.asarray(self._grip_init, ftype)
-    goal = jnp.zeros(3)
-    if cfg.task == "declutter":
-      pos, yaw = self._place_declutter(k_place, scene_params["size"])
-      quat = self._object_quat(yaw)
-    elif cfg.task == "push":
-      # FetchPush: object xy within obj_range of the gripper, at least min_obj_gripper_dist away.
-      offs = jax.random.uniform(k_obj, (16, 2), minval=-cfg.obj_range, maxval=cfg.obj_range)
-      ok = jnp.linalg.norm(offs, axis=-1) >= cfg.min_obj_gripper_dist
-      off = offs[jnp.argmax(ok)]
-      hh = self._half_height(scene_params["size"])
-      pos = jnp.concatenate([grip0[:2] + off, scene.TABLE_TOP + hh[:1]])[None]
-      quat = jnp.array([[1.0, 0.0, 0.0, 0.0]])
-      goal = jnp.concatenate([grip0[:2] + jax.random.uniform(k_goal, (2,), minval=-cfg.target_range,
-                                                             maxval=cfg.target_range), pos[0, 2:]])
-    else:
-      pos = quat = None
-      goal = grip0 + jax.random.uniform(k_goal, (3,), minval=-cfg.target_range, maxval=cfg.target_range)
-    if self.n_objects:
-      adr = jnp.asarray(self._obj_qpos)[:, None]
-      qpos = qpos.at[adr + jnp.arange(3)].set(pos).at[adr + 3 + jnp.arange(4)].set(quat)
-    data = data.replace(qpos=qpos.astype(ftype), mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu, ftype))
-    # Kinematics is all the observation needs; mjx.step runs the full forward pass before integrating.
-    model = self._model(scene_params)
-    data = self._kinematics(model, data)
-    zero = jnp.zeros(())
-    info = {
-        "rng": k_rng, "t": jnp.zeros((), jnp.int32), "goal": goal, "scene": scene_params,
-        "prev_grip": data.xpos[self._gripper], "blowup": jnp.zeros((), bool), "overflow": jnp.zeros((), bool),
-        "truncated": jnp.zeros((), bool), "contours": zero, "contours_prev": zero,
-        "contours_start": zero, "contours_max": zero, "contours_measured": jnp.zeros((), bool),
-        "parked": jnp.zeros(self.n_objects, bool), "off_table": zero,
-    }
-    if self._rays is not None:  # the starting count of the episode
-      info = _with_count(info, self._rays(model, data))
-    obs = self._obs(data, info)
-    metrics = {"blowup": zero, "off_table": zero, "overflow": zero, "is_success": zero, "reward": zero,
-               **{f"reward/{k}": zero for k in self.reward_terms}}
-    return State(data=data, obs=obs, reward=zero, done=jnp.zeros(()), metrics=metrics, info=info)
+    def _place_plain(self, key: jax.Array, size: jax.Array):
+        """Plain layout (stack_cover = 0, no objects behind stacks): stacks and free objects on random cells."""
+        cfg, n_s = self.cfg, self.cfg.n_stacks
+        k_cell, k_jit, k_yaw = jax.random.split(key, 3)
+        n_units = n_s + len(self._open)
+        cells = jax.random.permutation(k_cell, len(self._grid))[:n_units]
+        centres = jnp.asarray(self._grid, jnp.float32)[cells]
+        centres = centres + jax.random.uniform(k_jit, centres.shape, minval=-1.0, maxval=1.0) * cfg.cell_jitter
+        yaw = jax.random.uniform(k_yaw, (n_units,), minval=-np.pi, maxval=np.pi)[self._unit]
+        return centres[self._unit], yaw
 
-  def step(self, state: State, action: jax.Array) -> State:
-    """One control step: move the mocap by action[:3] * action_scale, command the fingers, substep."""
-    cfg = self.cfg
-    self._check_action(action)
-    finite = jnp.isfinite(action).all()  # under jit a NaN/inf action cannot raise: it ends the episode as a blowup
-    action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
-    data = state.data
-    grip = data.xpos[self._gripper]
-    # Fetch re-anchors the mocap on the gripper each step, so the command never winds up.
-    target = jnp.clip(grip + action[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
-    grip_cmd = action[3] if cfg.task == "declutter" else 0.0  # Fetch blocks the gripper for reach/push
-    fingers = data.qpos[self._finger_qpos]
-    ctrl = jnp.clip(fingers + grip_cmd * 0.05, *scene.FINGER_RANGE)
-    data = data.replace(mocap_pos=target[None].astype(data.mocap_pos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
-    model = self._model(state.info["scene"])
-    data = self._physics(model, data)
+    def _place_declutter(self, key: jax.Array, size: jax.Array):
+        """Object positions and yaws (docs/design.md, "Placement and occlusion").
 
-    finite_state, out = self._health(data)  # before parking, which would overwrite a parked object's NaN
-    parked = state.info["parked"]
-    left = out & ~parked  # objects that left the table at this step (parked ones stay outside it)
-    if self._parks:  # a counted part of the episode: the object rests out of view, the episode goes on
-      parked = parked | left
-      data = self._park(model, data, parked, state.info["scene"]["size"])
-      physical = ~finite_state | ~finite
-    else:
-      physical = ~finite_state | left.any() | ~finite
-    off_table = jnp.where(finite_state, left.sum(), 0).astype(jnp.float32)
-    overflow = self._overflow(data)
-    # A budget overflow dropped contacts or rows: the physics is wrong, so it ends the episode like a blow-up
-    # and keeps the episode out of the replay buffer (info["blowup"] is what the learner reads).
-    blowup = physical | overflow
-    t = state.info["t"] + 1
-    truncated = t >= cfg.episode_length
-    info = {**state.info, "t": t, "blowup": blowup, "overflow": overflow, "truncated": truncated,
-            "prev_grip": grip, "parked": parked, "off_table": off_table}
-    if self._rays is not None:  # poses one substep behind qpos, as mjx.step leaves them (parked ones current)
-      info = _with_count(info, self._rays(model, data))
-    obs = self._obs(data, info)
-    reward, terms = self._reward_and_terms(obs["achieved_goal"], obs["desired_goal"], info)
-    success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
-    reward = jnp.where(blowup, 0.0, reward)
-    done = (truncated | blowup).astype(jnp.float32)
-    # off_table counts the objects that left the table top at this step, in a finite state (push: its blowups).
-    metrics = {"blowup": physical.astype(jnp.float32), "off_table": off_table,
-               "overflow": overflow.astype(jnp.float32),
-               "is_success": success.astype(jnp.float32), "reward": reward,
-               **{f"reward/{k}": v for k, v in terms.items()}}
-    return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+        Every stack takes a pair of neighbouring grid cells along x; objects behind stacks sit in the stack's
+        view shadow: along the camera ray, past the stack's far side by `behind_gap`. Free objects take the
+        remaining cells. Each unit moves randomly within its cell as far as its footprint allows.
+        """
+        cfg, cell, n_s = self.cfg, self._cell, self.cfg.n_stacks
+        if self._plain:
+            xy, yaw = self._place_plain(key, size)
+            return jnp.concatenate([xy, self._stack_z(size)[:, None]], -1), yaw
+        centres = jnp.asarray(self._grid, jnp.float32)
+        k_cell, k_jit, k_yaw = jax.random.split(key, 3)
+        k_tile, k_pair, k_free = jax.random.split(k_cell, 3)
+        k_stack, k_open = jax.random.split(k_jit)
+        # A tiling per y-row (pairs and singles are listed row by row), then a random choice of cells.
+        flip = jax.random.bernoulli(k_tile, 0.5, (self._ny,))
+        n_p, n_1 = self._pairs.shape[1], self._singles.shape[1]
+        pairs = jnp.where(jnp.repeat(flip, n_p // self._ny)[:, None], self._pairs[1], self._pairs[0])
+        singles = jnp.where(jnp.repeat(flip, n_1 // self._ny), self._singles[1], self._singles[0])
+        pairs = pairs[jax.random.permutation(k_pair, n_p)]
+        pool = jnp.concatenate([singles, pairs[n_s:].reshape(-1)])
+        free_cells = pool[jax.random.permutation(k_free, pool.shape[0])][:len(self._open)]
+        n_units = n_s + len(self._open) + len(self._behind)
+        yaw = jax.random.uniform(k_yaw, (n_units,), minval=-np.pi, maxval=np.pi)[self._unit]
+        radius = self._footprint(size, yaw)
+        # Stacks and free objects: the cell centre plus up to cell_jitter, as far as the footprint leaves 3 mm.
+        member = jnp.asarray(self._member)
+        r_stack = jnp.where(member, radius, 0.0).max(-1, initial=0.0)
+        slack = lambda r: jnp.clip(cell / 2 - r - 0.003, 0.0, cfg.cell_jitter)[:, None]
+        stack_xy = centres[pairs[:n_s, 0]] + jax.random.uniform(k_stack, (n_s, 2), minval=-1, maxval=1) * slack(r_stack)
+        open_xy = centres[free_cells] + jax.random.uniform(
+            k_open, (len(self._open), 2), minval=-1, maxval=1) * slack(radius[self._open])
+        # Behind stack a: along the ray from the camera through the stack, separated along that ray.
+        a, b = self._anchor, self._behind
+        s_xy = stack_xy[a]
+        ray = s_xy - jnp.asarray(scene.camera_pos()[:2], jnp.float32)
+        ray = ray / jnp.linalg.norm(ray, axis=-1, keepdims=True)
+        reach = self._footprint(size, yaw, ray[:, None, :])  # (n_behind, n_objects)
+        reach_stack = jnp.where(member[a], reach, 0.0).max(-1, initial=0.0)
+        reach_self = reach[jnp.arange(len(b)), b]
+        b_xy = s_xy + ray * (reach_stack + cfg.behind_gap + reach_self)[:, None]
+        # Keep stack and shadow object inside their y-row (the ray leans up to ~20° sideways).
+        row = centres[pairs[a, 0], 1]
+        lo = jnp.minimum(s_xy[:, 1] - r_stack[a], b_xy[:, 1] - radius[b])
+        hi = jnp.maximum(s_xy[:, 1] + r_stack[a], b_xy[:, 1] + radius[b])
+        shift = jnp.maximum(0.0, row - cell / 2 + 0.002 - lo) - jnp.maximum(0.0, hi - (row + cell / 2 - 0.002))
+        stack_xy = stack_xy.at[a, 1].add(shift)
+        b_xy = b_xy.at[:, 1].add(shift)
+        xy = jnp.zeros((self.n_objects, 2), jnp.float32)
+        xy = xy.at[self._stacked].set(stack_xy[self._stack_of]).at[self._open].set(open_xy).at[b].set(b_xy)
+        return jnp.concatenate([xy, self._stack_z(size)[:, None]], -1), yaw
 
-  def _substeps(self, model: mjx.Model, data: mjx.Data) -> mjx.Data:
-    return jax.lax.fori_loop(0, self.cfg.substeps, lambda _, d: mjx.step(model, d), data)
+    def _stack_z(self, size: jax.Array) -> jax.Array:
+        """Centre heights: table top + the heights of the objects below in the same stack + own half height."""
+        hh = self._half_height(size)
+        below = np.array([[1.0 if (p.stack == q.stack and p.stack >= 0 and p.level < q.level) else 0.0
+                           for p in self.slots] for q in self.slots], np.float32).reshape(self.n_objects, -1)
+        return scene.TABLE_TOP + jnp.asarray(below) @ (2 * hh) + hh
 
-  def _check_action(self, action) -> None:
-    """Host-side check of an action given through the API: its shape always, its values when concrete.
+    def _object_quat(self, yaw: jax.Array) -> jax.Array:
+        """World quaternions: yaw about z; capsules additionally lie down (their axis onto body x)."""
+        qyaw = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
+        lie = jnp.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0])
+        qlie = jax.vmap(_quat_mul, (0, None))(qyaw, lie)
+        return jnp.where((jnp.asarray(self._shape) == 2)[:, None], qlie, qyaw)
 
-    Under jit or vmap the values are traced and cannot raise; `step` then treats a non-finite action as a blowup.
-    """
-    shape = action.shape if hasattr(action, "shape") else np.shape(action)
-    if shape != (self.action_size,):
-      raise ValueError(f"action must have shape ({self.action_size},), got {shape}")
-    if not isinstance(action, jax.core.Tracer) and not np.isfinite(np.asarray(action, np.float64)).all():
-      raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
+    # ---------------------------------------------------------------- reset / step
+    def reset(self, key: jax.Array) -> State:
+        """A fresh episode. Pure and unbatched."""
+        cfg = self.cfg
+        k_rng, k_scene, k_place, k_goal, k_obj = jax.random.split(key, 5)
+        scene_params = self._sample_scene(k_scene)
+        data = mjx.make_data(self.mx, impl="jax") if self._data0 is None else self._data0
+        ftype = data.qpos.dtype  # float32 unless jax_enable_x64
+        qpos = jnp.asarray(self._qpos0, ftype)
+        grip0 = jnp.asarray(self._grip_init, ftype)
+        goal = jnp.zeros(3)
+        if cfg.task == "declutter":
+            pos, yaw = self._place_declutter(k_place, scene_params["size"])
+            quat = self._object_quat(yaw)
+        elif cfg.task == "push":
+            # FetchPush: object xy within obj_range of the gripper, at least min_obj_gripper_dist away.
+            offs = jax.random.uniform(k_obj, (16, 2), minval=-cfg.obj_range, maxval=cfg.obj_range)
+            ok = jnp.linalg.norm(offs, axis=-1) >= cfg.min_obj_gripper_dist
+            off = offs[jnp.argmax(ok)]
+            hh = self._half_height(scene_params["size"])
+            pos = jnp.concatenate([grip0[:2] + off, scene.TABLE_TOP + hh[:1]])[None]
+            quat = jnp.array([[1.0, 0.0, 0.0, 0.0]])
+            goal = jnp.concatenate([grip0[:2] + jax.random.uniform(k_goal, (2,), minval=-cfg.target_range,
+                                                                   maxval=cfg.target_range), pos[0, 2:]])
+        else:
+            pos = quat = None
+            goal = grip0 + jax.random.uniform(k_goal, (3,), minval=-cfg.target_range, maxval=cfg.target_range)
+        if self.n_objects:
+            adr = jnp.asarray(self._obj_qpos)[:, None]
+            qpos = qpos.at[adr + jnp.arange(3)].set(pos).at[adr + 3 + jnp.arange(4)].set(quat)
+        data = data.replace(qpos=qpos.astype(ftype), mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu, ftype))
+        # Kinematics is all the observation needs; mjx.step runs the full forward pass before integrating.
+        model = self._model(scene_params)
+        data = self._kinematics(model, data)
+        zero = jnp.zeros(())
+        info = {
+            "rng": k_rng, "t": jnp.zeros((), jnp.int32), "goal": goal, "scene": scene_params,
+            "prev_grip": data.xpos[self._gripper], "blowup": jnp.zeros((), bool), "overflow": jnp.zeros((), bool),
+            "truncated": jnp.zeros((), bool), "contours": zero, "contours_prev": zero,
+            "contours_start": zero, "contours_max": zero, "contours_measured": jnp.zeros((), bool),
+            "parked": jnp.zeros(self.n_objects, bool), "off_table": zero,
+        }
+        if self._rays is not None:  # the starting count of the episode
+            info = _with_count(info, self._rays(model, data))
+        obs = self._obs(data, info)
+        metrics = {"blowup": zero, "off_table": zero, "overflow": zero, "is_success": zero, "reward": zero,
+                   **{f"reward/{k}": zero for k in self.reward_terms}}
+        return State(data=data, obs=obs, reward=zero, done=jnp.zeros(()), metrics=metrics, info=info)
 
-  def _overflow(self, data: mjx.Data) -> jax.Array:
-    """Warp: a contact or constraint budget overflowed in this episode (its flags are sticky until reset)."""
-    if self.impl != "warp":
-      return jnp.zeros((), bool)
-    return (data._impl.overflow & WARP_BUDGET_BITS) != 0  # pylint: disable=protected-access
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step: move the mocap by action[:3] * action_scale, command the fingers, substep."""
+        cfg = self.cfg
+        self._check_action(action)
+        finite = jnp.isfinite(action).all()  # under jit a NaN/inf action cannot raise: it ends the episode as a blowup
+        action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
+        data = state.data
+        grip = data.xpos[self._gripper]
+        # Fetch re-anchors the mocap on the gripper each step, so the command never winds up.
+        target = jnp.clip(grip + action[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
+        grip_cmd = action[3] if cfg.task == "declutter" else 0.0  # Fetch blocks the gripper for reach/push
+        fingers = data.qpos[self._finger_qpos]
+        ctrl = jnp.clip(fingers + grip_cmd * 0.05, *scene.FINGER_RANGE)
+        data = data.replace(mocap_pos=target[None].astype(data.mocap_pos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
+        model = self._model(state.info["scene"])
+        data = self._physics(model, data)
 
-  def _health(self, data: mjx.Data) -> Tuple[jax.Array, jax.Array]:
-    """(finite: qpos, qvel and object positions are finite; out (n_objects,): the object's centre is outside
-    the table top (+ margin) or its height band, pushed off or launched; false where it is not finite)."""
-    finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
-    p = data.xpos[self._obj_body]
-    half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
-    out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any(-1)
-    out_z = (p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)
-    return finite & jnp.isfinite(p).all(), out_xy | out_z
+        finite_state, out = self._health(data)  # before parking, which would overwrite a parked object's NaN
+        parked = state.info["parked"]
+        left = out & ~parked  # objects that left the table at this step (parked ones stay outside it)
+        if self._parks:  # a counted part of the episode: the object rests out of view, the episode goes on
+            parked = parked | left
+            data = self._park(model, data, parked, state.info["scene"]["size"])
+            physical = ~finite_state | ~finite
+        else:
+            physical = ~finite_state | left.any() | ~finite
+        off_table = jnp.where(finite_state, left.sum(), 0).astype(jnp.float32)
+        overflow = self._overflow(data)
+        # A budget overflow dropped contacts or rows: the physics is wrong, so it ends the episode like a blow-up
+        # and keeps the episode out of the replay buffer (info["blowup"] is what the learner reads).
+        blowup = physical | overflow
+        t = state.info["t"] + 1
+        truncated = t >= cfg.episode_length
+        info = {**state.info, "t": t, "blowup": blowup, "overflow": overflow, "truncated": truncated,
+                "prev_grip": grip, "parked": parked, "off_table": off_table}
+        if self._rays is not None:  # poses one substep behind qpos, as mjx.step leaves them (parked ones current)
+            info = _with_count(info, self._rays(model, data))
+        obs = self._obs(data, info)
+        reward, terms = self._reward_and_terms(obs["achieved_goal"], obs["desired_goal"], info)
+        success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
+        reward = jnp.where(blowup, 0.0, reward)
+        done = (truncated | blowup).astype(jnp.float32)
+        # off_table counts the objects that left the table top at this step, in a finite state (push: its blowups).
+        metrics = {"blowup": physical.astype(jnp.float32), "off_table": off_table,
+                   "overflow": overflow.astype(jnp.float32),
+                   "is_success": success.astype(jnp.float32), "reward": reward,
+                   **{f"reward/{k}": v for k, v in terms.items()}}
+        return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
 
-  def _park(self, model: mjx.Model, data: mjx.Data, parked: jax.Array, size: jax.Array) -> mjx.Data:
-    """Objects flagged in `parked` (n_objects,) at rest at their parking places (scene.park_xy: behind
-    scene_cam, far beyond the gripper's reach), upright on the table top's collision plane, which is infinite
-    (the floor does not collide): the only surface in the scene an object can rest on.
+    def _substeps(self, model: mjx.Model, data: mjx.Data) -> mjx.Data:
+        return jax.lax.fori_loop(0, self.cfg.substeps, lambda _, d: mjx.step(model, d), data)
 
-    Their poses come from MJX's kinematics at the new qpos. Every other body keeps the poses the physics left
-    (one substep behind qpos, as mjx.step leaves them), so a step without a parked object is unchanged.
-    """
-    adr = jnp.asarray(self._obj_qpos)[:, None] + jnp.arange(7)
-    dofs = jnp.asarray(self._obj_dofs)
-    xyz = jnp.concatenate([jnp.asarray(self._park_xy), (scene.TABLE_TOP + self._half_height(size))[:, None]], -1)
-    pose = jnp.concatenate([xyz, self._object_quat(jnp.zeros(self.n_objects))], -1).astype(data.qpos.dtype)
-    keep = parked[:, None]
-    moved = data.replace(
-        qpos=data.qpos.at[adr].set(jnp.where(keep, pose, data.qpos[adr])),
-        qvel=data.qvel.at[dofs].set(jnp.where(keep, 0.0, data.qvel[dofs])),
-        qacc_warmstart=data.qacc_warmstart.at[dofs].set(jnp.where(keep, 0.0, data.qacc_warmstart[dofs])))
-    kin = self._kinematics(model, moved)
-    body = jnp.zeros(self.mj_model.nbody, bool).at[self._obj_body].set(parked)
-    geom = jnp.zeros(self.mj_model.ngeom, bool).at[self._obj_geom].set(parked)
-    pick = lambda mask, new, old: jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
-    poses = {f: pick(body, getattr(kin, f), getattr(data, f)) for f in ("xpos", "xquat", "xmat", "xipos", "ximat")}
-    poses.update({f: pick(geom, getattr(kin, f), getattr(data, f)) for f in ("geom_xpos", "geom_xmat")})
-    return moved.replace(**poses)
+    def _check_action(self, action) -> None:
+        """Host-side check of an action given through the API: its shape always, its values when concrete.
 
-  # ---------------------------------------------------------------- observations and goals
-  def _obs(self, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, jax.Array]:
-    """Goal-env observation dict. Velocities are per control step (Fetch multiplies by dt)."""
-    cfg, dt = self.cfg, self.cfg.control_dt
-    grip = data.xpos[self._gripper]
-    grip_velp = grip - info["prev_grip"]  # displacement over the last control step = velp * dt
-    gripper_state = data.qpos[self._finger_qpos]
-    gripper_vel = data.qvel[self._finger_qvel] * dt
-    if cfg.task == "reach":
-      obs = jnp.concatenate([grip, gripper_state, grip_velp, gripper_vel])
-      ag, dg = grip, info["goal"]
-    elif cfg.task == "push":
-      b, v = self._obj_body[0], self._obj_qvel[0]
-      obj = data.xpos[b]
-      rot = _mat2euler(data.xmat[b])
-      velp = data.qvel[v:v + 3] * dt - grip_velp
-      velr = data.xmat[b] @ data.qvel[v + 3:v + 6] * dt  # free-joint angular velocity is in the body frame
-      obs = jnp.concatenate([grip, obj, obj - grip, gripper_state, rot, velp, velr, grip_velp, gripper_vel])
-      ag, dg = obj, info["goal"]
-    else:
-      reg = data.xpos[self._obj_body[:self.n_registered]]
-      parts = [grip, gripper_state, grip_velp, gripper_vel, reg.ravel(), (reg - grip).ravel()]
-      # The reward reads only |ag_i - dg_i|, so swapping the sides leaves every real reward as it is. What
-      # changes is HER: it relabels desired goals with achieved ones, so with the gripper achieved it teaches
-      # reaching, and with the registered objects achieved it teaches nothing the arm can do.
-      ag_parts, dg_parts = [reg.ravel()], [jnp.tile(grip, self.n_registered)]
-      if cfg.goal_side == "gripper":
-        ag_parts, dg_parts = dg_parts, ag_parts
-      if cfg.obs_goal >= 2:
-        target = info["contours_prev"] if cfg.obs_goal == 2 else info["contours_max"]
-        parts.append(info["contours"][None])
-        ag_parts.append(info["contours"][None])
-        dg_parts.append(target[None])
-      obs, ag, dg = (jnp.concatenate(p) for p in (parts, ag_parts, dg_parts))
-    if cfg.obs_time:
-      obs = jnp.concatenate([obs, (info["t"] / cfg.episode_length)[None].astype(obs.dtype)])
-    clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=FAR, neginf=-FAR).astype(jnp.float32)
-    return {"observation": clean(obs), "achieved_goal": clean(ag), "desired_goal": clean(dg)}
+        Under jit or vmap the values are traced and cannot raise; `step` then treats a non-finite action as a blowup.
+        """
+        shape = action.shape if hasattr(action, "shape") else np.shape(action)
+        if shape != (self.action_size,):
+            raise ValueError(f"action must have shape ({self.action_size},), got {shape}")
+        if not isinstance(action, jax.core.Tracer) and not np.isfinite(np.asarray(action, np.float64)).all():
+            raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
 
-  # ---------------------------------------------------------------- rewards
-  def _reward_terms(self, achieved_goal, desired_goal, info) -> Dict[str, jax.Array]:
-    """Raw terms of thesis Table 7.1 (docs/design.md fixes the readings). Broadcasts over leading axes."""
-    r = self.n_registered
-    batch = achieved_goal.shape[:-1]
-    pa = achieved_goal[..., :3 * r].reshape(batch + (r, 3))
-    pd = desired_goal[..., :3 * r].reshape(batch + (r, 3))
-    near = (jnp.linalg.norm(pa - pd, axis=-1) < self.cfg.near_threshold).sum(-1).astype(jnp.float32)
-    current = achieved_goal[..., 3 * r] if self.cfg.obs_goal >= 2 else info["contours"]
-    prev, start = info["contours_prev"], info["contours_start"]
-    terms = {"contours_vs_prev": current - prev, "contours_vs_start": current - start,
-             "near_registered": near, "increase": jnp.sign(current - prev)}
-    if OFF_TABLE_TERM in self.reward_terms:  # a per-transition fact, so a relabelled goal pays it too
-      terms[OFF_TABLE_TERM] = jnp.asarray(info["off_table"], jnp.float32)
-    return terms
+    def _overflow(self, data: mjx.Data) -> jax.Array:
+        """Warp: a contact or constraint budget overflowed in this episode (its flags are sticky until reset)."""
+        if self.impl != "warp":
+            return jnp.zeros((), bool)
+        return (data._impl.overflow & WARP_BUDGET_BITS) != 0  # pylint: disable=protected-access
 
-  def _reward_and_terms(self, achieved_goal, desired_goal, info):
-    if self.cfg.task != "declutter":
-      d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-      return -(d > self.cfg.distance_threshold).astype(jnp.float32), {}
-    terms = self._reward_terms(achieved_goal, desired_goal, info)
-    scales = {**REWARD_SCALES[self.cfg.reward], OFF_TABLE_TERM: -self.cfg.off_table_penalty}
-    reward = sum(scales[k] * terms[k] for k in scales if k in terms)
-    return jnp.asarray(reward, jnp.float32), terms
+    def _health(self, data: mjx.Data) -> Tuple[jax.Array, jax.Array]:
+        """(finite: qpos, qvel and object positions are finite; out (n_objects,): the object's centre is outside
+        the table top (+ margin) or its height band, pushed off or launched; false where it is not finite)."""
+        finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
+        p = data.xpos[self._obj_body]
+        half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
+        out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any(-1)
+        out_z = (p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)
+        return finite & jnp.isfinite(p).all(), out_xy | out_z
 
-  def compute_reward(self, achieved_goal, desired_goal, info) -> jax.Array:
-    """Pure reward for (possibly relabelled) goals; broadcasts over leading axes of goals and info."""
-    return self._reward_and_terms(achieved_goal, desired_goal, info)[0]
+    def _park(self, model: mjx.Model, data: mjx.Data, parked: jax.Array, size: jax.Array) -> mjx.Data:
+        """Objects flagged in `parked` (n_objects,) at rest at their parking places (scene.park_xy: behind
+        scene_cam, far beyond the gripper's reach), upright on the table top's collision plane, which is infinite
+        (the floor does not collide): the only surface in the scene an object can rest on.
 
-  def is_success(self, achieved_goal, desired_goal) -> jax.Array:
-    """reach/push: d < 0.05. declutter: current contours >= the contour target (structures 2/3),
-    or every registered object within near_threshold of the gripper (structure 1)."""
-    if self.cfg.task != "declutter":
-      return jnp.linalg.norm(achieved_goal - desired_goal, axis=-1) < self.cfg.distance_threshold
-    r = self.n_registered
-    if self.cfg.obs_goal >= 2:
-      return (achieved_goal[..., 3 * r] >= desired_goal[..., 3 * r]) & (achieved_goal[..., 3 * r] > 0)
-    batch = achieved_goal.shape[:-1]
-    d = jnp.linalg.norm((achieved_goal - desired_goal).reshape(batch + (r, 3)), axis=-1)
-    return (d < self.cfg.near_threshold).all(-1)
+        Their poses come from MJX's kinematics at the new qpos. Every other body keeps the poses the physics left
+        (one substep behind qpos, as mjx.step leaves them), so a step without a parked object is unchanged.
+        """
+        adr = jnp.asarray(self._obj_qpos)[:, None] + jnp.arange(7)
+        dofs = jnp.asarray(self._obj_dofs)
+        xyz = jnp.concatenate([jnp.asarray(self._park_xy), (scene.TABLE_TOP + self._half_height(size))[:, None]], -1)
+        pose = jnp.concatenate([xyz, self._object_quat(jnp.zeros(self.n_objects))], -1).astype(data.qpos.dtype)
+        keep = parked[:, None]
+        moved = data.replace(
+            qpos=data.qpos.at[adr].set(jnp.where(keep, pose, data.qpos[adr])),
+            qvel=data.qvel.at[dofs].set(jnp.where(keep, 0.0, data.qvel[dofs])),
+            qacc_warmstart=data.qacc_warmstart.at[dofs].set(jnp.where(keep, 0.0, data.qacc_warmstart[dofs])))
+        kin = self._kinematics(model, moved)
+        body = jnp.zeros(self.mj_model.nbody, bool).at[self._obj_body].set(parked)
+        geom = jnp.zeros(self.mj_model.ngeom, bool).at[self._obj_geom].set(parked)
+        pick = lambda mask, new, old: jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
+        poses = {f: pick(body, getattr(kin, f), getattr(data, f)) for f in ("xpos", "xquat", "xmat", "xipos", "ximat")}
+        poses.update({f: pick(geom, getattr(kin, f), getattr(data, f)) for f in ("geom_xpos", "geom_xmat")})
+        return moved.replace(**poses)
 
-  # ---------------------------------------------------------------- contours
-  def set_contours(self, state: State, counts: jax.Array) -> State:
-    """Inject a measured contour count (pure, unbatched; vmap for a batch).
+    # ---------------------------------------------------------------- observations and goals
+    def _obs(self, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, jax.Array]:
+        """Goal-env observation dict. Velocities are per control step (Fetch multiplies by dt)."""
+        cfg, dt = self.cfg, self.cfg.control_dt
+        grip = data.xpos[self._gripper]
+        grip_velp = grip - info["prev_grip"]  # displacement over the last control step = velp * dt
+        gripper_state = data.qpos[self._finger_qpos]
+        gripper_vel = data.qvel[self._finger_qvel] * dt
+        if cfg.task == "reach":
+            obs = jnp.concatenate([grip, gripper_state, grip_velp, gripper_vel])
+            ag, dg = grip, info["goal"]
+        elif cfg.task == "push":
+            b, v = self._obj_body[0], self._obj_qvel[0]
+            obj = data.xpos[b]
+            rot = _mat2euler(data.xmat[b])
+            velp = data.qvel[v:v + 3] * dt - grip_velp
+            velr = data.xmat[b] @ data.qvel[v + 3:v + 6] * dt  # free-joint angular velocity is in the body frame
+            obs = jnp.concatenate([grip, obj, obj - grip, gripper_state, rot, velp, velr, grip_velp, gripper_vel])
+            ag, dg = obj, info["goal"]
+        else:
+            reg = data.xpos[self._obj_body[:self.n_registered]]
+            parts = [grip, gripper_state, grip_velp, gripper_vel, reg.ravel(), (reg - grip).ravel()]
+            # The reward reads only |ag_i - dg_i|, so swapping the sides leaves every real reward as it is. What
+            # changes is HER: it relabels desired goals with achieved ones, so with the gripper achieved it teaches
+            # reaching, and with the registered objects achieved it teaches nothing the arm can do.
+            ag_parts, dg_parts = [reg.ravel()], [jnp.tile(grip, self.n_registered)]
+            if cfg.goal_side == "gripper":
+                ag_parts, dg_parts = dg_parts, ag_parts
+            if cfg.obs_goal >= 2:
+                target = info["contours_prev"] if cfg.obs_goal == 2 else info["contours_max"]
+                parts.append(info["contours"][None])
+                ag_parts.append(info["contours"][None])
+                dg_parts.append(target[None])
+            obs, ag, dg = (jnp.concatenate(p) for p in (parts, ag_parts, dg_parts))
+        if cfg.obs_time:
+            obs = jnp.concatenate([obs, (info["t"] / cfg.episode_length)[None].astype(obs.dtype)])
+        clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=FAR, neginf=-FAR).astype(jnp.float32)
+        return {"observation": clean(obs), "achieved_goal": clean(ag), "desired_goal": clean(dg)}
 
-    The first measurement after reset sets current, previous, starting and max to `counts`; later ones
-    shift current into previous and raise max. The observation is refreshed; the reward is not.
-    """
-    info = _with_count(state.info, counts)
-    return state.replace(info=info, obs=self._obs(state.data, info))
+    # ---------------------------------------------------------------- rewards
+    def _reward_terms(self, achieved_goal, desired_goal, info) -> Dict[str, jax.Array]:
+        """Raw terms of thesis Table 7.1 (docs/design.md fixes the readings). Broadcasts over leading axes."""
+        r = self.n_registered
+        batch = achieved_goal.shape[:-1]
+        pa = achieved_goal[..., :3 * r].reshape(batch + (r, 3))
+        pd = desired_goal[..., :3 * r].reshape(batch + (r, 3))
+        near = (jnp.linalg.norm(pa - pd, axis=-1) < self.cfg.near_threshold).sum(-1).astype(jnp.float32)
+        current = achieved_goal[..., 3 * r] if self.cfg.obs_goal >= 2 else info["contours"]
+        prev, start = info["contours_prev"], info["contours_start"]
+        terms = {"contours_vs_prev": current - prev, "contours_vs_start": current - start,
+                 "near_registered": near, "increase": jnp.sign(current - prev)}
+        if OFF_TABLE_TERM in self.reward_terms:  # a per-transition fact, so a relabelled goal pays it too
+            terms[OFF_TABLE_TERM] = jnp.asarray(info["off_table"], jnp.float32)
+        return terms
 
-  # ---------------------------------------------------------------- host helpers
-  def write_mujoco(self, state_i: State, mj_model: mujoco.MjModel, mj_data: mujoco.MjData) -> None:
-    """Host: copy ONE env's state (qpos, qvel, mocap, ctrl, object size/rgba/mass/inertia) into MuJoCo C.
+    def _reward_and_terms(self, achieved_goal, desired_goal, info):
+        if self.cfg.task != "declutter":
+            d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
+            return -(d > self.cfg.distance_threshold).astype(jnp.float32), {}
+        terms = self._reward_terms(achieved_goal, desired_goal, info)
+        scales = {**REWARD_SCALES[self.cfg.reward], OFF_TABLE_TERM: -self.cfg.off_table_penalty}
+        reward = sum(scales[k] * terms[k] for k in scales if k in terms)
+        return jnp.asarray(reward, jnp.float32), terms
 
-    NOT a pure jittable method. Also refreshes geom_rbound/geom_aabb so MuJoCo C's broad phase matches.
-    """
-    d = state_i.data
-    mj_data.qpos[:] = np.asarray(d.qpos)
-    mj_data.qvel[:] = np.asarray(d.qvel)
-    mj_data.act[:] = np.asarray(d.act)
-    mj_data.ctrl[:] = np.asarray(d.ctrl)
-    mj_data.mocap_pos[:] = np.asarray(d.mocap_pos)
-    mj_data.mocap_quat[:] = np.asarray(d.mocap_quat)
-    mj_data.qacc_warmstart[:] = np.asarray(d.qacc_warmstart)
-    mj_data.time = float(d.time)
-    if self.n_objects:
-      sp = jax.tree_util.tree_map(np.asarray, state_i.info["scene"])
-      g, b = self._obj_geom, self._obj_body
-      mj_model.geom_size[g] = sp["size"]
-      mj_model.geom_rgba[g] = sp["rgba"]
-      mj_model.body_mass[b] = sp["mass"]
-      mj_model.body_inertia[b] = sp["inertia"]
-      body_iw, dof_iw = _invweight(sp["mass"], sp["inertia"], np)
-      mj_model.body_invweight0[b] = body_iw
-      mj_model.dof_invweight0[self._obj_dofs] = dof_iw
-      # MuJoCo C's contact regularisation reads these too (stale values blow up light objects).
-      mj_model.dof_M0[self._obj_dofs] = _dof_m0(sp["mass"], sp["inertia"], np)
-      mj_model.body_subtreemass[:] = self._subtreemass(sp["mass"], np)
-      aabb = _half_extents(self._shape, sp["size"])
-      mj_model.geom_aabb[g] = np.concatenate([np.zeros_like(aabb), aabb], -1)
-      mj_model.geom_rbound[g] = np.where(self._shape == 0, np.linalg.norm(sp["size"], axis=-1),
-                                         aabb[:, 2])
-    mujoco.mj_forward(mj_model, mj_data)
+    def compute_reward(self, achieved_goal, desired_goal, info) -> jax.Array:
+        """Pure reward for (possibly relabelled) goals; broadcasts over leading axes of goals and info."""
+        return self._reward_and_terms(achieved_goal, desired_goal, info)[0]
+
+    def is_success(self, achieved_goal, desired_goal) -> jax.Array:
+        """reach/push: d < 0.05. declutter: current contours >= the contour target (structures 2/3),
+        or every registered object within near_threshold of the gripper (structure 1)."""
+        if self.cfg.task != "declutter":
+            return jnp.linalg.norm(achieved_goal - desired_goal, axis=-1) < self.cfg.distance_threshold
+        r = self.n_registered
+        if self.cfg.obs_goal >= 2:
+            return (achieved_goal[..., 3 * r] >= desired_goal[..., 3 * r]) & (achieved_goal[..., 3 * r] > 0)
+        batch = achieved_goal.shape[:-1]
+        d = jnp.linalg.norm((achieved_goal - desired_goal).reshape(batch + (r, 3)), axis=-1)
+        return (d < self.cfg.near_threshold).all(-1)
+
+    # ---------------------------------------------------------------- contours
+    def set_contours(self, state: State, counts: jax.Array) -> State:
+        """Inject a measured contour count (pure, unbatched; vmap for a batch).
+
+        The first measurement after reset sets current, previous, starting and max to `counts`; later ones
+        shift current into previous and raise max. The observation is refreshed; the reward is not.
+        """
+        info = _with_count(state.info, counts)
+        return state.replace(info=info, obs=self._obs(state.data, info))
+
+    # ---------------------------------------------------------------- host helpers
+    def write_mujoco(self, state_i: State, mj_model: mujoco.MjModel, mj_data: mujoco.MjData) -> None:
+        """Host: copy ONE env's state (qpos, qvel, mocap, ctrl, object size/rgba/mass/inertia) into MuJoCo C.
+
+        NOT a pure jittable method. Also refreshes geom_rbound/geom_aabb so MuJoCo C's broad phase matches.
+        """
+        d = state_i.data
+        mj_data.qpos[:] = np.asarray(d.qpos)
+        mj_data.qvel[:] = np.asarray(d.qvel)
+        mj_data.act[:] = np.asarray(d.act)
+        mj_data.ctrl[:] = np.asarray(d.ctrl)
+        mj_data.mocap_pos[:] = np.asarray(d.mocap_pos)
+        mj_data.mocap_quat[:] = np.asarray(d.mocap_quat)
+        mj_data.qacc_warmstart[:] = np.asarray(d.qacc_warmstart)
+        mj_data.time = float(d.time)
+        if self.n_objects:
+            sp = jax.tree_util.tree_map(np.asarray, state_i.info["scene"])
+            g, b = self._obj_geom, self._obj_body
+            mj_model.geom_size[g] = sp["size"]
+            mj_model.geom_rgba[g] = sp["rgba"]
+            mj_model.body_mass[b] = sp["mass"]
+            mj_model.body_inertia[b] = sp["inertia"]
+            body_iw, dof_iw = _invweight(sp["mass"], sp["inertia"], np)
+            mj_model.body_invweight0[b] = body_iw
+            mj_model.dof_invweight0[self._obj_dofs] = dof_iw
+            # MuJoCo C's contact regularisation reads these too (stale values blow up light objects).
+            mj_model.dof_M0[self._obj_dofs] = _dof_m0(sp["mass"], sp["inertia"], np)
+            mj_model.body_subtreemass[:] = self._subtreemass(sp["mass"], np)
+            aabb = _half_extents(self._shape, sp["size"])
+            mj_model.geom_aabb[g] = np.concatenate([np.zeros_like(aabb), aabb], -1)
+            mj_model.geom_rbound[g] = np.where(self._shape == 0, np.linalg.norm(sp["size"], axis=-1),
+                                               aabb[:, 2])
+        mujoco.mj_forward(mj_model, mj_data)
 
 
-  def step_mujoco(self, mj_model: mujoco.MjModel, mj_data: mujoco.MjData, action) -> None:
-    """Host: the MuJoCo C peer of `step`'s physics (same mocap and finger rules, same substeps).
+    def step_mujoco(self, mj_model: mujoco.MjModel, mj_data: mujoco.MjData, action) -> None:
+        """Host: the MuJoCo C peer of `step`'s physics (same mocap and finger rules, same substeps).
 
-    NOT a pure jittable method; no observation or reward. Used by MJX-vs-C tests and tools.
-    """
-    cfg = self.cfg
-    self._check_action(action)
-    a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-    grip = mj_data.xpos[self._gripper].copy()
-    mj_data.mocap_pos[0] = np.clip(grip + a[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
-    grip_cmd = a[3] if cfg.task == "declutter" else 0.0
-    mj_data.ctrl[:] = np.clip(mj_data.qpos[self._finger_qpos] + grip_cmd * 0.05, *scene.FINGER_RANGE)
-    mujoco.mj_step(mj_model, mj_data, nstep=cfg.substeps)
+        NOT a pure jittable method; no observation or reward. Used by MJX-vs-C tests and tools.
+        """
+        cfg = self.cfg
+        self._check_action(action)
+        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        grip = mj_data.xpos[self._gripper].copy()
+        mj_data.mocap_pos[0] = np.clip(grip + a[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
+        grip_cmd = a[3] if cfg.task == "declutter" else 0.0
+        mj_data.ctrl[:] = np.clip(mj_data.qpos[self._finger_qpos] + grip_cmd * 0.05, *scene.FINGER_RANGE)
+        mujoco.mj_step(mj_model, mj_data, nstep=cfg.substeps)
 
 
 class AutoReset:
-  """Resets finished episodes: jnp.where(done, fresh, cur) on data, obs and info.
+    """Resets finished episodes: jnp.where(done, fresh, cur) on data, obs and info.
 
-  The returned state keeps the finished step's reward, done and metrics; its info carries `final_obs`,
-  the observation before the reset (HER needs the last achieved goal). Contour counts restart with the
-  fresh episode (unmeasured).
-  """
+    The returned state keeps the finished step's reward, done and metrics; its info carries `final_obs`,
+    the observation before the reset (HER needs the last achieved goal). Contour counts restart with the
+    fresh episode (unmeasured).
+    """
 
-  def __init__(self, env: DeclutterEnv):
-    self.env = env
+    def __init__(self, env: DeclutterEnv):
+        self.env = env
 
-  def __getattr__(self, name):
-    return getattr(self.env, name)
+    def __getattr__(self, name):
+        return getattr(self.env, name)
 
-  def reset(self, key: jax.Array) -> State:
-    state = self.env.reset(key)
-    return state.replace(info={**state.info, "final_obs": state.obs})
+    def reset(self, key: jax.Array) -> State:
+        state = self.env.reset(key)
+        return state.replace(info={**state.info, "final_obs": state.obs})
 
-  def step(self, state: State, action: jax.Array) -> State:
-    info = {k: v for k, v in state.info.items() if k != "final_obs"}
-    cur = self.env.step(state.replace(info=info), action)
-    key, sub = jax.random.split(cur.info["rng"])
-    fresh = self.env.reset(sub)
-    fresh = fresh.replace(info={**fresh.info, "rng": key})
-    done = cur.done > 0
-    pick = lambda f, c: jnp.where(done, f, c)
-    data = cur.data.where(done, fresh.data)  # Warp's shared contact buffer is not per env: Data.where knows
-    obs = jax.tree_util.tree_map(pick, fresh.obs, cur.obs)
-    new_info = jax.tree_util.tree_map(pick, fresh.info, {**cur.info, "rng": key})
-    return cur.replace(data=data, obs=obs, info={**new_info, "final_obs": cur.obs})
+    def step(self, state: State, action: jax.Array) -> State:
+        info = {k: v for k, v in state.info.items() if k != "final_obs"}
+        cur = self.env.step(state.replace(info=info), action)
+        key, sub = jax.random.split(cur.info["rng"])
+        fresh = self.env.reset(sub)
+        fresh = fresh.replace(info={**fresh.info, "rng": key})
+        done = cur.done > 0
+        pick = lambda f, c: jnp.where(done, f, c)
+        data = cur.data.where(done, fresh.data)  # Warp's shared contact buffer is not per env: Data.where knows
+        obs = jax.tree_util.tree_map(pick, fresh.obs, cur.obs)
+        new_info = jax.tree_util.tree_map(pick, fresh.info, {**cur.info, "rng": key})
+        return cur.replace(data=data, obs=obs, info={**new_info, "final_obs": cur.obs})
 
 
 # -------------------------------------------------------------------- backends
 def _with_count(info: Dict[str, Any], counts) -> Dict[str, Any]:
-  """info with a new contour count: the first after reset sets current, previous, starting and max; later
-  ones shift current into previous and raise max (DeclutterEnv.set_contours)."""
-  c = jnp.asarray(counts, jnp.float32).reshape(())
-  measured = info["contours_measured"]
-  return {**info,
-          "contours": c,
-          "contours_prev": jnp.where(measured, info["contours"], c),
-          "contours_start": jnp.where(measured, info["contours_start"], c),
-          "contours_max": jnp.where(measured, jnp.maximum(info["contours_max"], c), c),
-          "contours_measured": jnp.ones((), bool)}
+    """info with a new contour count: the first after reset sets current, previous, starting and max; later
+    ones shift current into previous and raise max (DeclutterEnv.set_contours)."""
+    c = jnp.asarray(counts, jnp.float32).reshape(())
+    measured = info["contours_measured"]
+    return {**info,
+            "contours": c,
+            "contours_prev": jnp.where(measured, info["contours"], c),
+            "contours_start": jnp.where(measured, info["contours_start"], c),
+            "contours_max": jnp.where(measured, jnp.maximum(info["contours_max"], c), c),
+            "contours_measured": jnp.ones((), bool)}
 
 
 def resolve_impl(impl: str) -> str:
-  """Host: "jax" or "warp" for cfg.impl; "auto" is warp when it is installed and device 0 is a CUDA GPU.
-  (EnvConfig.validate already refused "warp" without warp-lang, in one line.)"""
-  if impl == "auto":
-    return "warp" if config.warp_installed() and _cuda_device0() else "jax"
-  return impl
+    """Host: "jax" or "warp" for cfg.impl; "auto" is warp when it is installed and device 0 is a CUDA GPU.
+    (EnvConfig.validate already refused "warp" without warp-lang, in one line.)"""
+    if impl == "auto":
+        return "warp" if config.warp_installed() and _cuda_device0() else "jax"
+    return impl
 
 
 def _sequential_under_vmap(fn):
-  """fn(model, data), whose batching rule is a `lax.map` over the batch instead of a vectorised body.
+    """fn(model, data), whose batching rule is a `lax.map` over the batch instead of a vectorised body.
 
-  Measured on a 2-core CPU with jax 0.10.2 and mujoco-mjx 3.17.0: `smooth.kinematics` of `single` takes 1.4 ms
-  for 8 envs one after another and 254 ms vmapped (the rest of `mjx.step` costs the same either way), so
-  one vmapped physics step of 8 envs took 250 ms against 3.4 ms mapped. Arguments that are not batched (the
-  shared model of `reach`) are closed over, not broadcast. The result is the same function of each env's inputs.
-  """
-  fn = jax.custom_batching.custom_vmap(fn)
+    Measured on a 2-core CPU with jax 0.10.2 and mujoco-mjx 3.17.0: `smooth.kinematics` of `single` takes 1.4 ms
+    for 8 envs one after another and 254 ms vmapped (the rest of `mjx.step` costs the same either way), so
+    one vmapped physics step of 8 envs took 250 ms against 3.4 ms mapped. Arguments that are not batched (the
+    shared model of `reach`) are closed over, not broadcast. The result is the same function of each env's inputs.
+    """
+    fn = jax.custom_batching.custom_vmap(fn)
 
-  @fn.def_vmap
-  def _rule(axis_size, in_batched, *args):
-    del axis_size
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    flags = jax.tree_util.tree_leaves(in_batched)
+    @fn.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        del axis_size
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        flags = jax.tree_util.tree_leaves(in_batched)
 
-    def one(xs):
-      it = iter(xs)
-      return fn.fun(*jax.tree_util.tree_unflatten(tree, [next(it) if b else x for x, b in zip(leaves, flags)]))
+        def one(xs):
+            it = iter(xs)
+            return fn.fun(*jax.tree_util.tree_unflatten(tree, [next(it) if b else x for x, b in zip(leaves, flags)]))
 
-    out = jax.lax.map(one, [x for x, b in zip(leaves, flags) if b])
-    return out, jax.tree_util.tree_map(lambda _: True, out)
+        out = jax.lax.map(one, [x for x, b in zip(leaves, flags) if b])
+        return out, jax.tree_util.tree_map(lambda _: True, out)
 
-  return fn
+    return fn
 
 
 def _cuda_device0() -> bool:
-  """jax.devices()[0] is a CUDA GPU (Warp has no ROCm backend, so platform "gpu" alone is not enough)."""
-  try:
-    return jax.devices()[0] in jax.devices("cuda")
-  except RuntimeError:  # no CUDA backend
-    return False
+    """jax.devices()[0] is a CUDA GPU (Warp has no ROCm backend, so platform "gpu" alone is not enough)."""
+    try:
+        return jax.devices()[0] in jax.devices("cuda")
+    except RuntimeError:  # no CUDA backend
+        return False
 
 
 # -------------------------------------------------------------------- pure helpers
@@ -702,65 +702,65 @@ _PALETTE = np.array([[0.85, 0.2, 0.2], [0.2, 0.6, 0.9], [0.95, 0.75, 0.1], [0.3,
 
 
 def _mass_inertia(shape: np.ndarray, size: jax.Array, density: float):
-  """Mass and diagonal inertia (body frame) of box (half extents), sphere (r), capsule (r, half-length
-  along body z)."""
-  a, b, c = size[:, 0], size[:, 1], size[:, 2]
-  m_box = density * 8 * a * b * c
-  i_box = m_box[:, None] / 3 * jnp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2], -1)
-  r, h = size[:, 0], size[:, 1]
-  m_sph = density * 4 / 3 * np.pi * r**3
-  i_sph = jnp.repeat((0.4 * m_sph * r**2)[:, None], 3, -1)
-  m_cyl = density * np.pi * r**2 * 2 * h
-  i_axis = m_cyl * r**2 / 2 + m_sph * 0.4 * r**2
-  i_perp = m_cyl * (r**2 / 4 + (2 * h)**2 / 12) + m_sph * (0.4 * r**2 + h**2 + 0.75 * h * r)
-  m_cap = m_cyl + m_sph
-  i_cap = jnp.stack([i_perp, i_perp, i_axis], -1)
-  s = jnp.asarray(shape)
-  mass = jnp.where(s == 0, m_box, jnp.where(s == 1, m_sph, m_cap))
-  inertia = jnp.where((s == 0)[:, None], i_box, jnp.where((s == 1)[:, None], i_sph, i_cap))
-  return mass, inertia
+    """Mass and diagonal inertia (body frame) of box (half extents), sphere (r), capsule (r, half-length
+    along body z)."""
+    a, b, c = size[:, 0], size[:, 1], size[:, 2]
+    m_box = density * 8 * a * b * c
+    i_box = m_box[:, None] / 3 * jnp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2], -1)
+    r, h = size[:, 0], size[:, 1]
+    m_sph = density * 4 / 3 * np.pi * r**3
+    i_sph = jnp.repeat((0.4 * m_sph * r**2)[:, None], 3, -1)
+    m_cyl = density * np.pi * r**2 * 2 * h
+    i_axis = m_cyl * r**2 / 2 + m_sph * 0.4 * r**2
+    i_perp = m_cyl * (r**2 / 4 + (2 * h)**2 / 12) + m_sph * (0.4 * r**2 + h**2 + 0.75 * h * r)
+    m_cap = m_cyl + m_sph
+    i_cap = jnp.stack([i_perp, i_perp, i_axis], -1)
+    s = jnp.asarray(shape)
+    mass = jnp.where(s == 0, m_box, jnp.where(s == 1, m_sph, m_cap))
+    inertia = jnp.where((s == 0)[:, None], i_box, jnp.where((s == 1)[:, None], i_sph, i_cap))
+    return mass, inertia
 
 
 def _invweight(mass, inertia, xp=jnp):
-  """MuJoCo's body_invweight0 (n, 2) and dof_invweight0 (n, 6) of free bodies with diagonal inertia:
-  1/m for translation and mean(1/I) for rotation (what mj_setConst computes for a lone free body)."""
-  trans, rot = 1.0 / mass, xp.mean(1.0 / inertia, axis=-1)
-  body = xp.stack([trans, rot], -1)
-  dof = xp.concatenate([xp.repeat(trans[:, None], 3, -1), xp.repeat(rot[:, None], 3, -1)], -1)
-  return body, dof
+    """MuJoCo's body_invweight0 (n, 2) and dof_invweight0 (n, 6) of free bodies with diagonal inertia:
+    1/m for translation and mean(1/I) for rotation (what mj_setConst computes for a lone free body)."""
+    trans, rot = 1.0 / mass, xp.mean(1.0 / inertia, axis=-1)
+    body = xp.stack([trans, rot], -1)
+    dof = xp.concatenate([xp.repeat(trans[:, None], 3, -1), xp.repeat(rot[:, None], 3, -1)], -1)
+    return body, dof
 
 
 def _dof_m0(mass, inertia, xp=jnp):
-  """dof_M0 (n, 6) of free bodies with diagonal inertia: the diagonal of their mass matrix."""
-  return xp.concatenate([xp.repeat(mass[:, None], 3, -1), inertia], -1)
+    """dof_M0 (n, 6) of free bodies with diagonal inertia: the diagonal of their mass matrix."""
+    return xp.concatenate([xp.repeat(mass[:, None], 3, -1), inertia], -1)
 
 
 def _half_extents(shape: np.ndarray, size: np.ndarray) -> np.ndarray:
-  """Geom-frame half extents (aabb) of box / sphere / capsule from geom_size (NumPy, host)."""
-  r, h = size[:, 0], size[:, 1]
-  sph = np.stack([r, r, r], -1)
-  cap = np.stack([r, r, r + h], -1)
-  return np.where((shape == 0)[:, None], size, np.where((shape == 1)[:, None], sph, cap))
+    """Geom-frame half extents (aabb) of box / sphere / capsule from geom_size (NumPy, host)."""
+    r, h = size[:, 0], size[:, 1]
+    sph = np.stack([r, r, r], -1)
+    cap = np.stack([r, r, r + h], -1)
+    return np.where((shape == 0)[:, None], size, np.where((shape == 1)[:, None], sph, cap))
 
 
 def _hsv_to_rgb(hsv: jax.Array) -> jax.Array:
-  h, s, v = hsv[..., 0:1], hsv[..., 1:2], hsv[..., 2:3]
-  k = (jnp.array([5.0, 3.0, 1.0]) + h * 6.0) % 6.0
-  return v - v * s * jnp.clip(jnp.minimum(k, 4.0 - k), 0.0, 1.0)
+    h, s, v = hsv[..., 0:1], hsv[..., 1:2], hsv[..., 2:3]
+    k = (jnp.array([5.0, 3.0, 1.0]) + h * 6.0) % 6.0
+    return v - v * s * jnp.clip(jnp.minimum(k, 4.0 - k), 0.0, 1.0)
 
 
 def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
-  w1, x1, y1, z1 = a
-  w2, x2, y2, z2 = b
-  return jnp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                    w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 def _mat2euler(mat: jax.Array) -> jax.Array:
-  """Euler angles of a rotation matrix, the convention of gymnasium-robotics `rotations.mat2euler`."""
-  cy = jnp.sqrt(mat[2, 2] ** 2 + mat[1, 2] ** 2)
-  ok = cy > 1e-6
-  ez = jnp.where(ok, -jnp.arctan2(mat[0, 1], mat[0, 0]), -jnp.arctan2(-mat[1, 0], mat[1, 1]))
-  ey = -jnp.arctan2(-mat[0, 2], cy)
-  ex = jnp.where(ok, -jnp.arctan2(mat[1, 2], mat[2, 2]), 0.0)
-  return jnp.stack([ex, ey, ez])
+    """Euler angles of a rotation matrix, the convention of gymnasium-robotics `rotations.mat2euler`."""
+    cy = jnp.sqrt(mat[2, 2] ** 2 + mat[1, 2] ** 2)
+    ok = cy > 1e-6
+    ez = jnp.where(ok, -jnp.arctan2(mat[0, 1], mat[0, 0]), -jnp.arctan2(-mat[1, 0], mat[1, 1]))
+    ey = -jnp.arctan2(-mat[0, 2], cy)
+    ex = jnp.where(ok, -jnp.arctan2(mat[1, 2], mat[2, 2]), 0.0)
+    return jnp.stack([ex, ey, ez])

@@ -272,4 +272,3 @@ class MjxBatchRenderer(BatchRenderer):
         """As BatchRenderer.render, from states on the device (env impl 'warp')."""
         rgb, seg = jax.device_get(self._render_fn(batch_size(states))(states))
         return np.asarray(rgb), (np.asarray(seg, np.int32) if segmentation else None)
-

@@ -22,13 +22,13 @@ BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def load_bench(name):
-  """Import bench/<name>.py as a module (bench/ is scripts, not a package)."""
-  sys.path.insert(0, BENCH)  # bench scripts import their siblings (scaling -> train_throughput, ... -> kill_resume)
-  try:
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(BENCH, f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their string annotations through it
-    spec.loader.exec_module(module)
-    return module
-  finally:
-    sys.path.remove(BENCH)
+    """Import bench/<name>.py as a module (bench/ is scripts, not a package)."""
+    sys.path.insert(0, BENCH)  # bench scripts import their siblings (scaling -> train_throughput, ... -> kill_resume)
+    try:
+        spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(BENCH, f"{name}.py"))
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses resolve their string annotations through it
+        spec.loader.exec_module(module)
+        return module
+    finally:
+        sys.path.remove(BENCH)

@@ -14,54 +14,54 @@ from mjx_declutter import train
     ("clone_gap", ["--checkpoint", "/tmp", "--scenes", "0"], "clone_gap: error: --scenes must be >= 1, got 0"),
 ])
 def test_bad_flag_is_one_line(name, argv, message, capsys):
-  main = load_bench(name).main
-  with pytest.raises(SystemExit) as e:
-    main(argv)
-  err = capsys.readouterr().err.strip().splitlines()
-  assert e.value.code == 2 and len(err) == 1 and err[0].startswith(message), err
+    main = load_bench(name).main
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and err[0].startswith(message), err
 
 
 def test_bench_configs_takes_train_flags():
-  bench_cls = load_bench("push_to_success").Bench
-  env_cfg, cfg, bench = train.bench_configs("b", "d", bench_cls, ["--num-envs", "3", "--replay-k", "2",
-                                                                  "--target", "0.5", "--episode-length", "7"])
-  assert env_cfg.task == "push" and env_cfg.preset == "push" and env_cfg.episode_length == 7
-  assert cfg.num_envs == 3 and cfg.replay_k == 2 and bench.target == 0.5
-  env_cfg, _, _ = train.bench_configs("b", "d", bench_cls, ["--task", "reach"])
-  assert env_cfg.task == "reach" and env_cfg.n_objects == 0
+    bench_cls = load_bench("push_to_success").Bench
+    env_cfg, cfg, bench = train.bench_configs("b", "d", bench_cls, ["--num-envs", "3", "--replay-k", "2",
+                                                                    "--target", "0.5", "--episode-length", "7"])
+    assert env_cfg.task == "push" and env_cfg.preset == "push" and env_cfg.episode_length == 7
+    assert cfg.num_envs == 3 and cfg.replay_k == 2 and bench.target == 0.5
+    env_cfg, _, _ = train.bench_configs("b", "d", bench_cls, ["--task", "reach"])
+    assert env_cfg.task == "reach" and env_cfg.n_objects == 0
 
 
 def test_determinism_compare_by_hand():
-  """bench/determinism.py's per-metric differences on two hand-written logs: timings ignored, NaN = NaN."""
-  det = load_bench("determinism")
-  a = [{"epoch": 1, "q_mean": -2.0, "epoch_s": 3.0, "x": float("nan")}, {"epoch": 2, "q_mean": -4.0, "epoch_s": 1.0}]
-  b = [{"epoch": 1, "q_mean": -2.5, "epoch_s": 9.0, "x": float("nan")}, {"epoch": 2, "q_mean": -4.0, "epoch_s": 2.0}]
-  d = det.compare(a, b)
-  assert "epoch_s" not in d
-  assert d["epoch"] == {"abs": 0.0, "rel": 0.0} and d["x"] == {"abs": 0.0, "rel": 0.0}
-  assert d["q_mean"] == {"abs": 0.5, "rel": 0.2}  # |−2 − (−2.5)| / 2.5
-  assert det.compare([{"y": 1.0}], [{"y": float("nan")}])["y"]["abs"] == float("inf")  # NaN in one run only
+    """bench/determinism.py's per-metric differences on two hand-written logs: timings ignored, NaN = NaN."""
+    det = load_bench("determinism")
+    a = [{"epoch": 1, "q_mean": -2.0, "epoch_s": 3.0, "x": float("nan")}, {"epoch": 2, "q_mean": -4.0, "epoch_s": 1.0}]
+    b = [{"epoch": 1, "q_mean": -2.5, "epoch_s": 9.0, "x": float("nan")}, {"epoch": 2, "q_mean": -4.0, "epoch_s": 2.0}]
+    d = det.compare(a, b)
+    assert "epoch_s" not in d
+    assert d["epoch"] == {"abs": 0.0, "rel": 0.0} and d["x"] == {"abs": 0.0, "rel": 0.0}
+    assert d["q_mean"] == {"abs": 0.5, "rel": 0.2}  # |−2 − (−2.5)| / 2.5
+    assert det.compare([{"y": 1.0}], [{"y": float("nan")}])["y"]["abs"] == float("inf")  # NaN in one run only
 
 
 def test_determinism_refuses_a_used_workdir(tmp_path, capsys):
-  det = load_bench("determinism")
-  (tmp_path / "old.txt").write_text("keep")
-  with pytest.raises(SystemExit) as e:
-    det.main(["--workdir", str(tmp_path)])
-  assert e.value.code == 2 and "is not empty" in capsys.readouterr().err
-  assert (tmp_path / "old.txt").read_text() == "keep"
+    det = load_bench("determinism")
+    (tmp_path / "old.txt").write_text("keep")
+    with pytest.raises(SystemExit) as e:
+        det.main(["--workdir", str(tmp_path)])
+    assert e.value.code == 2 and "is not empty" in capsys.readouterr().err
+    assert (tmp_path / "old.txt").read_text() == "keep"
 
 
 def test_clone_gap_measures_against_the_sweep():
-  """A policy that never moves: on the sweep's states its gap is the sweep's own |action|, and driving itself the
-  gripper stays where it started while the sweep's moves."""
-  import jax
-  import numpy as np
-  from mjx_declutter import config, play
-  from mjx_declutter.env import DeclutterEnv
-  env = DeclutterEnv(config.preset("single", episode_length=4))
-  res = load_bench("clone_gap").measure(env, play.noop_policy(env), play.sweep_policy(env), 2, jax.random.PRNGKey(0))
-  np.testing.assert_allclose(res["sweep"]["gap"], res["sweep"]["sweep"], atol=1e-6)
-  np.testing.assert_array_equal(res["sweep"]["policy"], 0.0)
-  z = res["policy"]["grip_z"]
-  assert np.ptp(z) < 1e-3 and np.ptp(res["sweep"]["grip_z"]) > 0.01, (z, res["sweep"]["grip_z"])
+    """A policy that never moves: on the sweep's states its gap is the sweep's own |action|, and driving itself the
+    gripper stays where it started while the sweep's moves."""
+    import jax
+    import numpy as np
+    from mjx_declutter import config, play
+    from mjx_declutter.env import DeclutterEnv
+    env = DeclutterEnv(config.preset("single", episode_length=4))
+    res = load_bench("clone_gap").measure(env, play.noop_policy(env), play.sweep_policy(env), 2, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(res["sweep"]["gap"], res["sweep"]["sweep"], atol=1e-6)
+    np.testing.assert_array_equal(res["sweep"]["policy"], 0.0)
+    z = res["policy"]["grip_z"]
+    assert np.ptp(z) < 1e-3 and np.ptp(res["sweep"]["grip_z"]) > 0.01, (z, res["sweep"]["grip_z"])

@@ -270,7 +270,8 @@ def test_exp5_static_quick_measures_the_same_episodes_at_each_scale(tmp_path):
     assert min(vis["60x80"]) > 0
     with open(os.path.join(out, "card.json")) as f:
         card = json.load(f)
-    assert card["static"] is True and card["scenes"] == 3 and os.path.getsize(os.path.join(out, "exp5_static.png")) > 10_000
+    assert card["static"] is True and card["scenes"] == 3
+    assert os.path.getsize(os.path.join(out, "exp5_static.png")) > 10_000
 
 
 def test_objects_revealed_aim_needs_the_paired_ci_above_zero(tmp_path):
