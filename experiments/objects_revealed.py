@@ -14,7 +14,9 @@ differences against the trained policy, and a plot.
 Without --checkpoint only the three baselines run. The aim (issue 5): trained >= 2x random, and > sweep; each
 part counts as met only where its paired 95% CI (trained - 2 x random, trained - sweep) lies above 0.
 --baselines DIR reuses the random/sweep/noop rows of an earlier run's folder instead of playing them again; that
-run must have played the same scenes (scenes, preset, episode length, render size and registered objects).
+run must have played the same scenes (scenes, scene key, preset, episode length, render size and registered
+objects). --scene-key K draws another set of held-out scenes from root K, independent of the default one: a
+replication of a result on scenes nobody has looked at yet.
 """
 from __future__ import annotations
 
@@ -32,6 +34,11 @@ POLICIES = ("trained", "random", "sweep", "noop")
 COLUMNS = ("visible_start", "visible_end", "contours_start", "contours_end", "blowup", "off_table")  # per scene
 
 
+def _integer(text: str) -> int:
+    """argparse type: an integer in any base Python reads (0x5EED0B5, 99)."""
+    return int(text, 0)
+
+
 def parser():
     p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", metavar="DIR", help="logdir of the trained declutter run")
@@ -41,6 +48,8 @@ def parser():
     p.add_argument("--policies", nargs="+", choices=POLICIES, default=POLICIES,
                    help="policies to compare (trained needs --checkpoint)")
     p.add_argument("--batch", type=int, default=128, help="scenes rolled out at once (vmapped)")
+    p.add_argument("--scene-key", type=_integer, default=HELD_OUT_KEY,
+                   help=f"root key of the held-out scenes (default {HELD_OUT_KEY:#x}); another draws other scenes")
     p.add_argument("--baselines", metavar="DIR", help="reuse the baseline rows of an earlier run's folder "
                                                        "(same scenes) instead of playing them again")
     p.add_argument("--preset", default="multi", help="EnvConfig preset of the scenes")
@@ -68,13 +77,13 @@ def bootstrap_ci(x, n_boot: int = 10000, seed: int = 0):
     return float(x.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def evaluate(env, act, perception, n: int, batch: int):
+def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT_KEY):
     """Per scene: visible objects and contour counts at start and end, whether the episode blew up and how
     many objects left the table (the env parks them out of view; docs/design.md)."""
     import jax
     import numpy as np
     from mjx_declutter import play
-    keys = jax.random.split(jax.random.PRNGKey(HELD_OUT_KEY), (n + batch - 1) // batch)
+    keys = jax.random.split(jax.random.PRNGKey(scene_key), (n + batch - 1) // batch)
     out = {k: [] for k in COLUMNS}
     for i, key in enumerate(keys):
         m = min(batch, n - i * batch)
@@ -96,11 +105,11 @@ def evaluate(env, act, perception, n: int, batch: int):
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def scenes_card(n: int, batch: int, preset: str, env, size) -> dict:
+def scenes_card(n: int, batch: int, preset: str, env, size, scene_key: int = HELD_OUT_KEY) -> dict:
     """The card.json fields that name the scenes played: report() writes them, --baselines checks them. The
     scenes' keys are split per batch (evaluate), so the number of batches names them too."""
     return {"scenes": n, "scene_batches": -(-n // batch), "preset": preset, "episode_length": env.episode_length,
-            "render": list(size), "held_out_key": HELD_OUT_KEY}
+            "render": list(size), "held_out_key": scene_key}
 
 
 def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
@@ -160,7 +169,7 @@ def main(argv=None):
         policies = {k: v for k, v in policies.items() if k in a.policies}
         results = {}
         if a.baselines:
-            loaded = load_baselines(a.baselines, scenes_card(n, a.batch, a.preset, env, (h, w)),
+            loaded = load_baselines(a.baselines, scenes_card(n, a.batch, a.preset, env, (h, w), a.scene_key),
                                     {k: getattr(env.cfg, k) for k in SCENE_FIELDS})
             results = {k: v for k, v in loaded.items() if k in a.policies}
             policies = {k: v for k, v in policies.items() if k not in results}
@@ -169,7 +178,7 @@ def main(argv=None):
         cli.fail(PROG, e)
     try:
         for name, act in policies.items():
-            results[name] = evaluate(env, act, perception, n, min(a.batch, n))
+            results[name] = evaluate(env, act, perception, n, min(a.batch, n), a.scene_key)
             r = results[name]
             print(f"{PROG}: {name}: revealed {(r['visible_end'] - r['visible_start']).mean():+.3f} "
                   f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}, "
@@ -236,7 +245,7 @@ def report(out, results, a, n, size, env):
                       f"trained - 2 x random {fmt(verdict['trained_minus_2x_random'])}: "
                       f"**{met(verdict['aim_2x_random'])}**; beats the sweep, trained - sweep "
                       f"{fmt(over_sweep)}: **{met(verdict['aim_beats_sweep'])}**."]
-    card = {**common.card(), "quick": a.quick, **scenes_card(n, a.batch, a.preset, env, size),
+    card = {**common.card(), "quick": a.quick, **scenes_card(n, a.batch, a.preset, env, size, a.scene_key),
             "checkpoint": a.checkpoint, "baselines_from": a.baselines,
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]

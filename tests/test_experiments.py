@@ -210,6 +210,11 @@ def test_objects_revealed_quick_noop(tmp_path, capsys):
                                "--baselines", out, "--out", str(tmp_path / "other")])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "its scene_batches is 1, this run's 2" in err, err
+    with pytest.raises(SystemExit) as e:  # so are another root key's
+        objects_revealed.main(["--quick", "--preset", "single", "--policies", "noop", "--scenes", "2", "--scene-key",
+                               "0x7", "--baselines", out, "--out", str(tmp_path / "other")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"its held_out_key is {objects_revealed.HELD_OUT_KEY}, this run's 7" in err, err
 
 
 def test_bootstrap_ci():
