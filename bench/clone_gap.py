@@ -50,6 +50,7 @@ def measure(env, policy, sweep, n: int, key) -> dict:
 def main(argv=None):
     p = argparse.ArgumentParser(prog=PROG, description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, metavar="DIR", help="logdir of a train run (task declutter)")
+    p.add_argument("--epoch", type=int, default=None, help="the checkpoint's epoch (default: the newest)")
     p.add_argument("--scenes", type=int, default=32, help="held-out scenes played per driver")
     p.add_argument("--out", help="write the figures as JSON here")
     a = p.parse_args(argv)
@@ -59,7 +60,7 @@ def main(argv=None):
             raise ValueError(f"--scenes must be >= 1, got {a.scenes}")
         if not os.path.isdir(a.checkpoint):
             raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
-        env, train_cfg, ts = play.load_checkpoint(a.checkpoint)
+        env, train_cfg, ts = play.load_checkpoint(a.checkpoint, a.epoch)
         if env.cfg.task != "declutter":
             raise ValueError(f"--checkpoint {a.checkpoint} trained task {env.cfg.task!r}; the sweep is a "
                              "declutter policy")

@@ -42,6 +42,7 @@ def _integer(text: str) -> int:
 def parser():
     p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", metavar="DIR", help="logdir of the trained declutter run")
+    p.add_argument("--epoch", type=int, default=None, help="the checkpoint's epoch (default: the newest)")
     p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
     p.add_argument("--out", default=None, help="output folder (default docs/results/objects_revealed)")
     p.add_argument("--scenes", type=int, default=None, help="held-out scenes (default 128, quick 4)")
@@ -157,7 +158,10 @@ def main(argv=None):
             raise ValueError("--policies trained needs --checkpoint DIR")
         length = {"episode_length": a.episode_length or 4} if a.quick or a.episode_length else {}
         if a.checkpoint:  # the scenes are the preset's; what the policy sees follows the run it was trained in
-            trained_env, train_cfg, ts = play.load_checkpoint(a.checkpoint)
+            trained_env, train_cfg, ts = play.load_checkpoint(a.checkpoint, a.epoch)
+            if a.epoch is None:  # the card names the epoch played
+                from mjx_declutter import train
+                a.epoch = max(train.saved_epochs(a.checkpoint) + train.saved_epochs(a.checkpoint, train.POLICY))
             length.update({k: getattr(trained_env.cfg, k) for k in POLICY_VIEW})
         env = DeclutterEnv(config.preset(a.preset, **length))
         policies = {"random": play.random_policy(env), "sweep": play.sweep_policy(env), "noop": play.noop_policy(env)}
@@ -246,7 +250,7 @@ def report(out, results, a, n, size, env):
                       f"**{met(verdict['aim_2x_random'])}**; beats the sweep, trained - sweep "
                       f"{fmt(over_sweep)}: **{met(verdict['aim_beats_sweep'])}**."]
     card = {**common.card(), "quick": a.quick, **scenes_card(n, a.batch, a.preset, env, size, a.scene_key),
-            "checkpoint": a.checkpoint, "baselines_from": a.baselines,
+            "checkpoint": a.checkpoint, "checkpoint_epoch": a.epoch, "baselines_from": a.baselines,
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]
     with open(os.path.join(out, "objects_revealed.md"), "w") as f:

@@ -89,29 +89,46 @@ def trained_policy(env, train_cfg, ts) -> Act:
     return act
 
 
-def load_checkpoint(logdir: str):
-    """(env, train_cfg, policy state) of the newest epoch of a train logdir. NOT jittable (host).
+def load_checkpoint(logdir: str, epoch: int | None = None):
+    """(env, train_cfg, policy state) of the newest epoch of a train logdir, or of ``epoch``. NOT jittable (host).
 
     Reads logdir/policy (the actor and normalisers alone) where it holds that epoch, or where the logdir has no
-    full checkpoints (a copy of logdir/policy from another machine); else restores the full checkpoint."""
+    full checkpoints (a copy of logdir/policy from another machine); else restores the full checkpoint.
+    ValueError, naming the epochs there are, if neither holds ``epoch``."""
     import orbax.checkpoint as ocp
     from mjx_declutter import train
     from mjx_declutter.ddpg_her import PolicyState, make_train
     from mjx_declutter.env import DeclutterEnv
-    full, small = train.latest_epoch(logdir), train.latest_epoch(logdir, train.POLICY)
-    if full is None and small is None:
+    full, small = train.saved_epochs(logdir), train.saved_epochs(logdir, train.POLICY)
+    if not full and not small:
         raise ValueError(f"no checkpoint in {logdir}/checkpoints or {logdir}/{train.POLICY} (pass the --logdir of "
                          "a train run)")
-    sub = train.POLICY if small is not None and (full is None or small == full) else "checkpoints"
-    env_cfg, train_cfg = train.saved_configs(logdir, sub=sub)
+    if epoch is None:
+        epoch = max(full + small)
+    if epoch not in full + small:
+        raise ValueError(f"{logdir} holds no epoch {epoch} (policies: epochs {_epochs(small)}; full checkpoints: "
+                         f"epochs {_epochs(full)})")
+    sub = train.POLICY if epoch in small else "checkpoints"
+    env_cfg, train_cfg = train.saved_configs(logdir, sub=sub, epoch=epoch)
     env = DeclutterEnv(env_cfg)
     abstract = jax.eval_shape(make_train(env, train_cfg, demo_policy=demo_policy(env, train_cfg)).init,
                               jax.random.PRNGKey(0))
     if sub == train.POLICY:
         abstract = PolicyState.of(abstract)
     with train._manager(logdir, 1, read_only=True, sub=sub) as mngr:
-        ts = mngr.restore(mngr.latest_step(), args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+        ts = mngr.restore(epoch, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
     return env, train_cfg, PolicyState.of(ts["state"])
+
+
+def _epochs(epochs: list[int]) -> str:
+    """[1, 2, 3, 7] -> '1-3, 7'; [] -> 'none'."""
+    runs = []
+    for e in epochs:
+        if runs and e == runs[-1][1] + 1:
+            runs[-1][1] = e
+        else:
+            runs.append([e, e])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs) or "none"
 
 
 # ---------------------------------------------------------------------------------- episodes
@@ -196,6 +213,7 @@ def write_video(path: str, images: Sequence[np.ndarray], fps: float) -> None:
 def parser() -> cli.ArgumentParser:
     p = cli.ArgumentParser(prog=PROG, description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--checkpoint", metavar="DIR", help="logdir of a train run (policy 'trained', the default)")
+    p.add_argument("--epoch", type=int, default=None, help="the checkpoint's epoch (default: the newest)")
     p.add_argument("--policy", choices=POLICIES, default=None,
                    help="trained (needs --checkpoint), or a baseline: random, noop, sweep")
     p.add_argument("--preset", default="single", help="EnvConfig preset for a baseline without --checkpoint")
@@ -226,7 +244,7 @@ def command(argv: Sequence[str] | None = None) -> str:
                 raise ValueError("--policy trained needs --checkpoint DIR")
             if not os.path.isdir(a.checkpoint):
                 raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
-            env, train_cfg, ts = load_checkpoint(a.checkpoint)
+            env, train_cfg, ts = load_checkpoint(a.checkpoint, a.epoch)
             act = trained_policy(env, train_cfg, ts)
         else:
             from mjx_declutter import config

@@ -38,7 +38,7 @@ from mjx_declutter.perception import PerceptionConfig, check_count_source
 PROG = "mjx_declutter.train"
 DEFAULT_PRESET = "single"  # the preset (task declutter) trained when neither --preset nor --task is given
 # may differ on --resume (hed_batch: images per HED call, memory, not behaviour)
-RESUMABLE = ("epochs", "logdir", "resume", "progress", "keep_checkpoints", "hed_batch")
+RESUMABLE = ("epochs", "logdir", "resume", "progress", "keep_checkpoints", "keep_policies", "hed_batch")
 # may also differ on --init-from (a fine-tuning stage in a new logdir): the loss terms and what the rollouts play,
 # none of which changes the shape of the training state
 FINETUNABLE = RESUMABLE + ("init_from", "bc_weight", "bc_q_filter", "demo_fraction", "demo_envs", "action_l2",
@@ -54,6 +54,8 @@ class RunConfig:
     logdir: str = "runs/{task}-seed{seed}"  # output directory ({task} and {seed} are filled in)
     resume: bool = False  # continue from the latest checkpoint in logdir, with identical behaviour
     keep_checkpoints: int = 3  # checkpoints kept in logdir/checkpoints (one per epoch)
+    keep_policies: int = 0  # policies kept in logdir/policy, one per epoch (0: all; 0.6 MB each on multi), so any
+    # epoch's policy can be evaluated later (--epoch of play, objects_revealed.py and clone_gap.py)
     progress: bool = True  # show a progress bar over epochs
     max_minutes: Optional[float] = None  # stop after the epoch ending past this wall-clock (compile excluded)
     init_from: Optional[str] = None  # a fine-tuning stage: start this new logdir from the latest checkpoint of that
@@ -115,6 +117,8 @@ def configs(flags: dict) -> tuple[EnvConfig, TrainConfig, RunConfig]:
     run_cfg = RunConfig(**cli.split(flags, RunConfig))
     if run_cfg.keep_checkpoints < 1:
         raise ValueError(f"keep_checkpoints must be >= 1, got {run_cfg.keep_checkpoints}")
+    if run_cfg.keep_policies < 0:
+        raise ValueError(f"keep_policies must be >= 0 (0 keeps all), got {run_cfg.keep_policies}")
     if run_cfg.max_minutes is not None and not run_cfg.max_minutes > 0:
         raise ValueError(f"max_minutes must be > 0 (or none), got {run_cfg.max_minutes}")
     if train_cfg.batch_size > train_cfg.buffer_size:
@@ -131,10 +135,10 @@ class CheckpointError(ValueError):
     """A checkpoint that this code cannot restore (another version or config, or damaged); one-line message."""
 
 
-POLICY = "policy"  # logdir/policy: the latest epoch's PolicyState and configs alone (play.load_checkpoint)
+POLICY = "policy"  # logdir/policy: each epoch's PolicyState and configs alone (play.load_checkpoint)
 
 
-def _manager(logdir: str, keep: int, read_only: bool = False, sub: str = "checkpoints"):
+def _manager(logdir: str, keep: Optional[int], read_only: bool = False, sub: str = "checkpoints"):
     """Orbax writes each step into ``<step>.orbax-checkpoint-tmp`` and renames it when complete, so a killed save
     leaves no step behind; cleanup_tmp_directories removes such leftovers. Old steps are renamed into TRASH
     rather than deleted file by file, so a kill during the deletion never leaves a half-deleted step either."""
@@ -193,10 +197,16 @@ def trim_log(path: str, epoch: int) -> None:
 
 def latest_epoch(logdir: str, sub: str = "checkpoints") -> Optional[int]:
     """The epoch of the newest checkpoint in logdir/``sub``, or None."""
+    epochs = saved_epochs(logdir, sub)
+    return epochs[-1] if epochs else None
+
+
+def saved_epochs(logdir: str, sub: str = "checkpoints") -> list[int]:
+    """The epochs of the checkpoints in logdir/``sub``, oldest first."""
     if not os.path.isdir(os.path.join(logdir, sub)):
-        return None
+        return []
     with _manager(logdir, 1, read_only=True, sub=sub) as mngr:
-        return mngr.latest_step()
+        return sorted(mngr.all_steps())
 
 
 # EnvConfig fields added after runs were written with them absent, and what those runs did: goal_side came in
@@ -220,13 +230,14 @@ def _config_from(cls, values: dict):
     return cli.from_dict(cls, values).validate()
 
 
-def saved_configs(logdir: str, with_perception: bool = False, sub: str = "checkpoints"):
-    """The configs of the newest checkpoint (in logdir/``sub``), (EnvConfig, TrainConfig); CheckpointError if this
-    version cannot read or accept them. ``with_perception`` adds a third item, the saved PerceptionConfig values
+def saved_configs(logdir: str, with_perception: bool = False, sub: str = "checkpoints",
+                  epoch: Optional[int] = None):
+    """The configs of the newest checkpoint in logdir/``sub`` (or of ``epoch``'s), (EnvConfig, TrainConfig);
+    CheckpointError if this version cannot read or accept them. ``with_perception`` adds a third item, the saved PerceptionConfig values
     as a dict: LEGACY_PERCEPTION_DEFAULTS alone where the checkpoint predates saving them."""
     import orbax.checkpoint as ocp
     with _manager(logdir, 1, read_only=True, sub=sub) as mngr:
-        step = mngr.latest_step()
+        step = mngr.latest_step() if epoch is None else epoch
         try:
             saved = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
             configs = (_config_from(EnvConfig, {**LEGACY_ENV_DEFAULTS, **saved["env"]}),
@@ -320,7 +331,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg: RunConfig,
     main = sharding.is_main()
     with contextlib.ExitStack() as stack:
         mngr = stack.enter_context(_manager(logdir, run_cfg.keep_checkpoints))
-        policy_mngr = stack.enter_context(_manager(logdir, 1, sub=POLICY))
+        policy_mngr = stack.enter_context(_manager(logdir, run_cfg.keep_policies or None, sub=POLICY))
         ts = trainer.init(jax.random.PRNGKey(cfg.seed))
         if run_cfg.resume or run_cfg.init_from:  # restored onto this run's shardings, laid out for its devices
             source = logdir if run_cfg.resume else run_cfg.init_from

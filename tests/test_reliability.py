@@ -356,7 +356,8 @@ def test_the_policy_alone_loads_like_the_full_checkpoint(runs, tmp_path):
     shutil.copytree(a / "checkpoints", full / "checkpoints")
     assert train.latest_epoch(str(small), train.POLICY) == EPOCHS and train.latest_epoch(str(small)) is None
     size = lambda d: sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(d) for f in fs)
-    assert size(small) < size(full) / 3
+    step = lambda d: d / str(EPOCHS)  # one epoch's step: the policy folder keeps every epoch, the full one 3
+    assert size(step(small / train.POLICY)) < size(step(full / "checkpoints")) / 3
     (_, cfg_s, ps), (_, cfg_f, pf) = play.load_checkpoint(str(small)), play.load_checkpoint(str(full))
     assert cfg_s == cfg_f
     ls, lf = jax.tree_util.tree_leaves_with_path(ps), jax.tree.leaves(pf)
@@ -364,6 +365,27 @@ def test_the_policy_alone_loads_like_the_full_checkpoint(runs, tmp_path):
     for (path, x), y in zip(ls, lf):
         assert np.array_equal(np.asarray(x), np.asarray(y)), jax.tree_util.keystr(path)
     assert float(pf.obs_norm.count) > 0  # trained normalisers, not a fresh init's
+
+
+@pytest.mark.slow
+def test_every_epochs_policy_is_kept_and_loads(runs, tmp_path):
+    """logdir/policy keeps every epoch (--keep-policies 0) while the full checkpoints rotate: an older epoch's
+    policy loads like that epoch's full checkpoint, and an epoch neither holds is one ValueError naming both."""
+    from mjx_declutter import play
+    a, full = runs["a"], tmp_path / "full"
+    shutil.copytree(a / "checkpoints", full / "checkpoints")
+    kept = train.saved_epochs(str(a))
+    assert train.saved_epochs(str(a), train.POLICY) == list(range(1, EPOCHS + 1)) and kept[0] > 1 and len(kept) > 1
+    old = kept[0]
+    (_, _, ps), (_, _, pf) = play.load_checkpoint(str(a), old), play.load_checkpoint(str(full), old)
+    newest = play.load_checkpoint(str(a))[2]
+    same = lambda x, y: all(np.array_equal(np.asarray(u), np.asarray(v))
+                            for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
+    assert same(ps, pf) and not same(ps, newest)  # epoch `old` itself, not the newest one
+    with pytest.raises(ValueError) as e:
+        play.load_checkpoint(str(full), 1)
+    assert str(e.value) == (f"{full} holds no epoch 1 (policies: epochs none; full checkpoints: epochs "
+                            f"{kept[0]}-{kept[-1]})")
 
 
 # ------------------------------------------------------------------ --init-from: a fine-tuning stage
