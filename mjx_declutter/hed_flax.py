@@ -224,12 +224,17 @@ def _check_tree(params, where: str) -> None:
                 raise ValueError(f"{where}: {name}/{k} is {v.dtype}{v.shape}, expected finite float32{shape}")
 
 
-def _write_cache(params, path: Path) -> None:
-    """Writes the archive to a temp file beside `path`, then renames it: `path` is whole or absent."""
+def _write_cache(params, path: Path, rounded: str | None = None) -> None:
+    """Writes the archive to a temp file beside `path`, then renames it: `path` is whole or absent.
+
+    rounded: the dtype the backbone weights were rounded to on the way (bench/gpu/hed_bf16.py), or None.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     flat = {f"{name}/{k}": v for name, layer in params.items() for k, v in layer.items()}
     flat["meta/format"] = np.asarray(CACHE_FORMAT)
     flat["meta/source_sha256"] = np.asarray(H5_SHA256)
+    if rounded:
+        flat["meta/rounded"] = np.asarray(rounded)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -279,12 +284,15 @@ def install_weights(cache_dir=None, source=None, force: bool = False,
     return path
 
 
-def _load_cache(path: Path) -> dict[str, dict[str, np.ndarray]]:
+def _load_cache(path: Path, log: Callable[[str], None] | None = None) -> dict[str, dict[str, np.ndarray]]:
     fix = f"rerun `{INSTALL_HINT} --cache-dir {path.parent}` or delete {path}"
     try:
         with np.load(path, allow_pickle=False) as z:
             if int(z["meta/format"]) != CACHE_FORMAT or str(z["meta/source_sha256"]) != H5_SHA256:
                 raise WeightsError(f"HED weight cache {path} is from another version; {fix}")
+            if log and "meta/rounded" in z:
+                log(f"hed: {path} holds the backbone rounded to {z['meta/rounded']} (bench/gpu/hed_bf16.py): "
+                    f"exact for that HED dtype only")
             # Reading every member checks its zip CRC, so a damaged file fails here, not in the network.
             params = {name: {k: z[f"{name}/{k}"] for k in shapes} for name, shapes in param_shapes().items()}
         _check_tree(params, str(path))
@@ -301,7 +309,7 @@ def load_params(cache_dir=None, log: Callable[[str], None] = print) -> dict:
     if not path.exists():
         log(f"hed: no weights at {path}; installing them (first use)")
         install_weights(cache_dir, log=log)
-    return {"params": _load_cache(path)}
+    return {"params": _load_cache(path, log)}
 
 
 # --------------------------------------------------------------------------------------------- CLI

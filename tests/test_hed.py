@@ -235,3 +235,38 @@ def test_cli_runs_as_module(tmp_path):
         capture_output=True, text=True, cwd=Path(__file__).parents[1])
     assert proc.returncode == 1
     assert proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1, proc.stderr
+
+
+def _load_bench(name):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "bench" / "gpu" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bf16_transport_pack_is_exact_for_the_bf16_backbone(cache_dir, params, tmp_path, capsys):
+    """bench/gpu/hed_bf16.py: half the bytes, and a bfloat16 HED from the unpacked cache equals the original."""
+    tool = _load_bench("hed_bf16")
+    assert tool.main(["pack", str(tmp_path / "p"), "--cache-dir", str(cache_dir)]) == 0
+    assert tool.main(["unpack", str(tmp_path / "p"), "--cache-dir", str(tmp_path / "c")]) == 0
+    packed = (tmp_path / "p" / tool.PACKED).stat().st_size
+    assert packed < 0.51 * (cache_dir / hed_flax.CACHE_FILE).stat().st_size
+    capsys.readouterr()
+    back = hed_flax.load_params(tmp_path / "c")
+    assert "rounded to bfloat16" in capsys.readouterr().out
+    changed = 0
+    for name, layer in params["params"].items():
+        for k, v in layer.items():
+            w = back["params"][name][k]
+            assert w.dtype == np.float32 and w.shape == v.shape
+            if name.startswith("conv"):  # make_hed_fn casts these to the backbone dtype
+                np.testing.assert_array_equal(jnp.asarray(w, jnp.bfloat16), jnp.asarray(v, jnp.bfloat16))
+                changed += int(np.any(w != v))
+            else:
+                np.testing.assert_array_equal(w, v)
+    assert changed > 0  # float32 bits were dropped: the cache is marked for that reason
+    img = np.random.default_rng(0).integers(0, 256, (1, 48, 64, 3), dtype=np.uint8)
+    a = hed_flax.make_hed_fn(params, jnp.bfloat16)(img)
+    b = hed_flax.make_hed_fn(back, jnp.bfloat16)(img)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
