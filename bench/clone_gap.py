@@ -60,7 +60,7 @@ def main(argv=None):
             raise ValueError(f"--scenes must be >= 1, got {a.scenes}")
         if not os.path.isdir(a.checkpoint):
             raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
-        env, train_cfg, ts = play.load_checkpoint(a.checkpoint, a.epoch)
+        env, train_cfg, ts, _ = play.load_checkpoint(a.checkpoint, a.epoch)
         if env.cfg.task != "declutter":
             raise ValueError(f"--checkpoint {a.checkpoint} trained task {env.cfg.task!r}; the sweep is a "
                              "declutter policy")

@@ -32,7 +32,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
@@ -95,11 +95,18 @@ def card() -> dict:
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 
-def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]
-                   ) -> tuple[list[dict], list[str], bool]:
-    """Train each variant x seed. Returns one row per (variant, seed, epoch) with every logged metric, one note
-    per failed run, and whether a SIGTERM stopped the runs (--jobs > 1 only; their epochs so far are in the rows):
-    with --jobs 1 a failure ends the program at once, with more the other runs finish first."""
+class Trained(NamedTuple):
+    """What `train_variants` got: one row per (variant, seed, epoch) with every logged metric, one note per failed
+    run, and, where a SIGTERM stopped the runs (--jobs > 1 only), a line saying so; their epochs so far are in
+    the rows."""
+    rows: list[dict]
+    failed: list[str]
+    stopped: str | None = None
+
+
+def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> Trained:
+    """Train each variant x seed. With --jobs 1 a failure ends the program at once, with more the other runs
+    finish first."""
     from mjx_declutter import train
     size = QUICK if args.quick else FULL
     runs = []  # (label, seed, logdir, argv)
@@ -118,10 +125,10 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
             print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
                   file=sys.stderr, flush=True)
             rows += [{"variant": label, "seed": seed, **rec} for rec in train.command(argv)]
-    return (rows, [], False) if args.jobs == 1 else _train_jobs(args, runs)
+    return Trained(rows, []) if args.jobs == 1 else _train_jobs(args, runs)
 
 
-def _train_jobs(args: Args, runs: list[tuple]) -> tuple[list[dict], list[str], bool]:
+def _train_jobs(args: Args, runs: list[tuple]) -> Trained:
     """Up to args.jobs runs at once, each a `python -m mjx_declutter.train` subprocess writing <logdir>/train.log;
     the rows are read back from each run's metrics.jsonl, which holds the records train.command returns.
 
@@ -179,11 +186,12 @@ def _train_jobs(args: Args, runs: list[tuple]) -> tuple[list[dict], list[str], b
         if os.path.exists(metrics):
             with open(metrics) as f:
                 rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
-    if stopped.is_set():
-        ended = sum(code is not None for code in codes)
-        failed = [f"stopped by SIGTERM: {ended} run(s) ended or stopped, {len(runs) - ended} never started; a stopped "
-                  f"run resumes with `python -m mjx_declutter.train --resume` and its flags"]
-    return rows, failed, stopped.is_set()
+    if not stopped.is_set():
+        return Trained(rows, failed)
+    ended = sum(code is not None for code in codes)
+    return Trained(rows, [], f"stopped by SIGTERM: {ended} run(s) ended or stopped, {len(runs) - ended} never "
+                             "started; a stopped run resumes with `python -m mjx_declutter.train --resume` and "
+                             "its flags")
 
 
 def write_csv(path: str, rows: list[dict]) -> None:
@@ -255,7 +263,7 @@ def sweep(name: str, doc: str, title: str, base: Sequence[str], variants: dict[s
     if rows or not failed:  # what the runs measured is written even when others failed or a SIGTERM stopped them
         finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
     if stopped:
-        print(f"{args.prog}: {failed[0]}", file=sys.stderr, flush=True)
+        print(f"{args.prog}: {stopped}", file=sys.stderr, flush=True)
         sys.exit(128 + signal.SIGTERM)
     if failed:
         cli.fail(args.prog, f"{len(failed)} run(s) failed: {'; '.join(failed)}")

@@ -158,10 +158,7 @@ def main(argv=None):
             raise ValueError("--policies trained needs --checkpoint DIR")
         length = {"episode_length": a.episode_length or 4} if a.quick or a.episode_length else {}
         if a.checkpoint:  # the scenes are the preset's; what the policy sees follows the run it was trained in
-            trained_env, train_cfg, ts = play.load_checkpoint(a.checkpoint, a.epoch)
-            if a.epoch is None:  # the card names the epoch played
-                from mjx_declutter import train
-                a.epoch = max(train.saved_epochs(a.checkpoint) + train.saved_epochs(a.checkpoint, train.POLICY))
+            trained_env, train_cfg, ts, a.epoch = play.load_checkpoint(a.checkpoint, a.epoch)  # the card names it
             length.update({k: getattr(trained_env.cfg, k) for k in POLICY_VIEW})
         env = DeclutterEnv(config.preset(a.preset, **length))
         policies = {"random": play.random_policy(env), "sweep": play.sweep_policy(env), "noop": play.noop_policy(env)}

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -89,8 +89,16 @@ def trained_policy(env, train_cfg, ts) -> Act:
     return act
 
 
-def load_checkpoint(logdir: str, epoch: int | None = None):
-    """(env, train_cfg, policy state) of the newest epoch of a train logdir, or of ``epoch``. NOT jittable (host).
+class Checkpoint(NamedTuple):
+    """What `load_checkpoint` read: the run's env and train config, its policy, and the epoch it is from."""
+    env: Any
+    train_cfg: Any
+    policy: Any
+    epoch: int
+
+
+def load_checkpoint(logdir: str, epoch: int | None = None) -> Checkpoint:
+    """The newest epoch of a train logdir, or ``epoch``, as a `Checkpoint`. NOT jittable (host).
 
     Reads logdir/policy (the actor and normalisers alone) where it holds that epoch, or where the logdir has no
     full checkpoints (a copy of logdir/policy from another machine); else restores the full checkpoint.
@@ -117,7 +125,7 @@ def load_checkpoint(logdir: str, epoch: int | None = None):
         abstract = PolicyState.of(abstract)
     with train._manager(logdir, 1, read_only=True, sub=sub) as mngr:
         ts = mngr.restore(epoch, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-    return env, train_cfg, PolicyState.of(ts["state"])
+    return Checkpoint(env, train_cfg, PolicyState.of(ts["state"]), epoch)
 
 
 def _epochs(epochs: list[int]) -> str:
@@ -244,7 +252,7 @@ def command(argv: Sequence[str] | None = None) -> str:
                 raise ValueError("--policy trained needs --checkpoint DIR")
             if not os.path.isdir(a.checkpoint):
                 raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
-            env, train_cfg, ts = load_checkpoint(a.checkpoint, a.epoch)
+            env, train_cfg, ts, _ = load_checkpoint(a.checkpoint, a.epoch)
             act = trained_policy(env, train_cfg, ts)
         else:
             from mjx_declutter import config

@@ -158,14 +158,21 @@ def test_exp6_quick_counts(tmp_path):
     assert os.path.getsize(os.path.join(out, "exp6_static_counting.png")) > 10_000
 
 
-@pytest.mark.slow
-def test_objects_revealed_sees_scenes_as_the_checkpoint_was_trained(tmp_path):
-    """The held-out scenes are the preset's, but the policy's goal layout (here Table 7.2's sides) is its run's."""
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """Two toy epochs of a declutter run, trained with Table 7.2's goal sides; logdir/policy keeps both."""
     from mjx_declutter import train
-    logdir = str(tmp_path / "run")
+    logdir = str(tmp_path_factory.mktemp("tiny") / "run")
     train.command(["--episode-length", "4", "--num-envs", "2", "--n-cycles", "1", "--n-batches", "1", "--layers", "1",
-                   "--hidden", "16", "--batch-size", "8", "--buffer-size", "64", "--epochs", "1", "--no-progress",
+                   "--hidden", "16", "--batch-size", "8", "--buffer-size", "64", "--epochs", "2", "--no-progress",
                    "--no-perceive", "--goal-side", "registered", "--logdir", logdir])
+    return logdir
+
+
+@pytest.mark.slow
+def test_objects_revealed_sees_scenes_as_the_checkpoint_was_trained(tiny_run, tmp_path):
+    """The held-out scenes are the preset's, but the policy's goal layout (here Table 7.2's sides) is its run's."""
+    logdir = tiny_run
     out = str(tmp_path / "rev")
     objects_revealed.main(["--quick", "--preset", "single", "--policies", "trained", "--checkpoint", logdir,
                            "--scenes", "2", "--out", out])
@@ -173,6 +180,39 @@ def test_objects_revealed_sees_scenes_as_the_checkpoint_was_trained(tmp_path):
         card = json.load(f)
     assert card["policy_view"]["goal_side"] == "registered" and card["checkpoint"] == logdir
     assert {r["policy"] for r in _rows(os.path.join(out, "objects_revealed.csv"))} == {"trained"}
+
+
+@pytest.mark.slow
+def test_select_epoch_chooses_on_validation_scenes_and_reads_back(tiny_run, tmp_path, capsys):
+    """Each epoch's policy is played on the validation scenes by objects_revealed itself; the chosen epoch is the
+    one whose own CSV shows the most revealed, and a second call reads the evaluations back instead."""
+    import select_epoch
+    out = str(tmp_path / "sel")
+    argv = ["--quick", "--checkpoint", f"{tiny_run}:1-2", "--scene-key", "7", "--scenes", "2", "--out", out]
+    best = select_epoch.main(argv)
+    revealed = {}
+    for e in (1, 2):
+        rows = _rows(os.path.join(out, f"run-epoch{e}", "objects_revealed.csv"))
+        assert len(rows) == 2 and {r["policy"] for r in rows} == {"trained"}
+        revealed[e] = sum(int(r["revealed"]) for r in rows) / 2
+    want = max((1, 2), key=lambda e: (revealed[e], -e))
+    assert best["epoch"] == want and best["revealed"] == revealed[want]
+    with open(os.path.join(out, "card.json")) as f:
+        card = json.load(f)
+    assert card["chosen"]["epoch"] == want and card["held_out_key"] == 7
+    assert [r["epoch"] for r in _rows(os.path.join(out, "select_epoch.csv"))] == ["1", "2"]
+    assert os.path.getsize(os.path.join(out, "select_epoch.png")) > 5_000
+    capsys.readouterr()
+    assert select_epoch.main(argv)["epoch"] == want
+    assert capsys.readouterr().err.count("read back from") == 2
+    for bad, message in ((f"{tiny_run}:1-5", "keeps no epoch 3, 4, 5"), (f"{tiny_run}:x", "must read like")):
+        with pytest.raises(SystemExit) as e:
+            select_epoch.main(["--quick", "--checkpoint", bad, "--scene-key", "7", "--out", out])
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        select_epoch.main(["--quick", "--checkpoint", tiny_run, "--scene-key", str(objects_revealed.HELD_OUT_KEY),
+                           "--out", out])
+    assert "default report scenes" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -358,8 +358,8 @@ def test_the_policy_alone_loads_like_the_full_checkpoint(runs, tmp_path):
     size = lambda d: sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(d) for f in fs)
     step = lambda d: d / str(EPOCHS)  # one epoch's step: the policy folder keeps every epoch, the full one 3
     assert size(step(small / train.POLICY)) < size(step(full / "checkpoints")) / 3
-    (_, cfg_s, ps), (_, cfg_f, pf) = play.load_checkpoint(str(small)), play.load_checkpoint(str(full))
-    assert cfg_s == cfg_f
+    (_, cfg_s, ps, es), (_, cfg_f, pf, ef) = play.load_checkpoint(str(small)), play.load_checkpoint(str(full))
+    assert cfg_s == cfg_f and es == ef == EPOCHS
     ls, lf = jax.tree_util.tree_leaves_with_path(ps), jax.tree.leaves(pf)
     assert len(ls) == len(lf) > 3
     for (path, x), y in zip(ls, lf):
@@ -377,8 +377,10 @@ def test_every_epochs_policy_is_kept_and_loads(runs, tmp_path):
     kept = train.saved_epochs(str(a))
     assert train.saved_epochs(str(a), train.POLICY) == list(range(1, EPOCHS + 1)) and kept[0] > 1 and len(kept) > 1
     old = kept[0]
-    (_, _, ps), (_, _, pf) = play.load_checkpoint(str(a), old), play.load_checkpoint(str(full), old)
-    newest = play.load_checkpoint(str(a))[2]
+    (_, _, ps, es), (_, _, pf, ef) = play.load_checkpoint(str(a), old), play.load_checkpoint(str(full), old)
+    newest = play.load_checkpoint(str(a))
+    assert es == ef == old and newest.epoch == EPOCHS
+    newest = newest.policy
     same = lambda x, y: all(np.array_equal(np.asarray(u), np.asarray(v))
                             for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
     assert same(ps, pf) and not same(ps, newest)  # epoch `old` itself, not the newest one
