@@ -222,6 +222,9 @@ def parser() -> cli.ArgumentParser:
     p = cli.ArgumentParser(prog=PROG, description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--checkpoint", metavar="DIR", help="logdir of a train run (policy 'trained', the default)")
     p.add_argument("--epoch", type=int, default=None, help="the checkpoint's epoch (default: the newest)")
+    p.add_argument("--export-policy", metavar="OUT", default=None,
+                   help="write the checkpoint's policy of --epoch to OUT/policy (play.load_checkpoint reads it "
+                        "alone) and render nothing")
     p.add_argument("--policy", choices=POLICIES, default=None,
                    help="trained (needs --checkpoint), or a baseline: random, noop, sweep")
     p.add_argument("--preset", default="single", help="EnvConfig preset for a baseline without --checkpoint")
@@ -242,6 +245,8 @@ def command(argv: Sequence[str] | None = None) -> str:
     try:
         if policy is None:
             raise ValueError("pass --checkpoint DIR, or --policy random|noop|sweep")
+        if a.export_policy and policy != "trained":
+            raise ValueError("--export-policy needs --checkpoint DIR (a trained policy)")
         if a.height < 8 or a.width < 8:
             raise ValueError(f"--height and --width must be at least 8, got {a.height}x{a.width}")
         out = a.out or (os.path.join(a.checkpoint, "play.mp4") if a.checkpoint else f"play-{policy}.mp4")
@@ -252,7 +257,9 @@ def command(argv: Sequence[str] | None = None) -> str:
                 raise ValueError("--policy trained needs --checkpoint DIR")
             if not os.path.isdir(a.checkpoint):
                 raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
-            env, train_cfg, ts, _ = load_checkpoint(a.checkpoint, a.epoch)
+            env, train_cfg, ts, epoch = load_checkpoint(a.checkpoint, a.epoch)
+            if a.export_policy:
+                return export(a.checkpoint, epoch, env, train_cfg, a.export_policy)
             act = trained_policy(env, train_cfg, ts)
         else:
             from mjx_declutter import config
@@ -269,6 +276,25 @@ def command(argv: Sequence[str] | None = None) -> str:
     write_video(out, images, a.fps or 1.0 / env.cfg.control_dt)
     print(f"{PROG}: wrote {len(images)} frames to {out}", file=sys.stderr)
     return out
+
+
+def export(logdir: str, epoch: int, env, train_cfg, out: str) -> str:
+    """play --export-policy: the epoch's policy as OUT/policy/<epoch>, copied from its policy step where the run
+    kept one, else taken out of its full checkpoint."""
+    import shutil
+    from mjx_declutter import train
+    from mjx_declutter.ddpg_her import make_train
+    if epoch in train.saved_epochs(logdir, train.POLICY):
+        dest = os.path.join(out, train.POLICY, str(epoch))
+        if os.path.exists(dest):
+            raise ValueError(f"{dest} already exists; choose another folder")
+        shutil.copytree(os.path.join(logdir, train.POLICY, str(epoch)), dest)
+    else:
+        abstract = jax.eval_shape(make_train(env, train_cfg, demo_policy=demo_policy(env, train_cfg)).init,
+                                  jax.random.PRNGKey(0))
+        dest = train.export_policy(logdir, epoch, abstract, out)
+    print(f"{PROG}: wrote epoch {epoch}'s policy to {dest}", file=sys.stderr)
+    return dest
 
 
 def main(argv: Sequence[str] | None = None) -> None:

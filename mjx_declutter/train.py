@@ -195,6 +195,24 @@ def trim_log(path: str, epoch: int) -> None:
     os.replace(tmp, path)
 
 
+def export_policy(logdir: str, epoch: int, abstract, out: str) -> str:
+    """Copies one full checkpoint's policy (`PolicyState`) and config into ``out``/policy/<epoch>, the layout
+    `play.load_checkpoint` reads alone; ``abstract`` is the run's TrainState shape. Returns that folder.
+    For an epoch whose policy step was rotated out or never written (runs before --keep-policies)."""
+    import orbax.checkpoint as ocp
+    from mjx_declutter.ddpg_her import PolicyState
+    if epoch in saved_epochs(out, POLICY):
+        raise ValueError(f"{out}/{POLICY} already holds epoch {epoch}; choose another folder")
+    with _manager(logdir, 1, read_only=True) as src:
+        saved = src.restore(epoch, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                           config=ocp.args.JsonRestore()))
+    with _manager(out, None, sub=POLICY) as dst:
+        dst.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(PolicyState.of(saved["state"])),
+                                                config=ocp.args.JsonSave(saved["config"])))
+        dst.wait_until_finished()
+    return os.path.join(out, POLICY, str(epoch))
+
+
 def latest_epoch(logdir: str, sub: str = "checkpoints") -> Optional[int]:
     """The epoch of the newest checkpoint in logdir/``sub``, or None."""
     epochs = saved_epochs(logdir, sub)

@@ -390,6 +390,29 @@ def test_every_epochs_policy_is_kept_and_loads(runs, tmp_path):
                             f"{kept[0]}-{kept[-1]})")
 
 
+@pytest.mark.slow
+def test_export_policy_takes_a_full_checkpoints_policy_out(runs, tmp_path, capsys):
+    """play --export-policy: an epoch held only as a full checkpoint becomes a policy folder that loads alone,
+    equal to the run's own policy of that epoch; a second export into the same folder refuses."""
+    from mjx_declutter import play
+    a, full = runs["a"], tmp_path / "full"
+    shutil.copytree(a / "checkpoints", full / "checkpoints")
+    old = train.saved_epochs(str(a))[0]
+    for src in (full, a):  # out of the full checkpoint, then the run's own policy step copied
+        out = tmp_path / f"out-{src.name}"
+        assert play.command(["--checkpoint", str(src), "--epoch", str(old), "--export-policy", str(out)]) \
+            == str(out / train.POLICY / str(old))
+        assert train.saved_epochs(str(out), train.POLICY) == [old] and not (out / "checkpoints").exists()
+        got, want = play.load_checkpoint(str(out)), play.load_checkpoint(str(a), old)
+        assert got.epoch == old and got.train_cfg == want.train_cfg and got.env.cfg == want.env.cfg
+        for x, y in zip(jax.tree.leaves(got.policy), jax.tree.leaves(want.policy), strict=True):
+            assert np.array_equal(np.asarray(x), np.asarray(y))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        play.command(["--checkpoint", str(full), "--epoch", str(old), "--export-policy", str(tmp_path / "out-full")])
+    assert e.value.code == 2 and "already holds epoch" in capsys.readouterr().err
+
+
 # ------------------------------------------------------------------ --init-from: a fine-tuning stage
 def test_init_from_refusals(capsys, tmp_path):
     """What --init-from cannot do is refused in one line before anything is built, and the source is untouched."""
