@@ -251,8 +251,8 @@ def _config_from(cls, values: dict):
 def saved_configs(logdir: str, with_perception: bool = False, sub: str = "checkpoints",
                   epoch: Optional[int] = None):
     """The configs of the newest checkpoint in logdir/``sub`` (or of ``epoch``'s), (EnvConfig, TrainConfig);
-    CheckpointError if this version cannot read or accept them. ``with_perception`` adds a third item, the saved PerceptionConfig values
-    as a dict: LEGACY_PERCEPTION_DEFAULTS alone where the checkpoint predates saving them."""
+    CheckpointError if this version cannot read or accept them. ``with_perception`` adds a third item, the saved
+    PerceptionConfig values as a dict: LEGACY_PERCEPTION_DEFAULTS alone where the checkpoint predates saving them."""
     import orbax.checkpoint as ocp
     with _manager(logdir, 1, read_only=True, sub=sub) as mngr:
         step = mngr.latest_step() if epoch is None else epoch
