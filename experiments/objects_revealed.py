@@ -78,9 +78,10 @@ def bootstrap_ci(x, n_boot: int = 10000, seed: int = 0):
     return float(x.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT_KEY):
+def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT_KEY, starts: dict | None = None):
     """Per scene: visible objects and contour counts at start and end, whether the episode blew up and how
-    many objects left the table (the env parks them out of view; docs/design.md)."""
+    many objects left the table (the env parks them out of view; docs/design.md). ``starts`` keeps each batch's
+    start measurement for the next policy's call: the scenes' keys, and so their start, are the same."""
     import jax
     import numpy as np
     from mjx_declutter import play
@@ -96,7 +97,12 @@ def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT
                 off[:] += np.asarray(states.metrics["off_table"])
 
         start, end = play.run_episode(env, act, key, m, on_step)
-        a, b = perception.measure(start), perception.measure(end)
+        a = starts.get(i) if starts is not None else None
+        if a is None:
+            a = perception.measure(start)
+            if starts is not None:
+                starts[i] = a
+        b = perception.measure(end)
         out["visible_start"] += a.visible.tolist()
         out["visible_end"] += b.visible.tolist()
         out["contours_start"] += a.counts.tolist()
@@ -161,12 +167,16 @@ def main(argv=None):
             trained_env, train_cfg, ts, a.epoch = play.load_checkpoint(a.checkpoint, a.epoch)  # the card names it
             length.update({k: getattr(trained_env.cfg, k) for k in POLICY_VIEW})
         env = DeclutterEnv(config.preset(a.preset, **length))
-        policies = {"random": play.random_policy(env), "sweep": play.sweep_policy(env), "noop": play.noop_policy(env)}
+        # The baselines never read the count, and ray-casting it every step is most of a CPU rollout's time: they
+        # play the same scenes and physics without it (test_baselines_play_the_same_episodes_without_ray_counts).
+        blind = DeclutterEnv(config.preset(a.preset, **{**length, "ray_count": 0})) if env.cfg.ray_count else env
+        policies = {"random": (blind, play.random_policy(blind)), "sweep": (blind, play.sweep_policy(blind)),
+                    "noop": (blind, play.noop_policy(blind))}
         if a.checkpoint:
             if (trained_env.obs_size, trained_env.goal_size) != (env.obs_size, env.goal_size):
                 raise ValueError(f"the checkpoint's policy takes obs/goal sizes {trained_env.obs_size}/"
                                  f"{trained_env.goal_size}, the {a.preset} scenes give {env.obs_size}/{env.goal_size}")
-            policies = {"trained": play.trained_policy(env, train_cfg, ts), **policies}
+            policies = {"trained": (env, play.trained_policy(env, train_cfg, ts)), **policies}
         policies = {k: v for k, v in policies.items() if k in a.policies}
         results = {}
         if a.baselines:
@@ -177,9 +187,10 @@ def main(argv=None):
         perception = Perception(env, PerceptionConfig(render_height=h, render_width=w)) if policies else None
     except (ValueError, hed_flax.WeightsError) as e:
         cli.fail(PROG, e)
+    starts = {}  # every policy starts from the same scenes: each batch's start is measured once
     try:
-        for name, act in policies.items():
-            results[name] = evaluate(env, act, perception, n, min(a.batch, n), a.scene_key)
+        for name, (penv, act) in policies.items():
+            results[name] = evaluate(penv, act, perception, n, min(a.batch, n), a.scene_key, starts)
             r = results[name]
             print(f"{PROG}: {name}: revealed {(r['visible_end'] - r['visible_start']).mean():+.3f} "
                   f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}, "

@@ -10,6 +10,8 @@ import subprocess
 import sys
 import time
 
+import jax
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -255,6 +257,32 @@ def test_objects_revealed_quick_noop(tmp_path, capsys):
                                "0x7", "--baselines", out, "--out", str(tmp_path / "other")])
     err = capsys.readouterr().err
     assert e.value.code == 2 and f"its held_out_key is {objects_revealed.HELD_OUT_KEY}, this run's 7" in err, err
+
+
+@pytest.mark.slow
+def test_baselines_play_the_same_episodes_without_ray_counts():
+    """objects_revealed plays the baselines in an env without the per-step ray count, which they never read, and
+    measures each batch's start once for all policies: the per-scene results are those of the env with it."""
+    from mjx_declutter import config, play
+    from mjx_declutter.env import DeclutterEnv
+    from mjx_declutter.perception import Perception, PerceptionConfig
+    rays, blind = (DeclutterEnv(config.preset("single", episode_length=4, ray_count=r)) for r in (6, 0))
+    start, end = play.run_episode(rays, play.sweep_policy(rays), jax.random.PRNGKey(3), 2)
+    start0, end0 = play.run_episode(blind, play.sweep_policy(blind), jax.random.PRNGKey(3), 2)
+    np.testing.assert_array_equal(np.asarray(end.data.qpos), np.asarray(end0.data.qpos))
+    assert not np.allclose(np.asarray(start.data.qpos), np.asarray(end.data.qpos))  # the sweep moved
+    assert not np.array_equal(np.asarray(end.obs["observation"]), np.asarray(end0.obs["observation"]))  # counted
+    perception = Perception(rays, PerceptionConfig(render_height=60, render_width=80))
+    try:
+        starts = {}
+        want = objects_revealed.evaluate(rays, play.sweep_policy(rays), perception, 3, 2, 7)
+        for _ in range(2):  # the first call fills `starts`, the second reads it
+            got = objects_revealed.evaluate(blind, play.sweep_policy(blind), perception, 3, 2, 7, starts)
+            for k in objects_revealed.COLUMNS:
+                np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+        assert sorted(starts) == [0, 1]
+    finally:
+        perception.close()
 
 
 def test_bootstrap_ci():
