@@ -26,9 +26,7 @@ results = {}
 for p in parts:
     rows = list(csv.DictReader(open(f"{p}/objects_revealed.csv")))
     for name in dict.fromkeys(r["policy"] for r in rows):
-        rs = sorted((r for r in rows if r["policy"] == name), key=lambda r: int(r["scene"]))
-        results[name] = {k: np.array([r[k] == "True" if k == "blowup" else int(r[k]) for r in rs])
-                         for k in rev.COLUMNS}
+        results[name] = rev.read_policy(rows, name)
 assert all(np.array_equal(r["visible_start"], results["trained"]["visible_start"]) for r in results.values())
 results = {k: results[k] for k in rev.POLICIES if k in results}
 c = cards[0]

@@ -119,6 +119,13 @@ def scenes_card(n: int, batch: int, preset: str, env, size, scene_key: int = HEL
             "render": list(size), "held_out_key": scene_key}
 
 
+def read_policy(rows: list[dict], name: str) -> dict:
+    """One policy's per-scene columns from objects_revealed.csv rows, in scene order, as evaluate() returns them."""
+    import numpy as np
+    rs = sorted((r for r in rows if r["policy"] == name), key=lambda r: int(r["scene"]))
+    return {k: np.array([r[k] == "True" if k == "blowup" else int(r[k]) for r in rs]) for k in COLUMNS}
+
+
 def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
     """The baseline policies' per-scene results in an earlier output folder, as evaluate() returns them;
     ValueError unless that run played the scenes described by ``want`` (card.json fields)."""
@@ -138,9 +145,9 @@ def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
             raise ValueError(f"--baselines {folder} played other scenes: its {k} is {seen[k]}, this run's {v}")
     out = {}
     for name in POLICIES[1:]:
-        rs = sorted((r for r in rows if r["policy"] == name), key=lambda r: int(r["scene"]))
-        if len(rs) == want["scenes"]:
-            out[name] = {k: np.array([r[k] == "True" if k == "blowup" else int(r[k]) for r in rs]) for k in COLUMNS}
+        got = read_policy(rows, name)
+        if len(got["blowup"]) == want["scenes"]:
+            out[name] = got
     if not out:
         raise ValueError(f"--baselines {folder} holds no baseline policy of {want['scenes']} scenes")
     return out

@@ -105,7 +105,7 @@ def load_checkpoint(logdir: str, epoch: int | None = None) -> Checkpoint:
     ValueError, naming the epochs there are, if neither holds ``epoch``."""
     import orbax.checkpoint as ocp
     from mjx_declutter import train
-    from mjx_declutter.ddpg_her import PolicyState, make_train
+    from mjx_declutter.ddpg_her import PolicyState
     from mjx_declutter.env import DeclutterEnv
     full, small = train.saved_epochs(logdir), train.saved_epochs(logdir, train.POLICY)
     if not full and not small:
@@ -119,13 +119,19 @@ def load_checkpoint(logdir: str, epoch: int | None = None) -> Checkpoint:
     sub = train.POLICY if epoch in small else "checkpoints"
     env_cfg, train_cfg = train.saved_configs(logdir, sub=sub, epoch=epoch)
     env = DeclutterEnv(env_cfg)
-    abstract = jax.eval_shape(make_train(env, train_cfg, demo_policy=demo_policy(env, train_cfg)).init,
-                              jax.random.PRNGKey(0))
+    abstract = _train_state_shape(env, train_cfg)
     if sub == train.POLICY:
         abstract = PolicyState.of(abstract)
     with train._manager(logdir, 1, read_only=True, sub=sub) as mngr:
         ts = mngr.restore(epoch, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
     return Checkpoint(env, train_cfg, PolicyState.of(ts["state"]), epoch)
+
+
+def _train_state_shape(env, train_cfg):
+    """The run's TrainState as shapes alone (what orbax restores a full checkpoint onto)."""
+    from mjx_declutter.ddpg_her import make_train
+    return jax.eval_shape(make_train(env, train_cfg, demo_policy=demo_policy(env, train_cfg)).init,
+                          jax.random.PRNGKey(0))
 
 
 def _epochs(epochs: list[int]) -> str:
@@ -283,16 +289,13 @@ def export(logdir: str, epoch: int, env, train_cfg, out: str) -> str:
     kept one, else taken out of its full checkpoint."""
     import shutil
     from mjx_declutter import train
-    from mjx_declutter.ddpg_her import make_train
     if epoch in train.saved_epochs(logdir, train.POLICY):
         dest = os.path.join(out, train.POLICY, str(epoch))
         if os.path.exists(dest):
             raise ValueError(f"{dest} already exists; choose another folder")
         shutil.copytree(os.path.join(logdir, train.POLICY, str(epoch)), dest)
     else:
-        abstract = jax.eval_shape(make_train(env, train_cfg, demo_policy=demo_policy(env, train_cfg)).init,
-                                  jax.random.PRNGKey(0))
-        dest = train.export_policy(logdir, epoch, abstract, out)
+        dest = train.export_policy(logdir, epoch, _train_state_shape(env, train_cfg), out)
     print(f"{PROG}: wrote epoch {epoch}'s policy to {dest}", file=sys.stderr)
     return dest
 
