@@ -223,6 +223,14 @@ class PerceptionLoop:
         # The trainer's replay layout (Trainer.layout); make_train's default mesh spans every device.
         layout = replay.Layout(jax.device_count(), n) if layout is None else layout
 
+        def rollout(ts, states, noise, keys, explore, demo):  # steps with no measurement in between, compiled
+            play = demo_step if demo else step
+
+            def body(states, k):
+                states, u, label = play(ts, states, noise, k, explore)
+                return states, (states.obs, u, self._info(states, demo, label))
+            return jax.lax.scan(body, states, keys)
+
         def store(ts, episodes, blowup, key):
             ts = ddpg_her.store_episodes(ts, episodes, blowup, key, tc, layout)
             return ts.replace(env_steps=ts.env_steps + n * horizon)
@@ -230,6 +238,7 @@ class PerceptionLoop:
         self._reset = jax.jit(lambda keys: jax.vmap(env.reset)(keys))
         self._step = jax.jit(step)
         self._demo_step = jax.jit(demo_step)
+        self._rollout = jax.jit(rollout, static_argnums=5)
         self._set = jax.jit(jax.vmap(env.set_contours))
         self._noise = jax.jit(policy.new_noise, static_argnums=2)
         self._store = jax.jit(store, donate_argnums=0)
@@ -271,23 +280,29 @@ class PerceptionLoop:
         if not self.env_counts:
             states = self._set(states, jnp.asarray(start.source(src)))
         noise = self._noise(ts, k_noise, self.n)
-        obs, us, infos = [states.obs], [], []
+        keys = jax.random.split(k_steps, self.horizon)
+        # measure="episode": the steps before the last one measure nothing, so they run as one compiled scan
+        # (one dispatch instead of T-1; on a GPU shared by several runs, the dispatches dominated the hook)
+        scanned = self.horizon - 1 if self.cfg.measure == "episode" else 0
+        seq = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)  # per-step trees -> time-major
+        parts = [seq([(states.obs,)])]  # (obs,) then (obs, u, info) per step, time-major
+        if scanned:
+            states, part = self._rollout(ts, states, noise, keys[:scanned], jnp.asarray(explore), demo)
+            parts.append(part)
         end = start
-        no_blowup = jnp.zeros(self.n, bool)
-        for t, k in enumerate(jax.random.split(k_steps, self.horizon)):
+        steps = []
+        for k in keys[scanned:]:
             states, u, label = step(ts, states, noise, k, jnp.asarray(explore))
-            if self.cfg.measure == "step" or t == self.horizon - 1:
-                end = self.perception.measure(states)
-                if not self.env_counts:
-                    states = self._set(states, jnp.asarray(end.source(src)))
-            obs.append(states.obs)
-            us.append(u)
-            infos.append({**ddpg_her.stored_info(self.env, self.train_cfg, states.info, demo, label),
-                          "blowup": states.info.get("blowup", no_blowup)})
-        stack = lambda xs, axis=1: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)
-        o, info = stack(obs), stack(infos)
+            end = self.perception.measure(states)
+            if not self.env_counts:
+                states = self._set(states, jnp.asarray(end.source(src)))
+            steps.append((states.obs, u, self._info(states, demo, label)))
+        parts.append(seq(steps))
+        cat = lambda *x: jnp.moveaxis(jnp.concatenate(x), 0, 1)  # (T, N, ...) -> (N, T, ...)
+        o = jax.tree.map(cat, *(p[0] for p in parts))
+        us, info = jax.tree.map(cat, *(p[1:] for p in parts[1:]))
         episodes = replay.Episodes(obs=o["observation"], ag=o["achieved_goal"], g=o["desired_goal"][:, :-1],
-                                   u=stack(us), info={k: v for k, v in info.items() if k != "blowup"})
+                                   u=us, info={k: v for k, v in info.items() if k != "blowup"})
         blowup = info["blowup"]
         stats = jax.device_get(self._stats(episodes, blowup))
         shardings = jax.tree.map(lambda x: x.sharding, ts)
@@ -300,6 +315,11 @@ class PerceptionLoop:
                      visible_start=mean(start.visible), visible_end=mean(end.visible),
                      revealed=mean(end.visible - start.visible))
         return ts, stats
+
+    def _info(self, states, demo, label):
+        """What a measured transition stores of its info (ddpg_her.stored_info), and its blowup flag."""
+        blowup = states.info.get("blowup", jnp.zeros(self.n, bool))
+        return {**ddpg_her.stored_info(self.env, self.train_cfg, states.info, demo, label), "blowup": blowup}
 
     def _episode_stats(self, episodes, blowup):
         """Return, success and reward terms of the measured episodes, as the learner's reward sees them

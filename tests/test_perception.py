@@ -158,6 +158,28 @@ def test_episode_semantics(env, trainer_state, perception, measure):
     assert stats["return"] == pytest.approx(rew.sum(1).mean(), rel=1e-5, abs=1e-5)
 
 
+def test_unmeasured_steps_scan_like_the_step_loop(env, trainer_state, perception):
+    """measure="episode" plays its T-1 unmeasured steps as one compiled scan: the stored actions and states are
+    those of a host loop over the jitted step from the same keys, the way measure="step" plays them."""
+    trainer, ts = trainer_state
+    loop = PerceptionLoop(env, TCFG, PCFG, perception=perception)
+    key = jax.random.PRNGKey(14)
+    k_reset, k_noise, k_steps, _ = jax.random.split(key, 4)
+    states = loop._reset(jax.random.split(k_reset, N))
+    states = loop._set(states, jnp.asarray(perception.measure(states).counts))
+    noise = loop._noise(ts, k_noise, N)
+    us, ags = [], [states.obs["achieved_goal"]]
+    for k in jax.random.split(k_steps, T)[:-1]:
+        states, u, _ = loop._step(ts, states, noise, k, jnp.asarray(True))
+        us.append(u)
+        ags.append(states.obs["achieved_goal"])
+    at = int(ts.replay.insert_at)
+    ep = _stored(loop.episode(jax.tree.map(jnp.copy, ts), key)[0], at)
+    np.testing.assert_allclose(ep.u[:, :T - 1], np.stack(us, 1), atol=1e-5)
+    np.testing.assert_allclose(ep.ag[:, :T], np.stack(ags, 1), atol=1e-5)
+    assert np.abs(np.diff(ep.ag[:, :T, :3], axis=1)).max() > 1e-4, "the steps must move something"
+
+
 def test_her_relabelling_leaves_the_contour_terms(env, trainer_state, perception):
     """compute_reward reads the current count from the achieved goal and previous/start from info: a
     relabelled desired goal changes the near term only (docs/perception.md)."""
