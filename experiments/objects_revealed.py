@@ -78,6 +78,11 @@ def bootstrap_ci(x, n_boot: int = 10000, seed: int = 0):
     return float(x.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+def _blowup_and_off(states):
+    """What evaluate() keeps of every step: each env's blowup flag and the objects it parked off the table."""
+    return states.info["blowup"], states.metrics["off_table"]
+
+
 def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT_KEY, starts: dict | None = None):
     """Per scene: visible objects and contour counts at start and end, whether the episode blew up and how
     many objects left the table (the env parks them out of view; docs/design.md). ``starts`` keeps each batch's
@@ -89,14 +94,8 @@ def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT
     out = {k: [] for k in COLUMNS}
     for i, key in enumerate(keys):
         m = min(batch, n - i * batch)
-        blown, off = np.zeros(m, bool), np.zeros(m)
-
-        def on_step(t, states):
-            if t:
-                blown[:] |= np.asarray(states.info["blowup"])
-                off[:] += np.asarray(states.metrics["off_table"])
-
-        start, end = play.run_episode(env, act, key, m, on_step)
+        start, end, (blown, off) = play.rollout(env, act, key, m, record=_blowup_and_off)
+        blown, off = np.asarray(blown).any(0), np.asarray(off).sum(0)
         a = starts.get(i) if starts is not None else None
         if a is None:
             a = perception.measure(start)

@@ -14,6 +14,7 @@ Also the home of the episode runner and the baseline policies that experiments/o
 """
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from typing import Any, Callable, NamedTuple, Sequence
@@ -149,10 +150,12 @@ def _epochs(epochs: list[int]) -> str:
 def run_episode(env, act: Act, key: jax.Array, n: int, on_step=None, steps: int | None = None):
     """n episodes from fresh scenes (keys from ``key``): returns (start states, end states).
 
-    NOT a pure jittable function: a host loop over the steps (a jitted vmapped step each), so that
-    ``on_step(t, states)`` can render; t = 0 is the reset state. The episode runs its full length even if an
-    env blows up (``info['blowup']`` says so).
+    With ``on_step(t, states)``, NOT a pure jittable function: a host loop over the steps (a jitted vmapped
+    step each), so that on_step can render; t = 0 is the reset state. Without it, one compiled program
+    (``rollout``). The episode runs its full length even if an env blows up (``info['blowup']`` says so).
     """
+    if on_step is None:
+        return rollout(env, act, key, n, steps)[:2]
     k_reset, k_steps = jax.random.split(key)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, n))
     step = jax.jit(lambda s, k: jax.vmap(env.step)(s, act(s, k)))
@@ -164,6 +167,27 @@ def run_episode(env, act: Act, key: jax.Array, n: int, on_step=None, steps: int 
         if on_step is not None:
             on_step(t, states)
     return start, states
+
+
+def rollout(env, act: Act, key: jax.Array, n: int, steps: int | None = None, record=None):
+    """run_episode's episodes (the same keys, so the same scenes) as one jitted scan over the steps: returns
+    (start states, end states, trace), the trace being ``record(states)`` after every step stacked time-major
+    (None without ``record``). One compile per (env, act, steps, record) and batch size."""
+    return _compiled_rollout(env, act, steps or env.episode_length, record)(key, n)
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_rollout(env, act: Act, steps: int, record):
+    def run(key, n):
+        k_reset, k_steps = jax.random.split(key)
+        start = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+
+        def body(states, k):
+            states = jax.vmap(env.step)(states, act(states, k))
+            return states, None if record is None else record(states)
+        end, trace = jax.lax.scan(body, start, jax.random.split(k_steps, steps))
+        return start, end, trace
+    return jax.jit(run, static_argnums=1)
 
 
 # ---------------------------------------------------------------------------------- video
