@@ -202,14 +202,20 @@ def main(argv=None):
                   f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}, "
                   f"off the table {(r['off_table'] > 0).mean():.2f}",
                   file=sys.stderr, flush=True)
+            # the table so far, after every policy: a run cut short (a device call's timeout) keeps what it played
+            report(out, ordered(results), a, n, (h, w), env, quiet=True)
     finally:
         if perception is not None:
             perception.close()
-    results = {k: results[k] for k in POLICIES if k in results}  # the table's order, played or loaded
-    report(out, results, a, n, (h, w), env)
+    report(out, ordered(results), a, n, (h, w), env)
 
 
-def report(out, results, a, n, size, env):
+def ordered(results: dict) -> dict:
+    """The table's order of POLICIES, for the policies played or loaded."""
+    return {k: results[k] for k in POLICIES if k in results}
+
+
+def report(out, results, a, n, size, env, quiet: bool = False):
     import numpy as np
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "objects_revealed.csv"), "w", newline="") as f:
@@ -272,7 +278,8 @@ def report(out, results, a, n, size, env):
     with open(os.path.join(out, "card.json"), "w") as f:
         json.dump({**card, "table": table, "paired": paired, "verdict": verdict}, f, indent=1)
     plot(os.path.join(out, "objects_revealed.png"), table, n, a.preset)
-    print("\n".join(lines))
+    if not quiet:
+        print("\n".join(lines))
 
 
 def plot(path, table, n, preset):

@@ -260,6 +260,49 @@ def test_objects_revealed_quick_noop(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_a_cut_run_keeps_its_policies_and_parts_merge(tmp_path, monkeypatch, capsys):
+    """objects_revealed rewrites its table after every policy, so a run stopped during its second policy keeps
+    the first; bench/merge_revealed.py joins parts that played the same scenes and refuses one that did not."""
+    import shutil
+    from conftest import load_bench
+    evaluate, played = objects_revealed.evaluate, []
+
+    def cut_after_one(*args, **kw):
+        if played:
+            raise KeyboardInterrupt  # as a device call's timeout would stop it
+        played.append(1)
+        return evaluate(*args, **kw)
+    monkeypatch.setattr(objects_revealed, "evaluate", cut_after_one)
+    part = str(tmp_path / "part")
+    with pytest.raises(KeyboardInterrupt):
+        objects_revealed.main(["--quick", "--preset", "single", "--policies", "random", "noop", "--scenes", "2",
+                               "--out", part])
+    rows = _rows(os.path.join(part, "objects_revealed.csv"))
+    assert [r["policy"] for r in rows] == ["random", "random"]
+    assert "| random |" in open(os.path.join(part, "objects_revealed.md")).read()
+    other = str(tmp_path / "other")  # the same scenes, as another call's policy would have played them
+    shutil.copytree(part, other)
+    with open(os.path.join(other, "objects_revealed.csv"), "w", newline="") as f:
+        wr = csv.DictWriter(f, list(rows[0]))
+        wr.writeheader()
+        wr.writerows({**r, "policy": "noop", "visible_end": r["visible_start"], "revealed": 0} for r in rows)
+    merge = load_bench("merge_revealed")
+    merge.main([str(tmp_path / "merged"), part, other])
+    merged = _rows(os.path.join(tmp_path, "merged", "objects_revealed.csv"))
+    assert [r["policy"] for r in merged] == ["random", "random", "noop", "noop"]
+    assert merged[:2] == rows and all(r["revealed"] == "0" for r in merged[2:])
+    with open(os.path.join(other, "objects_revealed.csv"), "w", newline="") as f:
+        wr = csv.DictWriter(f, list(rows[0]))
+        wr.writeheader()
+        wr.writerows({**r, "policy": "noop", "visible_start": int(r["visible_start"]) + 1} for r in rows)
+    for parts, message in (([part, other], "started from other visible counts"), ([part, part], "in two parts")):
+        with pytest.raises(SystemExit) as e:
+            merge.main([str(tmp_path / "bad"), *parts])
+        assert message in str(e.value)
+    assert not os.path.exists(tmp_path / "bad")
+
+
+@pytest.mark.slow
 def test_baselines_play_the_same_episodes_without_ray_counts():
     """objects_revealed plays the baselines in an env without the per-step ray count, which they never read, and
     measures each batch's start once for all policies: the per-scene results are those of the env with it."""
