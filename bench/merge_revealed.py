@@ -33,7 +33,8 @@ def main(argv=None):
     for p, c in zip(parts[1:], cards[1:]):
         for k in KEYS:
             if c.get(k) != cards[0].get(k):
-                sys.exit(f"{PROG}: error: {p} played other scenes: its {k} is {c.get(k)}, {parts[0]}'s {cards[0].get(k)}")
+                sys.exit(f"{PROG}: error: {p} played other scenes: its {k} is {c.get(k)}, "
+                         f"{parts[0]}'s {cards[0].get(k)}")
     results = {}
     for p, rows in zip(parts, tables):
         for name in dict.fromkeys(r["policy"] for r in rows):

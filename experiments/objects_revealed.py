@@ -202,12 +202,14 @@ def main(argv=None):
                   f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}, "
                   f"off the table {(r['off_table'] > 0).mean():.2f}",
                   file=sys.stderr, flush=True)
-            # the table so far, after every policy: a run cut short (a device call's timeout) keeps what it played
-            report(out, ordered(results), a, n, (h, w), env, quiet=True)
+            # the table so far, after every policy: a run cut short (a device call's timeout) keeps what it played;
+            # the last one is the whole table, printed
+            report(out, ordered(results), a, n, (h, w), env, quiet=name != list(policies)[-1])
     finally:
         if perception is not None:
             perception.close()
-    report(out, ordered(results), a, n, (h, w), env)
+    if not policies:  # every policy came from --baselines
+        report(out, ordered(results), a, n, (h, w), env)
 
 
 def ordered(results: dict) -> dict:
