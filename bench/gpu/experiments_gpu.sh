@@ -3,13 +3,14 @@
 # steps, 400 updates), each stopped by --max-minutes after the epoch that passes MINUTES. The experiments in EXPS
 # run side by side, and exp6 (no training) beside them. MEM sets each process's memory share. 2026-12-14, H100:
 # ten runs at once each got 640-930 env steps/s and 1-2 epochs in 4 minutes, against 9,000 for one run nearly
-# alone, so keep JOBS x len(EXPS) small. SIZE overrides the epoch's size. LIMIT's SIGTERM stops every training
+# alone, so keep JOBS x len(EXPS) small. SIZE overrides the epoch's size, HEDB the HED's images per call (one
+# 1080x2060 image's first VGG layer holds 285 MB in bfloat16). LIMIT's SIGTERM stops every training
 # and still writes the CSV and PNG of the epochs logged. Needs the HED weights staged (bench/GPU_PLAN.md).
 #   EXPS="exp1_rewards exp4_noise" JOBS=2 MINUTES=1 bash bench/gpu/experiments_gpu.sh
 . bench/gpu/_env.sh
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM:-0.05}
 python -c "import matplotlib" 2>> $R/card.txt || echo "no matplotlib" >> $R/card.txt
-FLAGS="${SIZE:---num-envs 128 --n-cycles 10} --epochs 100 --keep-checkpoints 1 --hed-batch 32 --max-minutes ${MINUTES:-2}"
+FLAGS="${SIZE:---num-envs 128 --n-cycles 10} --epochs 100 --keep-checkpoints 1 --hed-batch ${HEDB:-32} --max-minutes ${MINUTES:-2}"
 for e in $EXPS; do
   case $e in
     exp6*) timeout ${LIMIT:-300} python experiments/$e.py --out $HOME/x/$e > $R/$e.log 2>&1 & ;;
