@@ -6,7 +6,7 @@ the contour counts, the reward signal they give and what each scale costs per ep
     python experiments/exp5_hed_scales.py --static        # no training: the same sweep episodes seen at each scale
 
 Writes exp5_hed_scales.csv (every epoch), exp5_hed_scales.png (reward), exp5_scales.csv and exp5_scales.png
-(per scale: mean contours at start/end, reward, seconds of render/HED/count per epoch, loop's time share).
+(per scale: epochs reached, mean contours at start/end, reward, seconds of render/HED/count per epoch, loop's time share).
 
 ``--static`` trains nothing. It plays one episode of the scripted sweep on held-out `multi` scenes, then measures
 the same start and end states at every scale. So the scales differ only in what HED sees, and the
@@ -38,7 +38,8 @@ def per_scale(args, rows):
     table = []
     for label in dict.fromkeys(r["variant"] for r in rows):
         rs = [r for r in rows if r["variant"] == label]
-        table.append({"scale": label, **{c: float(np.mean([r.get(c, np.nan) for r in rs])) for c in COLUMNS}})
+        table.append({"scale": label, "epochs": len({int(r["epoch"]) for r in rs}),
+                      **{c: float(np.mean([r.get(c, np.nan) for r in rs])) for c in COLUMNS}})
     common.write_csv(os.path.join(args.out, "exp5_scales.csv"), table)
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
     x = np.arange(len(table))
@@ -48,7 +49,9 @@ def per_scale(args, rows):
     axes[0].set(title="contour count", xticks=x, xticklabels=names)
     axes[0].legend()
     axes[1].bar(x, [t["perception/return"] for t in table])
-    axes[1].set(title="return of measured episodes", xticks=x, xticklabels=names)
+    for i, t in enumerate(table):  # the scales reach different epochs in the same time, so say how many
+        axes[1].annotate(f"{t['epochs']} ep.", (i, t["perception/return"]), ha="center", va="bottom", fontsize=8)
+    axes[1].set(title="mean return of measured episodes", xticks=x, xticklabels=names)
     axes[2].bar(x - 0.2, [t["perception/render_s"] for t in table], 0.4, label="render s")
     axes[2].bar(x + 0.2, [t["perception/hed_s"] for t in table], 0.4, label="HED s")
     axes[2].set(title="perception seconds per epoch", xticks=x, xticklabels=names)
