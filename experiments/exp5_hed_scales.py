@@ -6,7 +6,8 @@ the contour counts, the reward signal they give and what each scale costs per ep
     python experiments/exp5_hed_scales.py --static        # no training: the same sweep episodes seen at each scale
 
 Writes exp5_hed_scales.csv (every epoch), exp5_hed_scales.png (reward), exp5_scales.csv and exp5_scales.png
-(per scale: epochs reached, mean contours at start/end, reward, seconds of render/HED/count per epoch, loop's time share).
+(per scale: epochs reached, mean contours at start/end, reward, seconds of render/HED/count per epoch, loop's
+time share).
 
 ``--static`` trains nothing. It plays one episode of the scripted sweep on held-out `multi` scenes, then measures
 the same start and end states at every scale. So the scales differ only in what HED sees, and the
