@@ -427,3 +427,19 @@ def test_scripts_that_train_nothing_refuse_train_flags(argv, message):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", argv[0]), *argv[1:]], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
+
+
+def test_exp5_per_scale_says_how_many_epochs_each_scale_reached(tmp_path):
+    """The scales reach different epochs in the same time, so each row of exp5_scales.csv carries its count and
+    averages only its own epochs."""
+    import exp5_hed_scales
+    base = {c: 0.0 for c in exp5_hed_scales.COLUMNS}
+    rows = [{**base, "variant": "60x80", "seed": 0, "epoch": e, "perception/return": r}
+            for e, r in ((1, 2.0), (2, 4.0), (3, 9.0))]
+    rows.append({**base, "variant": "72x96", "seed": 0, "epoch": 1, "perception/return": 5.0})
+    exp5_hed_scales.per_scale(common.Args(False, str(tmp_path), 1, (), [], "exp5", 1), rows)
+    with open(tmp_path / "exp5_scales.csv") as f:
+        table = {r["scale"]: r for r in csv.DictReader(f)}
+    assert {s: int(t["epochs"]) for s, t in table.items()} == {"60x80": 3, "72x96": 1}
+    assert float(table["60x80"]["perception/return"]) == pytest.approx(5.0)
+    assert (tmp_path / "exp5_scales.png").stat().st_size > 0
