@@ -135,9 +135,9 @@ def test_set_contours_semantics():
                                        - np.asarray(state.obs["desired_goal"][:9]).reshape(3, 3), axis=-1) < 0.1))
     assert float(r) == pytest.approx(5 * 2 + 10 * near - 15)
     # Structure 2's contour target is the previous count (22), structure 3's the episode's max (25).
-    state2 = jax.jit(env2.reset)(jax.random.PRNGKey(0))
+    state2, set_c2 = jax.jit(env2.reset)(jax.random.PRNGKey(0)), jax.jit(env2.set_contours)
     for c in (20.0, 25.0, 22.0, 21.0):
-        state2 = jax.jit(env2.set_contours)(state2, c)
+        state2 = set_c2(state2, c)
     state = set_c(state, 21.0)
     assert float(state2.obs["desired_goal"][-1]) == 22 and float(state.obs["desired_goal"][-1]) == 25
     assert float(state2.obs["achieved_goal"][-1]) == float(state.obs["achieved_goal"][-1]) == 21
