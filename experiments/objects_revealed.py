@@ -195,7 +195,7 @@ def main(argv=None):
         cli.fail(PROG, e)
     starts = {}  # every policy starts from the same scenes: each batch's start is measured once
     try:
-        for name, (penv, act) in policies.items():
+        for i, (name, (penv, act)) in enumerate(policies.items(), 1):
             results[name] = evaluate(penv, act, perception, n, min(a.batch, n), a.scene_key, starts)
             r = results[name]
             print(f"{PROG}: {name}: revealed {(r['visible_end'] - r['visible_start']).mean():+.3f} "
@@ -204,7 +204,7 @@ def main(argv=None):
                   file=sys.stderr, flush=True)
             # the table so far, after every policy: a run cut short (a device call's timeout) keeps what it played;
             # the last one is the whole table, printed
-            report(out, ordered(results), a, n, (h, w), env, quiet=name != list(policies)[-1])
+            report(out, ordered(results), a, n, (h, w), env, quiet=i < len(policies))
     finally:
         if perception is not None:
             perception.close()
