@@ -8,6 +8,10 @@ NOT a library module: the scripts import it from this folder. Every script takes
                       runs/experiments-quick/<exp> with --quick)
     --seeds N         seeds per variant (default 3; 1 with --quick)
     --only LABEL ...  run only these variants
+    --resume          continue the runs in --out: each that holds a checkpoint goes on from it (`python -m
+                      mjx_declutter.train --resume`, with the same flags and a larger --epochs or a new
+                      --max-minutes), one that reached its --epochs is only read back, one that holds none starts.
+                      Without it, a run already in --out is an error and nothing is overwritten
     --jobs N          trainings at once (default 1: one after another, in this process). N > 1 runs each variant x
                       seed as a `python -m mjx_declutter.train` subprocess, up to N sharing the device (a small MJX
                       batch leaves a GPU idle much of the time), each with XLA_PYTHON_CLIENT_MEM_FRACTION
@@ -56,6 +60,7 @@ class Args:
     extra: list
     prog: str
     jobs: int
+    resume: bool = False
 
 
 def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool = True) -> Args:
@@ -75,7 +80,9 @@ def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool 
     if training:
         p.add_argument("--seeds", type=int, default=None, help="seeds per variant (default 3, quick 1)")
         p.add_argument("--jobs", type=int, default=1, help="trainings at once, as subprocesses (default 1: in-process)")
-    p.set_defaults(seeds=None, jobs=1)
+        p.add_argument("--resume", action="store_true", help="continue the runs already in --out from their "
+                                                             "checkpoints (a larger --epochs or a new --max-minutes)")
+    p.set_defaults(seeds=None, jobs=1, resume=False)
     a = p.parse_args(argv)
     seeds = a.seeds if a.seeds is not None else (1 if a.quick else 3)
     if seeds < 1:
@@ -84,7 +91,7 @@ def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool 
         cli.fail(prog, f"--jobs must be >= 1, got {a.jobs}")
     out = a.out or (os.path.join("runs", "experiments-quick", name) if a.quick else os.path.join("docs", "results",
                                                                                                   name))
-    return Args(a.quick, out, seeds, tuple(a.only), extra, prog, a.jobs)
+    return Args(a.quick, out, seeds, tuple(a.only), extra, prog, a.jobs, a.resume)
 
 
 def card() -> dict:
@@ -106,26 +113,44 @@ class Trained(NamedTuple):
 
 def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> Trained:
     """Train each variant x seed. With --jobs 1 a failure ends the program at once, with more the other runs
-    finish first."""
+    finish first. Every run's rows are read back from its metrics.jsonl, so a resumed run's include the epochs
+    of the earlier invocations."""
     from mjx_declutter import train
     size = QUICK if args.quick else FULL
-    runs = []  # (label, seed, logdir, argv)
+    runs, done = [], []  # (label, seed, logdir, argv) to train; (label, seed, logdir) already at their --epochs
     for label, flags in variants.items():
         if args.only and label not in args.only:
             continue
         for seed in range(args.seeds):
             logdir = os.path.join(args.out, "runs", f"{label}-seed{seed}")
             argv = [*size, *base, *flags, "--seed", str(seed), "--logdir", logdir, "--no-progress", *args.extra]
-            runs.append((label, seed, logdir, argv))
+            latest = train.latest_epoch(logdir)
+            if latest is not None and not args.resume:
+                cli.fail(args.prog, f"{logdir} already holds a run; pass --resume to continue it, remove it or "
+                                    "pass another --out")
+            if latest is not None and latest >= cli.given(train.parser(), argv)["epochs"]:
+                done.append((label, seed, logdir))
+            else:
+                runs.append((label, seed, logdir, argv + ["--resume"] * (latest is not None)))
+    if args.jobs > 1:
+        trained = _train_jobs(args, runs)
+        return trained._replace(rows=_logged(done) + trained.rows)
+    for label, seed, logdir, argv in runs:
+        print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
+              file=sys.stderr, flush=True)
+        train.command(argv)
+    return Trained(_logged(done + [r[:3] for r in runs]), [])
+
+
+def _logged(runs: Sequence[tuple]) -> list[dict]:
+    """The epoch records in each (label, seed, logdir, ...)'s metrics.jsonl, tagged with its variant and seed."""
     rows = []
-    for label, seed, logdir, argv in runs:  # with --jobs 1 each run is checked as it starts, else all before any
-        if train.latest_epoch(logdir) is not None:
-            cli.fail(args.prog, f"{logdir} already holds a run; remove it or pass another --out")
-        if args.jobs == 1:
-            print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
-                  file=sys.stderr, flush=True)
-            rows += [{"variant": label, "seed": seed, **rec} for rec in train.command(argv)]
-    return Trained(rows, []) if args.jobs == 1 else _train_jobs(args, runs)
+    for label, seed, logdir, *_ in runs:
+        metrics = os.path.join(logdir, "metrics.jsonl")
+        if os.path.exists(metrics):
+            with open(metrics) as f:
+                rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
+    return rows
 
 
 def _train_jobs(args: Args, runs: list[tuple]) -> Trained:
@@ -151,7 +176,7 @@ def _train_jobs(args: Args, runs: list[tuple]) -> Trained:
             os.makedirs(logdir, exist_ok=True)
             print(f"{args.prog}: {label} seed {seed}: started, log {log_path}: python -m mjx_declutter.train "
                   f"{' '.join(argv)}", file=sys.stderr, flush=True)
-            with open(log_path, "w") as log:
+            with open(log_path, "a") as log:  # a resumed or restarted run's log goes on after the earlier one
                 child = subprocess.Popen([sys.executable, "-m", "mjx_declutter.train", *argv],
                                          stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
             live.add(child)
@@ -174,24 +199,22 @@ def _train_jobs(args: Args, runs: list[tuple]) -> Trained:
             codes = list(pool.map(one, runs))  # in the runs' order, so the rows come as with --jobs 1
     finally:
         signal.signal(signal.SIGTERM, previous)
-    rows, failed = [], []
-    for (label, seed, logdir, _), code in zip(runs, codes):
+    read, failed = [], []
+    for run, code in zip(runs, codes):
         if code is None:
             continue
         if code != 0:
+            label, seed, logdir, _ = run
             failed.append(f"{label} seed {seed} (exit status {code}, {os.path.join(logdir, 'train.log')})")
             if not stopped.is_set():
                 continue
-        metrics = os.path.join(logdir, "metrics.jsonl")
-        if os.path.exists(metrics):
-            with open(metrics) as f:
-                rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
+        read.append(run)
+    rows = _logged(read)
     if not stopped.is_set():
         return Trained(rows, failed)
     ended = sum(code is not None for code in codes)
     return Trained(rows, [], f"stopped by SIGTERM: {ended} run(s) ended or stopped, {len(runs) - ended} never "
-                             "started; a stopped run resumes with `python -m mjx_declutter.train --resume` and "
-                             "its flags")
+                             "started; the same command with --resume continues them")
 
 
 def write_csv(path: str, rows: list[dict]) -> None:

@@ -14,6 +14,8 @@ import jax
 import numpy as np
 import pytest
 
+from mjx_declutter import train
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "experiments"))
 
@@ -44,6 +46,17 @@ def test_exp1_quick_writes_csv_png_card(tmp_path):
     assert s["cum_mean"][1] == pytest.approx(s["mean"][0] + s["mean"][1])  # cumulative is the running sum
     assert s["mean"] == pytest.approx([r["perception/return"] for r in rows])
     assert os.path.isdir(os.path.join(out, "runs", "exp6-seed0", "checkpoints"))
+    argv = ["--quick", "--only", "exp6", "--out", out]
+    with pytest.raises(SystemExit) as e:  # the run is there: nothing is overwritten without --resume
+        common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
+                     argv=argv + ["--", "--epochs", "3"])
+    assert e.value.code == 2 and _rows(os.path.join(out, "exp1_rewards.csv")) == csv_rows
+    resumed = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"],
+                           exp1_rewards.VARIANTS, argv=argv + ["--resume", "--", "--epochs", "3"])
+    assert [r["epoch"] for r in resumed] == [1, 2, 3] and resumed[:2] == rows  # the earlier epochs read back
+    again = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"],  # at --epochs: read only
+                         exp1_rewards.VARIANTS, argv=argv + ["--resume", "--", "--epochs", "3"])
+    assert again == resumed
 
 
 def _cached_children(monkeypatch):
@@ -103,19 +116,33 @@ def _procs_naming(text):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
-def test_jobs_sigterm_stops_every_child_and_keeps_their_epochs(tmp_path, monkeypatch):
+def test_jobs_sigterm_stops_every_child_and_resume_continues_them(tmp_path, monkeypatch):
     """A SIGTERM to a --jobs parent (as `timeout` sends) stops its running children, starts no more, and still
-    writes the CSV of the epochs they logged."""
+    writes the CSV of the epochs they logged. The same command with --resume then continues each stopped run from
+    its checkpoint, its train.log appended, and the CSV holds every epoch of both invocations once."""
     _cached_children(monkeypatch)
     out = str(tmp_path / "exp1")
-    parent = subprocess.Popen([sys.executable, os.path.join(ROOT, "experiments", "exp1_rewards.py"), "--quick",
-                               "--only", "exp5", "exp6", "--seeds", "2", "--jobs", "2", "--out", out, "--",
-                               "--epochs", "1000"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    script = [sys.executable, os.path.join(ROOT, "experiments", "exp1_rewards.py"), "--quick", "--seeds", "2",
+              "--jobs", "2", "--out", out]
+    parent = subprocess.Popen(script + ["--only", "exp5", "exp6", "--", "--epochs", "1000"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        _sigterm_after_an_epoch(parent, out)
+        started = _sigterm_after_a_checkpoint(parent, out)
     finally:  # a failure must not leave trainings behind
         for pid in _procs_naming(out):
             os.kill(pid, signal.SIGKILL)
+    before = {d: _epochs_logged(d) for d in started}
+    logs = {d: open(os.path.join(d, "train.log")).read() for d in started}
+    target = max(e[-1] for e in before.values()) + 1
+    done = subprocess.run(script + ["--only", "exp5", "--resume", "--", "--epochs", str(target)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    rows = _rows(os.path.join(out, "exp1_rewards.csv"))
+    for seed, d in enumerate(started):
+        assert _epochs_logged(d) == list(range(1, target + 1)), (d, before[d])
+        assert [int(r["epoch"]) for r in rows if int(r["seed"]) == seed] == list(range(1, target + 1))
+        log = open(os.path.join(d, "train.log")).read()
+        assert log.startswith(logs[d]) and log.count("compiling the training epoch") == 2  # the first part kept
 
 
 def _epochs_logged(logdir):
@@ -126,17 +153,19 @@ def _epochs_logged(logdir):
         return []
 
 
-def _sigterm_after_an_epoch(parent, out):
-    started = [os.path.join(out, "runs", f"exp5-seed{seed}") for seed in (0, 1)]  # the first two of four runs
+def _sigterm_after_a_checkpoint(parent, out):
+    """SIGTERM once the first two of four runs each hold a checkpoint; checks what the stop left, and returns their
+    logdirs."""
+    started = [os.path.join(out, "runs", f"exp5-seed{seed}") for seed in (0, 1)]
     deadline = time.monotonic() + 600
-    while not all(_epochs_logged(d) for d in started):
+    while not all(train.latest_epoch(d) for d in started):
         assert parent.poll() is None and time.monotonic() < deadline, parent.stderr.read() if parent.poll() else ""
         time.sleep(0.2)
     parent.send_signal(signal.SIGTERM)
     err = parent.communicate(timeout=120)[1]
     assert parent.returncode == 128 + signal.SIGTERM, err
-    assert err.splitlines()[-1].startswith(
-        "experiments/exp1_rewards.py: stopped by SIGTERM: 2 run(s) ended or stopped, 2 never started"), err
+    assert err.splitlines()[-1] == ("experiments/exp1_rewards.py: stopped by SIGTERM: 2 run(s) ended or stopped, 2 "
+                                    "never started; the same command with --resume continues them"), err
     while _procs_naming(out):  # no training is left running on its own
         assert time.monotonic() < deadline, f"children survive: {_procs_naming(out)}"
         time.sleep(0.2)
@@ -146,6 +175,7 @@ def _sigterm_after_an_epoch(parent, out):
         assert mine == _epochs_logged(logdir) and mine[0] == 1 and mine[-1] < 1000, (seed, mine)
     assert {r["variant"] for r in rows} == {"exp5"}
     assert not any(os.path.exists(os.path.join(out, "runs", f"exp6-seed{seed}")) for seed in (0, 1))
+    return started
 
 
 def test_exp6_quick_counts(tmp_path):
@@ -163,7 +193,6 @@ def test_exp6_quick_counts(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """Two toy epochs of a declutter run, trained with Table 7.2's goal sides; logdir/policy keeps both."""
-    from mjx_declutter import train
     logdir = str(tmp_path_factory.mktemp("tiny") / "run")
     train.command(["--episode-length", "4", "--num-envs", "2", "--n-cycles", "1", "--n-batches", "1", "--layers", "1",
                    "--hidden", "16", "--batch-size", "8", "--buffer-size", "64", "--epochs", "2", "--no-progress",

@@ -5,7 +5,9 @@
 # ten runs at once each got 640-930 env steps/s and 1-2 epochs in 4 minutes, against 9,000 for one run nearly
 # alone, so keep JOBS x len(EXPS) small. SIZE overrides the epoch's size, HEDB the HED's images per call (one
 # 1080x2060 image's first VGG layer holds 285 MB in bfloat16). LIMIT's SIGTERM stops every training
-# and still writes the CSV and PNG of the epochs logged. Needs the HED weights staged (bench/GPU_PLAN.md).
+# and still writes the CSV and PNG of the epochs logged. RESUME=1 continues the runs an earlier call left in
+# $HOME/x on the same warm machine (the scripts' --resume), each for MINUTES more. Needs the HED weights staged
+# (bench/GPU_PLAN.md).
 #   EXPS="exp1_rewards exp4_noise" JOBS=2 MINUTES=1 bash bench/gpu/experiments_gpu.sh
 . bench/gpu/_env.sh
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM:-0.05}
@@ -14,7 +16,7 @@ FLAGS="${SIZE:---num-envs 128 --n-cycles 10} --epochs 100 --keep-checkpoints 1 -
 for e in $EXPS; do
   case $e in
     exp6*) timeout ${LIMIT:-300} python experiments/$e.py --out $HOME/x/$e > $R/$e.log 2>&1 & ;;
-    *) timeout ${LIMIT:-300} python experiments/$e.py --seeds 1 --jobs ${JOBS:-2} --out $HOME/x/$e -- $FLAGS > $R/$e.log 2>&1 & ;;
+    *) timeout ${LIMIT:-300} python experiments/$e.py --seeds 1 --jobs ${JOBS:-2} --out $HOME/x/$e ${RESUME:+--resume} -- $FLAGS > $R/$e.log 2>&1 & ;;
   esac
 done
 wait
