@@ -134,12 +134,16 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
                 runs.append((label, seed, logdir, argv + ["--resume"] * (latest is not None)))
     if args.jobs > 1:
         trained = _train_jobs(args, runs)
-        return trained._replace(rows=_logged(done) + trained.rows)
-    for label, seed, logdir, argv in runs:
-        print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
-              file=sys.stderr, flush=True)
-        train.command(argv)
-    return Trained(_logged(done + [r[:3] for r in runs]), [])
+    else:
+        for label, seed, logdir, argv in runs:
+            print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
+                  file=sys.stderr, flush=True)
+            train.command(argv)
+        trained = Trained(_logged(runs), [])
+    # the rows in the variants' order, whichever of the runs were already done (a stable sort keeps the epochs')
+    rank = {key: i for i, key in enumerate((label, seed) for label in variants for seed in range(args.seeds))}
+    rows = sorted(_logged(done) + trained.rows, key=lambda r: rank[r["variant"], r["seed"]])
+    return trained._replace(rows=rows)
 
 
 def _logged(runs: Sequence[tuple]) -> list[dict]:
