@@ -36,7 +36,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Iterable, NamedTuple, Sequence
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
@@ -140,10 +140,14 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
                   file=sys.stderr, flush=True)
             train.command(argv)
         trained = Trained(_logged(runs), [])
-    # the rows in the variants' order, whichever of the runs were already done (a stable sort keeps the epochs')
-    rank = {key: i for i, key in enumerate((label, seed) for label in variants for seed in range(args.seeds))}
-    rows = sorted(_logged(done) + trained.rows, key=lambda r: rank[r["variant"], r["seed"]])
-    return trained._replace(rows=rows)
+    return trained._replace(rows=in_order(_logged(done) + trained.rows, variants, args.seeds))
+
+
+def in_order(rows: list[dict], variants: Iterable[str], seeds: int) -> list[dict]:
+    """``rows`` in the variants' order, then the seeds', whichever of the runs were already done; the sort is
+    stable, so each run's epochs keep theirs."""
+    rank = {key: i for i, key in enumerate((label, seed) for label in variants for seed in range(seeds))}
+    return sorted(rows, key=lambda r: rank[r["variant"], r["seed"]])
 
 
 def _logged(runs: Sequence[tuple]) -> list[dict]:

@@ -357,6 +357,19 @@ def test_baselines_play_the_same_episodes_without_ray_counts():
         perception.close()
 
 
+def test_a_resumed_grids_rows_keep_the_variants_order():
+    """train_variants reads the runs already at their --epochs before those trained now; the rows still come in the
+    variants' order, then the seeds', with each run's epochs in theirs."""
+    def run(label, seed, epochs):
+        return [{"variant": label, "seed": seed, "epoch": e} for e in epochs]
+    done = run("exp6", 0, [1, 2, 3]) + run("exp2", 1, [1, 2, 3])
+    trained = run("exp2", 0, [1, 2, 3]) + run("exp1", 1, [2, 3]) + run("exp1", 0, [3])
+    rows = common.in_order(done + trained, exp1_rewards.VARIANTS, seeds=2)
+    assert [(r["variant"], r["seed"], r["epoch"]) for r in rows] == [
+        ("exp1", 0, 3), ("exp1", 1, 2), ("exp1", 1, 3), ("exp2", 0, 1), ("exp2", 0, 2), ("exp2", 0, 3),
+        ("exp2", 1, 1), ("exp2", 1, 2), ("exp2", 1, 3), ("exp6", 0, 1), ("exp6", 0, 2), ("exp6", 0, 3)]
+
+
 def test_bootstrap_ci():
     mean, lo, hi = objects_revealed.bootstrap_ci([0, 1, 2, 3, 4, 5, 6, 7, 8, 9])
     assert mean == 4.5 and 2.5 < lo < 4.5 < hi < 6.5
