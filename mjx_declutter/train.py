@@ -143,10 +143,26 @@ def _manager(logdir: str, keep: Optional[int], read_only: bool = False, sub: str
     leaves no step behind; cleanup_tmp_directories removes such leftovers. Old steps are renamed into TRASH
     rather than deleted file by file, so a kill during the deletion never leaves a half-deleted step either."""
     import orbax.checkpoint as ocp
-    writable = {} if read_only else {"cleanup_tmp_directories": True, "todelete_subdir": TRASH}
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=not read_only, read_only=read_only,
-                                           enable_async_checkpointing=False, **writable)
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(logdir, sub)), options=options)
+    if read_only:  # the options orbax would otherwise reset, a warning each
+        mode = {"read_only": True, "max_to_keep": None, "save_interval_steps": 0, "create": False}
+    else:
+        mode = {"max_to_keep": keep, "cleanup_tmp_directories": True, "todelete_subdir": TRASH}
+    options = ocp.CheckpointManagerOptions(enable_async_checkpointing=False, **mode)
+    with _quiet_absl("Given directory is read only"):
+        return ocp.CheckpointManager(os.path.abspath(os.path.join(logdir, sub)), options=options)
+
+
+@contextlib.contextmanager
+def _quiet_absl(prefix: str):
+    """Drop absl log records that start with ``prefix`` (orbax warns on every read-only manager it opens)."""
+    import logging
+    logger = logging.getLogger("absl")
+    drop = lambda record: not str(record.msg).startswith(prefix)  # noqa: E731
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
 
 
 def _empty_trash(logdir: str) -> None:
