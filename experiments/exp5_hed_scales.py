@@ -7,7 +7,9 @@ the contour counts, the reward signal they give and what each scale costs per ep
 
 Writes exp5_hed_scales.csv (every epoch), exp5_hed_scales.png (reward), exp5_scales.csv and exp5_scales.png
 (per scale: epochs reached, mean contours at start/end, reward, seconds of render/HED/count per epoch, loop's
-time share).
+time share). The scales reach different epochs in the same time, so exp5_scales.csv also gives each scale's
+return over the epochs that every scale reached (`return_common`, plotted), and its costs leave out epoch 1,
+whose epoch end includes compiling HED at that scale, wherever the scale has a later epoch.
 
 ``--static`` trains nothing. It plays one episode of the scripted sweep on held-out `multi` scenes, then measures
 the same start and end states at every scale. So the scales differ only in what HED sees, and the
@@ -30,17 +32,28 @@ def variants(sizes):
     return {f"{h}x{w}": ["--render-height", str(h), "--render-width", str(w)] for h, w in sizes}
 
 
+COSTS = ("perception/render_s", "perception/hed_s", "perception/count_s", "epoch_end_share")
+
+
 def per_scale(args, rows):
-    """One row per scale: means over seeds and epochs of COLUMNS."""
+    """One row per scale: means over seeds and epochs of COLUMNS (of COSTS, over epochs 2 on where the scale has
+    them), and the mean return over the epochs that every scale reached."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    labels = list(dict.fromkeys(r["variant"] for r in rows))
+    reached = {label: {int(r["epoch"]) for r in rows if r["variant"] == label} for label in labels}
+    common_epochs = set.intersection(*reached.values())
     table = []
-    for label in dict.fromkeys(r["variant"] for r in rows):
+    for label in labels:
         rs = [r for r in rows if r["variant"] == label]
-        table.append({"scale": label, "epochs": len({int(r["epoch"]) for r in rs}),
-                      **{c: float(np.mean([r.get(c, np.nan) for r in rs])) for c in COLUMNS}})
+        warm = [r for r in rs if int(r["epoch"]) > 1] or rs
+        mean = lambda c, rs: float(np.mean([r.get(c, np.nan) for r in rs]))  # noqa: E731
+        table.append({"scale": label, "epochs": len(reached[label]), "common_epochs": len(common_epochs),
+                      "return_common": mean("perception/return", [r for r in rs if int(r["epoch"]) in common_epochs]),
+                      "cost_from_epoch": int(min(r["epoch"] for r in warm)),
+                      **{c: mean(c, warm if c in COSTS else rs) for c in COLUMNS}})
     common.write_csv(os.path.join(args.out, "exp5_scales.csv"), table)
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
     x = np.arange(len(table))
@@ -49,13 +62,14 @@ def per_scale(args, rows):
     axes[0].bar(x + 0.2, [t["perception/contours"] for t in table], 0.4, label="end")
     axes[0].set(title="contour count", xticks=x, xticklabels=names)
     axes[0].legend()
-    axes[1].bar(x, [t["perception/return"] for t in table])
-    for i, t in enumerate(table):  # the scales reach different epochs in the same time, so say how many
-        axes[1].annotate(f"{t['epochs']} ep.", (i, t["perception/return"]), ha="center", va="bottom", fontsize=8)
-    axes[1].set(title="mean return of measured episodes", xticks=x, xticklabels=names)
+    axes[1].bar(x, [t["return_common"] for t in table])
+    for i, t in enumerate(table):  # what each scale reached, of which the bars use the common epochs
+        axes[1].annotate(f"{t['epochs']} ep.", (i, t["return_common"]), ha="center", va="bottom", fontsize=8)
+    axes[1].set(title=f"mean return, the {len(common_epochs)} epoch(s) every scale reached", xticks=x,
+                xticklabels=names)
     axes[2].bar(x - 0.2, [t["perception/render_s"] for t in table], 0.4, label="render s")
     axes[2].bar(x + 0.2, [t["perception/hed_s"] for t in table], 0.4, label="HED s")
-    axes[2].set(title="perception seconds per epoch", xticks=x, xticklabels=names)
+    axes[2].set(title="perception seconds per epoch (from epoch 2)", xticks=x, xticklabels=names)
     axes[2].legend()
     for ax in axes:
         ax.tick_params(axis="x", rotation=30)

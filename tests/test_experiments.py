@@ -472,16 +472,20 @@ def test_scripts_that_train_nothing_refuse_train_flags(argv, message):
 
 
 def test_exp5_per_scale_says_how_many_epochs_each_scale_reached(tmp_path):
-    """The scales reach different epochs in the same time, so each row of exp5_scales.csv carries its count and
-    averages only its own epochs."""
+    """The scales reach different epochs in the same time, so each row of exp5_scales.csv carries its count,
+    averages its own epochs, and compares the return over the epochs every scale reached. Its costs leave out
+    epoch 1 (the HED compile) where it has later epochs."""
     import exp5_hed_scales
     base = {c: 0.0 for c in exp5_hed_scales.COLUMNS}
-    rows = [{**base, "variant": "60x80", "seed": 0, "epoch": e, "perception/return": r}
-            for e, r in ((1, 2.0), (2, 4.0), (3, 9.0))]
-    rows.append({**base, "variant": "72x96", "seed": 0, "epoch": 1, "perception/return": 5.0})
+    rows = [{**base, "variant": "60x80", "seed": 0, "epoch": e, "perception/return": r, "perception/hed_s": h}
+            for e, r, h in ((1, 2.0, 10.0), (2, 4.0, 1.0), (3, 9.0, 3.0))]
+    rows.append({**base, "variant": "72x96", "seed": 0, "epoch": 1, "perception/return": 5.0, "perception/hed_s": 7.0})
     exp5_hed_scales.per_scale(common.Args(False, str(tmp_path), 1, (), [], "exp5", 1), rows)
     with open(tmp_path / "exp5_scales.csv") as f:
         table = {r["scale"]: r for r in csv.DictReader(f)}
     assert {s: int(t["epochs"]) for s, t in table.items()} == {"60x80": 3, "72x96": 1}
-    assert float(table["60x80"]["perception/return"]) == pytest.approx(5.0)
+    assert float(table["60x80"]["perception/return"]) == pytest.approx(5.0)  # (2 + 4 + 9) / 3
+    assert {s: float(t["return_common"]) for s, t in table.items()} == {"60x80": 2.0, "72x96": 5.0}  # epoch 1
+    assert {s: float(t["perception/hed_s"]) for s, t in table.items()} == {"60x80": 2.0, "72x96": 7.0}
+    assert {s: int(t["cost_from_epoch"]) for s, t in table.items()} == {"60x80": 2, "72x96": 1}
     assert (tmp_path / "exp5_scales.png").stat().st_size > 0
