@@ -67,27 +67,6 @@ def _cached_children(monkeypatch):
         monkeypatch.setenv(name.upper(), str(getattr(jax.config, name)))
 
 
-@pytest.mark.slow
-def test_exp1_quick_jobs_trains_in_subprocesses(tmp_path, monkeypatch, capsys):
-    _cached_children(monkeypatch)
-    out = str(tmp_path / "exp1")
-    rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
-                        argv=["--quick", "--only", "exp5", "exp6", "--jobs", "2", "--out", out])
-    csv_rows = _rows(os.path.join(out, "exp1_rewards.csv"))
-    assert "perception/return" in csv_rows[0] and list(rows[0])[:3] == ["variant", "seed", "epoch"]
-    with open(os.path.join(out, "card.json")) as f:
-        summary = json.load(f)["summary"]
-    for label in ("exp5", "exp6"):
-        mine = [r for r in csv_rows if r["variant"] == label]
-        assert [int(r["epoch"]) for r in mine] == [1, 2], label
-        assert summary[label]["mean"] == pytest.approx([float(r["perception/return"]) for r in mine])
-        assert os.path.getsize(os.path.join(out, "runs", f"{label}-seed0", "train.log")) > 0
-    err = capsys.readouterr().err
-    for label in ("exp5", "exp6"):  # a line as each run starts and ends
-        assert f"{label} seed 0: started" in err and f"{label} seed 0: ended after" in err
-    assert err.count("exit status 0") == 2
-
-
 def test_jobs_failed_runs_end_in_one_line(tmp_path, capsys):
     out = str(tmp_path / "exp1")
     with pytest.raises(SystemExit) as e:  # a flag train rejects: every child exits 2 before it builds anything
@@ -119,7 +98,8 @@ def _procs_naming(text):
 def test_jobs_sigterm_stops_every_child_and_resume_continues_them(tmp_path, monkeypatch):
     """A SIGTERM to a --jobs parent (as `timeout` sends) stops its running children, starts no more, and still
     writes the CSV of the epochs they logged. The same command with --resume then continues each stopped run from
-    its checkpoint, its train.log appended, and the CSV holds every epoch of both invocations once."""
+    its checkpoint in a subprocess of its own, its train.log appended, and the CSV and summary hold every epoch of
+    both invocations once."""
     _cached_children(monkeypatch)
     out = str(tmp_path / "exp1")
     script = [sys.executable, os.path.join(ROOT, "experiments", "exp1_rewards.py"), "--quick", "--seeds", "2",
@@ -138,11 +118,18 @@ def test_jobs_sigterm_stops_every_child_and_resume_continues_them(tmp_path, monk
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     rows = _rows(os.path.join(out, "exp1_rewards.csv"))
+    assert "perception/return" in rows[0] and list(rows[0])[:3] == ["variant", "seed", "epoch"]
     for seed, d in enumerate(started):
         assert _epochs_logged(d) == list(range(1, target + 1)), (d, before[d])
         assert [int(r["epoch"]) for r in rows if int(r["seed"]) == seed] == list(range(1, target + 1))
         log = open(os.path.join(d, "train.log")).read()
         assert log.startswith(logs[d]) and log.count("compiling the training epoch") == 2  # the first part kept
+        assert f"exp5 seed {seed}: started" in done.stderr and f"exp5 seed {seed}: ended after" in done.stderr
+    assert done.stderr.count("exit status 0") == 2
+    with open(os.path.join(out, "card.json")) as f:  # the summary is the mean over the seeds of the CSV
+        mean = json.load(f)["summary"]["exp5"]["mean"]
+    by_seed = [[float(r["perception/return"]) for r in rows if int(r["seed"]) == seed] for seed in (0, 1)]
+    assert mean == pytest.approx(np.mean(by_seed, axis=0))
 
 
 def _epochs_logged(logdir):
