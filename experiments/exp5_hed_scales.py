@@ -45,11 +45,14 @@ def per_scale(args, rows):
     labels = list(dict.fromkeys(r["variant"] for r in rows))
     reached = {label: {int(r["epoch"]) for r in rows if r["variant"] == label} for label in labels}
     common_epochs = set.intersection(*reached.values())
+
+    def mean(c, rs):
+        return float(np.mean([r.get(c, np.nan) for r in rs]))
+
     table = []
     for label in labels:
         rs = [r for r in rows if r["variant"] == label]
         warm = [r for r in rs if int(r["epoch"]) > 1] or rs
-        mean = lambda c, rs: float(np.mean([r.get(c, np.nan) for r in rs]))  # noqa: E731
         table.append({"scale": label, "epochs": len(reached[label]), "common_epochs": len(common_epochs),
                       "return_common": mean("perception/return", [r for r in rs if int(r["epoch"]) in common_epochs]),
                       "cost_from_epoch": int(min(r["epoch"] for r in warm)),
