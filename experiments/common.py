@@ -116,7 +116,7 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
     finish first. Every run's rows are read back from its metrics.jsonl, so a resumed run's include the epochs
     of the earlier invocations."""
     from mjx_declutter import train
-    size, given = QUICK if args.quick else FULL, train.parser()
+    size, train_parser = QUICK if args.quick else FULL, train.parser()  # parsed once per run for its --epochs
     runs, done = [], []  # (label, seed, logdir, argv) to train; (label, seed, logdir) already at their --epochs
     for label, flags in variants.items():
         if args.only and label not in args.only:
@@ -128,7 +128,7 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
             if latest is not None and not args.resume:
                 cli.fail(args.prog, f"{logdir} already holds a run; pass --resume to continue it, remove it or "
                                     "pass another --out")
-            if latest is not None and latest >= cli.given(given, argv)["epochs"]:
+            if latest is not None and latest >= cli.given(train_parser, argv)["epochs"]:
                 done.append((label, seed, logdir))
             else:
                 runs.append((label, seed, logdir, argv + ["--resume"] * (latest is not None)))
