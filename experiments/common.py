@@ -11,7 +11,11 @@ NOT a library module: the scripts import it from this folder. Every script takes
     --resume          continue the runs in --out: each that holds a checkpoint goes on from it (`python -m
                       mjx_declutter.train --resume`, with the same flags and a larger --epochs or a new
                       --max-minutes), one that reached its --epochs is only read back, one that holds none starts.
-                      Without it, a run already in --out is an error and nothing is overwritten
+                      A run held only as its metrics.jsonl (logs brought back from another machine, checkpoints
+                      removed) is read back if it reached --epochs, and is an error otherwise: nothing continues
+                      it. Without --resume, a run already in --out is an error and nothing is overwritten
+    --redraw          train nothing: write the CSV, PNG and card.json again from the metrics.jsonl of the runs in
+                      --out, checkpoints or not; card.json keeps the device of the card.json already there
     --jobs N          trainings at once (default 1: one after another, in this process). N > 1 runs each variant x
                       seed as a `python -m mjx_declutter.train` subprocess, up to N sharing the device (a small MJX
                       batch leaves a GPU idle much of the time), each with XLA_PYTHON_CLIENT_MEM_FRACTION
@@ -61,6 +65,7 @@ class Args:
     prog: str
     jobs: int
     resume: bool = False
+    redraw: bool = False
 
 
 def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool = True) -> Args:
@@ -82,7 +87,9 @@ def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool 
         p.add_argument("--jobs", type=int, default=1, help="trainings at once, as subprocesses (default 1: in-process)")
         p.add_argument("--resume", action="store_true", help="continue the runs already in --out from their "
                                                              "checkpoints (a larger --epochs or a new --max-minutes)")
-    p.set_defaults(seeds=None, jobs=1, resume=False)
+        p.add_argument("--redraw", action="store_true", help="train nothing: write the CSV, PNG and card.json again "
+                                                             "from the logs of the runs in --out")
+    p.set_defaults(seeds=None, jobs=1, resume=False, redraw=False)
     a = p.parse_args(argv)
     seeds = a.seeds if a.seeds is not None else (1 if a.quick else 3)
     if seeds < 1:
@@ -91,7 +98,9 @@ def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool 
         cli.fail(prog, f"--jobs must be >= 1, got {a.jobs}")
     out = a.out or (os.path.join("runs", "experiments-quick", name) if a.quick else os.path.join("docs", "results",
                                                                                                   name))
-    return Args(a.quick, out, seeds, tuple(a.only), extra, prog, a.jobs, a.resume)
+    if a.redraw and (a.resume or extra):
+        cli.fail(prog, "--redraw trains nothing: it takes no --resume and no train flags after --")
+    return Args(a.quick, out, seeds, tuple(a.only), extra, prog, a.jobs, a.resume, a.redraw)
 
 
 def card() -> dict:
@@ -125,11 +134,16 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
             logdir = os.path.join(args.out, "runs", f"{label}-seed{seed}")
             argv = [*size, *base, *flags, "--seed", str(seed), "--logdir", logdir, "--no-progress", *args.extra]
             latest = train.latest_epoch(logdir)
-            if latest is not None and not args.resume:
+            logged = train.logged_epoch(logdir) if latest is None else 0  # > 1: a run held only as its logs
+            if (latest is not None or logged > 1) and not args.resume:
                 cli.fail(args.prog, f"{logdir} already holds a run; pass --resume to continue it, remove it or "
                                     "pass another --out")
-            if latest is not None and latest >= cli.given(train_parser, argv)["epochs"]:
+            epochs = cli.given(train_parser, argv)["epochs"]
+            if args.resume and (latest or logged) >= epochs:
                 done.append((label, seed, logdir))
+            elif logged > 1:
+                cli.fail(args.prog, f"{logdir} holds the logs of {logged} epochs but no checkpoint to continue "
+                                    f"from: pass --epochs {logged} to read them back, or move them away")
             else:
                 runs.append((label, seed, logdir, argv + ["--resume"] * (latest is not None)))
     if args.jobs > 1:
@@ -158,6 +172,16 @@ def _logged(runs: Sequence[tuple]) -> list[dict]:
         if os.path.exists(metrics):
             with open(metrics) as f:
                 rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
+    return rows
+
+
+def redraw(args: Args, variants: Iterable[str]) -> list[dict]:
+    """The rows of every variant x seed in args.out/runs that logged an epoch; a one-line exit if none did."""
+    runs = [(label, seed, os.path.join(args.out, "runs", f"{label}-seed{seed}")) for label in variants
+            if not args.only or label in args.only for seed in range(args.seeds)]
+    rows = _logged(runs)
+    if not rows:
+        cli.fail(args.prog, f"--redraw: no run in {args.out}/runs has a metrics.jsonl")
     return rows
 
 
@@ -280,9 +304,18 @@ def finish(args: Args, name: str, title: str, rows: list[dict], extra_plot: Call
     plot_rewards(os.path.join(args.out, f"{name}.png"), summary, title)
     if extra_plot is not None:
         extra_plot(rows)
-    with open(os.path.join(args.out, "card.json"), "w") as f:
-        json.dump({**card(), "quick": args.quick, "seeds": args.seeds, "extra_flags": args.extra,
-                   "summary": summary}, f, indent=1)
+    path = os.path.join(args.out, "card.json")
+    if args.redraw:  # the runs' device is the earlier card's, not this machine's
+        earlier = {}
+        if os.path.exists(path):
+            with open(path) as f:
+                earlier = json.load(f)
+        fields = {k: earlier.get(k, "not recorded") for k in (*card(), "extra_flags")}
+        fields["redrawn"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    else:
+        fields = {**card(), "extra_flags": args.extra}
+    with open(path, "w") as f:
+        json.dump({**fields, "quick": args.quick, "seeds": args.seeds, "summary": summary}, f, indent=1)
     print(f"{args.prog}: wrote {args.out}/{name}.csv, {name}.png, card.json", file=sys.stderr)
 
 
@@ -290,6 +323,10 @@ def sweep(name: str, doc: str, title: str, base: Sequence[str], variants: dict[s
           argv=None, extra_plot: Callable | None = None) -> list[dict]:
     """The whole script for a one-flag comparison."""
     args = parse(name, doc, list(variants), argv)
+    if args.redraw:
+        rows = redraw(args, variants)
+        finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
+        return rows
     rows, failed, stopped = train_variants(args, base, variants)
     if rows or not failed:  # what the runs measured is written even when others failed or a SIGTERM stopped them
         finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))

@@ -229,6 +229,20 @@ def export_policy(logdir: str, epoch: int, abstract, out: str) -> str:
     return os.path.join(out, POLICY, str(epoch))
 
 
+def logged_epoch(logdir: str) -> int:
+    """The epoch of the last whole record in logdir's metrics.jsonl; 0 where it holds none."""
+    last = 0
+    path = os.path.join(logdir, "metrics.jsonl")
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    last = json.loads(line)["epoch"]
+                except (ValueError, KeyError):  # a torn last line
+                    break
+    return last
+
+
 def latest_epoch(logdir: str, sub: str = "checkpoints") -> Optional[int]:
     """The epoch of the newest checkpoint in logdir/``sub``, or None."""
     epochs = saved_epochs(logdir, sub)
@@ -476,6 +490,9 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         elif latest is not None:
             raise ValueError(f"{run_cfg.logdir} already holds checkpoints (latest epoch {latest}); pass --resume "
                              "to continue that run or choose another --logdir")
+        elif (logged := logged_epoch(run_cfg.logdir)) > 1:  # one line is a kill before the first checkpoint
+            raise ValueError(f"{run_cfg.logdir}/metrics.jsonl holds {logged} epochs but no checkpoint: a new run "
+                             "would overwrite them; choose another --logdir or move the file away")
         elif run_cfg.init_from:
             env_cfg, train_cfg, perception_cfg = resume_configs(flags, run_cfg.init_from, FINETUNABLE, "--init-from")
             if train_cfg.epochs <= source_epoch:

@@ -357,6 +357,56 @@ def test_a_resumed_grids_rows_keep_the_variants_order():
         ("exp2", 1, 1), ("exp2", 1, 2), ("exp2", 1, 3), ("exp6", 0, 1), ("exp6", 0, 2), ("exp6", 0, 3)]
 
 
+def _logs_only(out, label, seed, returns):
+    """A run held only as its metrics.jsonl, as a device call's archive brings it back."""
+    d = os.path.join(out, "runs", f"{label}-seed{seed}")
+    os.makedirs(d)
+    with open(os.path.join(d, "metrics.jsonl"), "w") as f:
+        f.writelines(json.dumps({"epoch": e, "perception/return": r}) + "\n" for e, r in enumerate(returns, 1))
+
+
+def test_redraw_rebuilds_the_figures_from_logs_and_keeps_the_runs_card(tmp_path):
+    out = str(tmp_path / "exp1")
+    _logs_only(out, "exp6", 0, [1.0, 3.0, 5.0])
+    _logs_only(out, "exp6", 1, [3.0, 5.0])  # stopped an epoch earlier: the summary covers the epochs both reached
+    _logs_only(out, "exp1", 1, [0.0, 2.0])
+    with open(os.path.join(out, "card.json"), "w") as f:
+        json.dump({"device": "NVIDIA H100 80GB HBM3", "platform": "gpu", "jax": "0.11.2", "extra_flags": ["-x"]}, f)
+    argv = ["--seeds", "2", "--out", out, "--redraw"]
+    rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", [], exp1_rewards.VARIANTS, argv=argv)
+    assert [(r["variant"], r["seed"], r["epoch"]) for r in rows] == [
+        ("exp1", 1, 1), ("exp1", 1, 2), ("exp6", 0, 1), ("exp6", 0, 2), ("exp6", 0, 3), ("exp6", 1, 1), ("exp6", 1, 2)]
+    assert len(_rows(os.path.join(out, "exp1_rewards.csv"))) == 7
+    assert os.path.getsize(os.path.join(out, "exp1_rewards.png")) > 10_000
+    with open(os.path.join(out, "card.json")) as f:
+        card = json.load(f)
+    assert (card["device"], card["jax"], card["device_count"], card["extra_flags"]) == (
+        "NVIDIA H100 80GB HBM3", "0.11.2", "not recorded", ["-x"]) and card["redrawn"]
+    assert card["summary"]["exp6"]["mean"] == [2.0, 4.0] and card["summary"]["exp6"]["cum_mean"] == [2.0, 6.0]
+    assert card["summary"]["exp6"]["seeds"] == 2 and card["summary"]["exp1"]["seeds"] == 1
+
+
+def test_a_run_held_only_as_its_logs_is_read_back_or_refused(tmp_path, capsys):
+    """--resume reads a logs-only run back where it reached --epochs, and refuses one it would have to continue
+    (nothing to continue it from); without --resume it is a run already there. Nothing trains in any case."""
+    out = str(tmp_path / "exp1")
+    _logs_only(out, "exp6", 0, [1.0, 3.0, 5.0])
+    before = open(os.path.join(out, "runs", "exp6-seed0", "metrics.jsonl")).read()
+    argv = ["--quick", "--only", "exp6", "--out", out]
+    rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", [], exp1_rewards.VARIANTS,
+                        argv=argv + ["--resume", "--", "--epochs", "3"])
+    assert [r["perception/return"] for r in rows] == [1.0, 3.0, 5.0]
+    for extra, message in [(["--resume", "--", "--epochs", "4"], "holds the logs of 3 epochs but no checkpoint"),
+                           (["--", "--epochs", "3"], "already holds a run; pass --resume")]:
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as e:
+            common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", [], exp1_rewards.VARIANTS, argv=argv + extra)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and message in err and err.count("\n") == 1, err
+    assert open(os.path.join(out, "runs", "exp6-seed0", "metrics.jsonl")).read() == before
+    assert sorted(os.listdir(os.path.join(out, "runs"))) == ["exp6-seed0"]
+
+
 def test_bootstrap_ci():
     mean, lo, hi = objects_revealed.bootstrap_ci([0, 1, 2, 3, 4, 5, 6, 7, 8, 9])
     assert mean == 4.5 and 2.5 < lo < 4.5 < hi < 6.5

@@ -89,6 +89,18 @@ def test_logdir_that_is_a_file(capsys, tmp_path):
     assert f.read_text() == "keep me" and os.listdir(tmp_path) == ["notes.txt"]
 
 
+def test_a_logdir_held_only_as_its_logs_is_not_overwritten(capsys, tmp_path):
+    """Logs brought back without their checkpoints: a new run there would truncate them (trim_log from epoch 0),
+    so it is refused. One line alone is what a kill before the first checkpoint leaves, and is run over."""
+    log = tmp_path / "run" / "metrics.jsonl"
+    log.parent.mkdir()
+    log.write_text('{"epoch": 1}\n{"epoch": 2}\n{"epoch": 3, "ret')
+    before = snapshot(tmp_path)
+    err = exit_2(capsys, ["--task", "reach", "--logdir", str(log.parent)])
+    assert f"{log} holds 2 epochs but no checkpoint" in err and snapshot(tmp_path) == before
+    assert train.logged_epoch(str(log.parent)) == 2 and train.logged_epoch(str(tmp_path)) == 0
+
+
 def test_logdir_not_writable(capsys, tmp_path):
     locked = tmp_path / "locked"
     locked.mkdir()
