@@ -138,8 +138,9 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
             if (latest is not None or logged > 1) and not args.resume:
                 cli.fail(args.prog, f"{logdir} already holds a run; pass --resume to continue it, remove it or "
                                     "pass another --out")
-            epochs = cli.given(train_parser, argv)["epochs"]
-            if args.resume and (latest or logged) >= epochs:
+            # argv is parsed here only for a run already there: a flag train rejects is the child's error
+            reached = latest or logged
+            if args.resume and reached and reached >= cli.given(train_parser, argv)["epochs"]:
                 done.append((label, seed, logdir))
             elif logged > 1:
                 cli.fail(args.prog, f"{logdir} holds the logs of {logged} epochs but no checkpoint to continue "
