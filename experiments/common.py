@@ -35,6 +35,7 @@ import dataclasses
 import datetime
 import json
 import os
+import platform
 import signal
 import subprocess
 import sys
@@ -103,12 +104,37 @@ def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool 
     return Args(a.quick, out, seeds, tuple(a.only), extra, prog, a.jobs, a.resume, a.redraw)
 
 
+# The packages whose versions a run's numbers depend on, recorded in card.json beside jax's
+PACKAGES = ("mujoco", "mujoco-mjx", "flax", "optax", "numpy", "opencv-python-headless", "orbax-checkpoint")
+
+
 def card() -> dict:
-    """Where the numbers came from: device kind, jax version, date."""
+    """Where the numbers came from: device kind, jax and package versions, host CPU, date."""
+    import importlib.metadata
     import jax
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:  # the device machines ship opencv under another name
+            versions[name] = None
     return {"device": jax.devices()[0].device_kind, "platform": jax.devices()[0].platform,
-            "device_count": jax.device_count(), "jax": jax.__version__,
+            "device_count": jax.device_count(), "jax": jax.__version__, "versions": versions, "cpu": host_cpu(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def host_cpu() -> str:
+    """The host CPU's model and widest vector extension. XLA compiles CPU code for the host's extensions, so the
+    same seed and flags on another CPU can give other floats (docs/results/README.md, experiment 3, seed 1)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = dict(line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines() if ":" in line)
+    except OSError:
+        return platform.machine()
+    info = {k.strip(): v.strip() for k, v in info.items()}
+    flags = set(info.get("flags", "").split())
+    widest = next((x for x in ("avx512f", "avx2", "avx", "sse4_2") if x in flags), "none of avx512f/avx2/avx")
+    return f"{info.get('model name', platform.machine())}, {widest}, {os.cpu_count()} cores"
 
 
 class Trained(NamedTuple):

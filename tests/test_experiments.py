@@ -42,6 +42,8 @@ def test_exp1_quick_writes_csv_png_card(tmp_path):
     with open(os.path.join(out, "card.json")) as f:
         card = json.load(f)
     assert card["device"] and card["quick"] is True
+    import mujoco
+    assert card["versions"]["mujoco"] == mujoco.__version__ and card["jax"] == jax.__version__ and card["cpu"]
     s = card["summary"]["exp6"]
     assert s["cum_mean"][1] == pytest.approx(s["mean"][0] + s["mean"][1])  # cumulative is the running sum
     assert s["mean"] == pytest.approx([r["perception/return"] for r in rows])
@@ -381,7 +383,7 @@ def test_redraw_rebuilds_the_figures_from_logs_and_keeps_the_runs_card(tmp_path)
     with open(os.path.join(out, "card.json")) as f:
         card = json.load(f)
     assert (card["device"], card["jax"], card["device_count"], card["extra_flags"]) == (
-        "NVIDIA H100 80GB HBM3", "0.11.2", "not recorded", ["-x"]) and card["redrawn"]
+        "NVIDIA H100 80GB HBM3", "0.11.2", "not recorded", ["-x"]) and card["redrawn"] and card["cpu"] == "not recorded"
     assert card["summary"]["exp6"]["mean"] == [2.0, 4.0] and card["summary"]["exp6"]["cum_mean"] == [2.0, 6.0]
     assert card["summary"]["exp6"]["seeds"] == 2 and card["summary"]["exp1"]["seeds"] == 1
 
