@@ -337,7 +337,8 @@ def finish(args: Args, name: str, title: str, rows: list[dict], extra_plot: Call
         if os.path.exists(path):
             with open(path) as f:
                 earlier = json.load(f)
-        fields = {k: earlier.get(k, "not recorded") for k in (*card(), "extra_flags")}
+        fields = {**dict.fromkeys((*card(), "extra_flags"), "not recorded"), **earlier}  # and its notes
+        fields.pop("summary", None)
         fields["redrawn"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     else:
         fields = {**card(), "extra_flags": args.extra}

@@ -373,7 +373,8 @@ def test_redraw_rebuilds_the_figures_from_logs_and_keeps_the_runs_card(tmp_path)
     _logs_only(out, "exp6", 1, [3.0, 5.0])  # stopped an epoch earlier: the summary covers the epochs both reached
     _logs_only(out, "exp1", 1, [0.0, 2.0])
     with open(os.path.join(out, "card.json"), "w") as f:
-        json.dump({"device": "NVIDIA H100 80GB HBM3", "platform": "gpu", "jax": "0.11.2", "extra_flags": ["-x"]}, f)
+        json.dump({"device": "NVIDIA H100 80GB HBM3", "platform": "gpu", "jax": "0.11.2", "extra_flags": ["-x"],
+                   "note": "cut by the call's limit", "summary": {"exp6": "stale"}}, f)
     argv = ["--seeds", "2", "--out", out, "--redraw"]
     rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", [], exp1_rewards.VARIANTS, argv=argv)
     assert [(r["variant"], r["seed"], r["epoch"]) for r in rows] == [
@@ -384,6 +385,7 @@ def test_redraw_rebuilds_the_figures_from_logs_and_keeps_the_runs_card(tmp_path)
         card = json.load(f)
     assert (card["device"], card["jax"], card["device_count"], card["extra_flags"]) == (
         "NVIDIA H100 80GB HBM3", "0.11.2", "not recorded", ["-x"]) and card["redrawn"] and card["cpu"] == "not recorded"
+    assert card["note"] == "cut by the call's limit"
     assert card["summary"]["exp6"]["mean"] == [2.0, 4.0] and card["summary"]["exp6"]["cum_mean"] == [2.0, 6.0]
     assert card["summary"]["exp6"]["seeds"] == 2 and card["summary"]["exp1"]["seeds"] == 1
 
