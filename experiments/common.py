@@ -153,26 +153,22 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
     from mjx_declutter import train
     size, train_parser = QUICK if args.quick else FULL, train.parser()  # parsed once per run for its --epochs
     runs, done = [], []  # (label, seed, logdir, argv) to train; (label, seed, logdir) already at their --epochs
-    for label, flags in variants.items():
-        if args.only and label not in args.only:
-            continue
-        for seed in range(args.seeds):
-            logdir = os.path.join(args.out, "runs", f"{label}-seed{seed}")
-            argv = [*size, *base, *flags, "--seed", str(seed), "--logdir", logdir, "--no-progress", *args.extra]
-            latest = train.latest_epoch(logdir)
-            logged = train.logged_epoch(logdir) if latest is None else 0  # > 1: a run held only as its logs
-            if (latest is not None or logged > 1) and not args.resume:
-                cli.fail(args.prog, f"{logdir} already holds a run; pass --resume to continue it, remove it or "
-                                    "pass another --out")
-            # argv is parsed here only for a run already there: a flag train rejects is the child's error
-            reached = latest or logged
-            if args.resume and reached and reached >= cli.given(train_parser, argv)["epochs"]:
-                done.append((label, seed, logdir))
-            elif logged > 1:
-                cli.fail(args.prog, f"{logdir} holds the logs of {logged} epochs but no checkpoint to continue "
-                                    f"from: pass --epochs {logged} to read them back, or move them away")
-            else:
-                runs.append((label, seed, logdir, argv + ["--resume"] * (latest is not None)))
+    for label, seed, logdir in _logdirs(args, variants):
+        argv = [*size, *base, *variants[label], "--seed", str(seed), "--logdir", logdir, "--no-progress", *args.extra]
+        latest = train.latest_epoch(logdir)
+        logged = train.logged_epoch(logdir) if latest is None else 0  # > 1: a run held only as its logs
+        if (latest is not None or logged > 1) and not args.resume:
+            cli.fail(args.prog, f"{logdir} already holds a run; pass --resume to continue it, remove it or "
+                                "pass another --out")
+        # argv is parsed here only for a run already there: a flag train rejects is the child's error
+        reached = latest or logged
+        if args.resume and reached and reached >= cli.given(train_parser, argv)["epochs"]:
+            done.append((label, seed, logdir))
+        elif logged > 1:
+            cli.fail(args.prog, f"{logdir} holds the logs of {logged} epochs but no checkpoint to continue "
+                                f"from: pass --epochs {logged} to read them back, or move them away")
+        else:
+            runs.append((label, seed, logdir, argv + ["--resume"] * (latest is not None)))
     if args.jobs > 1:
         trained = _train_jobs(args, runs)
     else:
@@ -202,11 +198,17 @@ def _logged(runs: Sequence[tuple]) -> list[dict]:
     return rows
 
 
+def _logdirs(args: Args, variants: Iterable[str]):
+    """(label, seed, logdir) of each variant x seed the flags select, in the variants' order, then the seeds'."""
+    for label in variants:
+        if not args.only or label in args.only:
+            for seed in range(args.seeds):
+                yield label, seed, os.path.join(args.out, "runs", f"{label}-seed{seed}")
+
+
 def redraw(args: Args, variants: Iterable[str]) -> list[dict]:
     """The rows of every variant x seed in args.out/runs that logged an epoch; a one-line exit if none did."""
-    runs = [(label, seed, os.path.join(args.out, "runs", f"{label}-seed{seed}")) for label in variants
-            if not args.only or label in args.only for seed in range(args.seeds)]
-    rows = _logged(runs)
+    rows = _logged(list(_logdirs(args, variants)))
     if not rows:
         cli.fail(args.prog, f"--redraw: no run in {args.out}/runs has a metrics.jsonl")
     return rows
@@ -351,11 +353,8 @@ def sweep(name: str, doc: str, title: str, base: Sequence[str], variants: dict[s
           argv=None, extra_plot: Callable | None = None) -> list[dict]:
     """The whole script for a one-flag comparison."""
     args = parse(name, doc, list(variants), argv)
-    if args.redraw:
-        rows = redraw(args, variants)
-        finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
-        return rows
-    rows, failed, stopped = train_variants(args, base, variants)
+    trained = Trained(redraw(args, variants), []) if args.redraw else train_variants(args, base, variants)
+    rows, failed, stopped = trained
     if rows or not failed:  # what the runs measured is written even when others failed or a SIGTERM stopped them
         finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
     if stopped:

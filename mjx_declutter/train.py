@@ -185,6 +185,22 @@ def release_host_memory() -> None:
         pass
 
 
+def _whole_records(path: str):
+    """(line, record) for each whole JSONL line of ``path``, up to the first torn one (only the last can be: a kill
+    inside the write); nothing where the file is absent."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                return
+            if not line.endswith("\n"):
+                return
+            yield line, rec
+
+
 def trim_log(path: str, epoch: int) -> None:
     """Keep the JSONL lines of epochs 1..``epoch`` (the restored checkpoint's) and drop the rest.
 
@@ -194,15 +210,10 @@ def trim_log(path: str, epoch: int) -> None:
     if not os.path.exists(path):
         return
     kept = []
-    with open(path) as f:
-        for line in f:
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                break  # a torn line: only the last one can be
-            if not line.endswith("\n") or rec.get("epoch", epoch + 1) > epoch:
-                break
-            kept.append(line)
+    for line, rec in _whole_records(path):
+        if rec.get("epoch", epoch + 1) > epoch:
+            break
+        kept.append(line)
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         f.writelines(kept)
@@ -230,16 +241,10 @@ def export_policy(logdir: str, epoch: int, abstract, out: str) -> str:
 
 
 def logged_epoch(logdir: str) -> int:
-    """The epoch of the last whole record in logdir's metrics.jsonl; 0 where it holds none."""
+    """The epoch of the last whole record in logdir's metrics.jsonl (as trim_log reads it); 0 where it holds none."""
     last = 0
-    path = os.path.join(logdir, "metrics.jsonl")
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    last = json.loads(line)["epoch"]
-                except (ValueError, KeyError):  # a torn last line
-                    break
+    for _, rec in _whole_records(os.path.join(logdir, "metrics.jsonl")):
+        last = rec.get("epoch", last)
     return last
 
 
