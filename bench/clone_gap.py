@@ -11,7 +11,6 @@ says the clone is right where the demos go and wrong where it drifts (bench/RESU
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -21,7 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_declutter import cli  # noqa: E402
+from mjx_declutter import checkpoint, cli, rollout  # noqa: E402
+from mjx_declutter.ddpg_her import make_policy  # noqa: E402
 
 PROG = "clone_gap"
 SCENE_KEY = 0xC10E  # not a training --seed and not objects_revealed's HELD_OUT_KEY
@@ -48,26 +48,26 @@ def measure(env, policy, sweep, n: int, key) -> dict:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog=PROG, description=(__doc__ or "").split("\n\n")[0])
+    p = cli.ArgumentParser(prog=PROG, description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, metavar="DIR", help="logdir of a train run (task declutter)")
-    p.add_argument("--epoch", type=int, default=None, help="the checkpoint's epoch (default: the newest)")
-    p.add_argument("--scenes", type=int, default=32, help="held-out scenes played per driver")
+    p.add_argument("--epoch", type=cli.at_least(1), default=None, help="the checkpoint's epoch (default: the newest)")
+    p.add_argument("--scenes", type=cli.at_least(1), default=32, help="held-out scenes played per driver")
     p.add_argument("--out", help="write the figures as JSON here")
     a = p.parse_args(argv)
-    from mjx_declutter import hed_flax, play
+    from mjx_declutter import hed_flax
     try:
-        if a.scenes < 1:
-            raise ValueError(f"--scenes must be >= 1, got {a.scenes}")
         if not os.path.isdir(a.checkpoint):
             raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
-        env, train_cfg, ts, _ = play.load_checkpoint(a.checkpoint, a.epoch)
+        if a.out:
+            cli.check_writable(a.out, "--out")
+        env, train_cfg, ts, _ = checkpoint.load_checkpoint(a.checkpoint, a.epoch)
         if env.cfg.task != "declutter":
             raise ValueError(f"--checkpoint {a.checkpoint} trained task {env.cfg.task!r}; the sweep is a "
                              "declutter policy")
     except (ValueError, hed_flax.WeightsError) as e:
         cli.fail(PROG, e)
     import jax
-    res = measure(env, play.trained_policy(env, train_cfg, ts), play.sweep_policy(env), a.scenes,
+    res = measure(env, make_policy(env, train_cfg).mean(ts), rollout.sweep_policy(env), a.scenes,
                   jax.random.PRNGKey(SCENE_KEY))
     rows = {}
     print("| driver | mean abs(policy - sweep), x y z grip | abs(policy) | abs(sweep) | gap by quarter "
@@ -83,6 +83,7 @@ def main(argv=None):
         print(f"| {driver} | {row['gap']} | {row['policy']} | {row['sweep']} | {row['gap_quarters']} | "
               f"{row['grip_z_quarters']} |")
     if a.out:
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         with open(a.out, "w") as f:
             json.dump({"checkpoint": a.checkpoint, "scenes": a.scenes, "device": jax.devices()[0].device_kind,
                        "drivers": rows}, f, indent=1)

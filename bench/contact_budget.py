@@ -14,36 +14,47 @@ broad-phase pair and constraint peaks (slow on a CPU: minutes of kernel compilat
   python bench/contact_budget.py                              # all presets, 200 episodes each
   python bench/contact_budget.py --presets single --episodes 20 --warp --warp-envs 4
 """
-import argparse
 import json
+import os
 import time
 
 import jax
 import mujoco
 import numpy as np
 
-from mjx_declutter import config, scene
-from mjx_declutter.env import DeclutterEnv
+from mjx_declutter import cli, config, scene
+from mjx_declutter.env import FetchEnv, make_env
 
 
-def _args():
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+PROG = "contact_budget"
+
+
+def _args(argv=None):
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
     p.add_argument("--presets", nargs="+", default=list(config.PRESETS), choices=config.PRESETS)
-    p.add_argument("--episodes", type=int, default=200, help="MuJoCo C episodes per preset")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=cli.at_least(1), default=200, help="MuJoCo C episodes per preset")
+    p.add_argument("--seed", type=cli.at_least(0), default=0)
     p.add_argument("--warp", action="store_true", help="also measure MuJoCo Warp's own counts (slow on CPU)")
-    p.add_argument("--warp-envs", type=int, default=8, help="vmapped envs of the --warp measurement")
-    p.add_argument("--warp-steps", type=int, default=50, help="control steps of the --warp measurement")
+    p.add_argument("--warp-envs", type=cli.at_least(1), default=8, help="vmapped envs of the --warp measurement")
+    p.add_argument("--warp-steps", type=cli.at_least(1), default=50, help="control steps of the --warp measurement")
     p.add_argument("--out", default=None, help="optional JSON output path")
-    return p.parse_args()
+    a = p.parse_args(argv)
+    try:
+        if a.warp:
+            cli.check_module("warp", "warp-lang", "--warp")
+        if a.out:
+            cli.check_writable(a.out, "--out")
+    except ValueError as e:
+        p.error(str(e))
+    return a
 
 
-def _policy(env: DeclutterEnv, rng: np.random.Generator, d: mujoco.MjData, target: int, t: int):
+def _policy(env: FetchEnv, rng: np.random.Generator, d: mujoco.MjData, target: int, t: int):
     """Random action, or (target >= 0) a noisy dive into object `target`: above it, down, then through."""
     if target < 0:
         return rng.uniform(-1, 1, 4)
-    obj = d.xpos[env._obj_body[target]]
-    grip = d.xpos[env._gripper]
+    obj = d.xpos[env.ids.obj_body[target]]
+    grip = d.xpos[env.ids.gripper]
     goal = obj + np.array([0.0, 0.0, 0.08 if t < 10 else -0.05])
     if t >= 25:  # sweep sideways through the clutter
         goal = obj + np.array([0.1 * np.sign(np.sin(t)), 0.1, -0.05])
@@ -51,7 +62,7 @@ def _policy(env: DeclutterEnv, rng: np.random.Generator, d: mujoco.MjData, targe
     return np.clip(np.concatenate([a, [rng.uniform(-1, 1)]]) + rng.normal(0, 0.3, 4), -1, 1)
 
 
-def measure_c(env: DeclutterEnv, episodes: int, seed: int) -> dict:
+def measure_c(env: FetchEnv, episodes: int, seed: int) -> dict:
     """Peak ncon / nefc over every physics step of `episodes` episodes (half random, half dives)."""
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), episodes))
     m = mujoco.MjModel.from_xml_string(env.mjcf)
@@ -63,10 +74,10 @@ def measure_c(env: DeclutterEnv, episodes: int, seed: int) -> dict:
         target = int(rng.integers(env.n_objects)) if (i % 2 and env.n_objects) else -1
         for t in range(env.episode_length):
             a = _policy(env, rng, d, target, t)
-            grip = d.xpos[env._gripper].copy()
-            d.mocap_pos[0] = np.clip(grip + a[:3] * env.cfg.action_scale, env._grip_lo, env._grip_hi)
+            grip = d.xpos[env.ids.gripper].copy()
+            d.mocap_pos[0] = np.clip(grip + a[:3] * env.cfg.action_scale, env.grip_lo, env.grip_hi)
             grip_cmd = a[3] if env.cfg.task == "declutter" else 0.0
-            d.ctrl[:] = np.clip(d.qpos[env._finger_qpos] + grip_cmd * 0.05, *scene.FINGER_RANGE)
+            d.ctrl[:] = np.clip(d.qpos[env.ids.finger_qpos] + grip_cmd * 0.05, *scene.FINGER_RANGE)
             for _ in range(env.cfg.substeps):  # step by step: the peak can sit inside a control step
                 mujoco.mj_step(m, d)
                 ncon.append(d.ncon)
@@ -80,7 +91,7 @@ def measure_c(env: DeclutterEnv, episodes: int, seed: int) -> dict:
 
 def measure_warp(name: str, n: int, steps: int, seed: int) -> dict:
     """MuJoCo Warp's own peaks per env (nacon / n, ncollision / n, nefc) over n vmapped envs, random actions."""
-    env = DeclutterEnv(config.preset(name, impl="warp"), num_envs=n)
+    env = make_env(config.preset(name, impl="warp"), num_envs=n)
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), n))
     actions = jax.random.uniform(jax.random.PRNGKey(seed + 1), (steps, n, 4), minval=-1, maxval=1)
 
@@ -98,15 +109,15 @@ def measure_warp(name: str, n: int, steps: int, seed: int) -> dict:
             "budget": {"nconmax": env.nconmax, "njmax": env.njmax}}
 
 
-def main():
-    a = _args()
+def main(argv=None):
+    a = _args(argv)
     rows = {}
     print(f"{'preset':>7} {'objects':>7} {'steps':>7} {'ncon peak':>9} {'p99':>6} {'nefc peak':>9} {'p99':>6} "
           f"{'nconmax':>7} {'njmax':>6} {'s':>5}")
     for name in a.presets:
         cfg = config.preset(name)
         t0 = time.perf_counter()
-        r = measure_c(DeclutterEnv(cfg), a.episodes, a.seed)
+        r = measure_c(make_env(cfg), a.episodes, a.seed)
         r["seconds"] = time.perf_counter() - t0
         r["nconmax"], r["njmax"] = config.budget(cfg)
         rows[name] = r
@@ -118,6 +129,7 @@ def main():
             rows[name]["warp"] = w = measure_warp(name, a.warp_envs, a.warp_steps, a.seed)
             print(f"warp {name}: {json.dumps(w)}", flush=True)
     if a.out:
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         with open(a.out, "w") as f:
             json.dump({"episodes": a.episodes, "seed": a.seed, "presets": rows}, f, indent=1)
 

@@ -16,7 +16,6 @@ and one panel (camera | HED map | HED contours | segmentation) of the most occlu
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import sys
@@ -29,24 +28,37 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_declutter import config, contours, hed_flax  # noqa: E402
+from mjx_declutter import cli, config, contours, hed_flax, scene  # noqa: E402
 from mjx_declutter.env import DeclutterEnv  # noqa: E402
 from mjx_declutter.render import BatchRenderer, RenderConfig  # noqa: E402
 
 
+PROG = "contours_vs_visible"
+
+
 def _args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--levels", nargs="+", type=int, default=[3, 6, 9, 12, 18, 24, 30], help="objects per scene")
-    p.add_argument("--scenes", type=int, default=12, help="random scenes per level")
-    p.add_argument("--height", type=int, default=240)
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--canny", nargs=2, type=int, default=[50, 150], help="Canny low/high thresholds")
-    p.add_argument("--seed", type=int, default=0)
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
+    p.add_argument("--levels", nargs="+", type=cli.at_least(1), default=[3, 6, 9, 12, 18, 24, 30],
+                   help="objects per scene")
+    p.add_argument("--scenes", type=cli.at_least(1), default=12, help="random scenes per level")
+    p.add_argument("--height", type=cli.at_least(8), default=240)
+    p.add_argument("--width", type=cli.at_least(8), default=320)
+    p.add_argument("--canny", nargs=2, type=cli.at_least(0), default=[50, 150], help="Canny low/high thresholds")
+    p.add_argument("--seed", type=cli.at_least(0), default=0)
     p.add_argument("--cache-dir", default=None, help="HED weight cache (see hed_flax)")
     p.add_argument("--out", default="docs/results/contours_vs_visible", help="output prefix (.csv, .png, ...)")
     args = p.parse_args(argv)
-    if args.scenes < 1 or min(args.levels) < 1:
-        p.error("--scenes and every --levels value must be >= 1")
+    for n in args.levels:
+        try:
+            cfg = level_config(n).validate()
+            if cfg.stack_cover or cfg.n_behind:  # the layout DeclutterEnv tiles (env.py): a preset that cannot fit
+                scene.tiling(cfg)
+        except ValueError as e:
+            p.error(f"--levels {n}: {e}")
+    try:
+        cli.check_writable(str(Path(args.out).with_suffix(".csv")), "--out")
+    except ValueError as e:
+        p.error(str(e))
     return args
 
 
@@ -129,7 +141,7 @@ def main(argv=None):
     rows, worst, render_s, hed_s, n_frames = [], None, 0.0, 0.0, 0
     key = jax.random.PRNGKey(args.seed)
     for n in args.levels:
-        env = DeclutterEnv(level_config(n))
+        env = DeclutterEnv(level_config(n), num_envs=args.scenes)
         key, sub = jax.random.split(key)
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(sub, args.scenes))
         with BatchRenderer(env, rcfg) as renderer:

@@ -12,7 +12,6 @@ Writes ``<workdir>/determinism.json``; exits 0 whatever it finds (it measures, t
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -22,6 +21,10 @@ import sys
 import jax
 
 from kill_resume import TIMING, child_env, jsonl, strip  # bench/ is on sys.path when run as a script
+
+from mjx_declutter import cli, job
+
+PROG = "determinism"
 
 
 def run(logdir: str, argv: list[str]) -> None:
@@ -47,15 +50,25 @@ def compare(a: list[dict], b: list[dict]) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     ap.add_argument("--workdir", required=True, help="empty or new folder for the two runs and determinism.json")
     ap.add_argument("train_args", nargs="*", help="train flags, after --")
     args = ap.parse_args(argv)
-    if os.path.exists(args.workdir) and os.listdir(args.workdir):
-        ap.error(f"--workdir {args.workdir} is not empty")
     runs = [os.path.join(args.workdir, r) for r in ("a", "b")]
+    try:
+        cli.check_writable(args.workdir, "--workdir", folder=True)
+        if os.path.exists(args.workdir) and os.listdir(args.workdir):
+            raise ValueError(f"--workdir {args.workdir} is not empty")
+        train = job.parser()
+        train.prog = PROG  # a bad train flag is this script's error
+        job.configs(cli.given(train, [*args.train_args, "--logdir", runs[0]]), jax.device_count())
+    except ValueError as e:
+        ap.error(str(e))
     for r in runs:
-        run(r, args.train_args)
+        try:
+            run(r, args.train_args)
+        except subprocess.CalledProcessError as e:
+            cli.fail(PROG, f"the train run in {r} exited with status {e.returncode} (its error is above)", 1)
     a, b = jsonl(runs[0]), jsonl(runs[1])
     diffs = compare(a, b)
     result = {"device": jax.devices()[0].device_kind, "train_args": args.train_args, "epochs": [len(a), len(b)],

@@ -11,7 +11,6 @@ num_envs, beside every backend.
   python bench/env_throughput.py --presets single --num-envs 1 4 --steps 5      # a CPU smoke run
   python bench/env_throughput.py --presets multi --ray-count 0 60 --no-c          # the ray-cast count's cost
 """
-import argparse
 import dataclasses
 import json
 import os
@@ -19,31 +18,40 @@ import platform
 import time
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import rollout
 
-from mjx_declutter import config
-from mjx_declutter.env import DeclutterEnv
+from mjx_declutter import cli, config
+from mjx_declutter.env import FetchEnv, make_env
 
 
-def _args():
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+PROG = "env_throughput"
+
+
+def _args(argv=None):
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
     p.add_argument("--presets", nargs="+", default=["single", "multi", "dense"], choices=config.PRESETS)
-    p.add_argument("--num-envs", nargs="+", type=int, default=[1, 64, 256, 1024, 4096])
-    p.add_argument("--steps", type=int, default=50, help="control steps per timed call (one episode)")
-    p.add_argument("--repeats", type=int, default=3, help="timed calls per point; the best is reported")
+    p.add_argument("--num-envs", nargs="+", type=cli.at_least(1), default=[1, 64, 256, 1024, 4096])
+    p.add_argument("--steps", type=cli.at_least(1), default=50, help="control steps per timed call (one episode)")
+    p.add_argument("--repeats", type=cli.at_least(1), default=3, help="timed calls per point; the best is reported")
     p.add_argument("--impl", nargs="+", default=["jax"], choices=config.IMPLS, help="MJX backends to measure")
-    p.add_argument("--ray-count", nargs="+", type=int, default=[0],
+    p.add_argument("--ray-count", nargs="+", type=cli.at_least(0), default=[0],
                    help="EnvConfig.ray_count values to measure (0: off; >0: a ray-cast count every step)")
     p.add_argument("--no-c", action="store_true", help="skip the MuJoCo C peer")
-    p.add_argument("--c-threads", type=int, default=os.cpu_count(), help="threads for mujoco.rollout")
+    p.add_argument("--c-threads", type=cli.at_least(1), default=os.cpu_count() or 1, help="threads for mujoco.rollout")
     p.add_argument("--out", default="env_throughput.json", help="JSON output path")
-    return p.parse_args()
+    a = p.parse_args(argv)
+    try:
+        if "warp" in a.impl:
+            cli.check_module("warp", "warp-lang", "--impl warp")
+        cli.check_writable(a.out, "--out")
+    except ValueError as e:
+        p.error(str(e))
+    return a
 
 
-def bench_mjx(env: DeclutterEnv, n: int, steps: int, repeats: int):
+def bench_mjx(env: FetchEnv, n: int, steps: int, repeats: int):
     """Best wall time of one lax.scan over `steps` vmapped control steps of n envs, and the envs that
     overflowed a Warp budget or blew up (the flags stay set: no auto-reset here)."""
     reset = jax.jit(jax.vmap(env.reset))
@@ -63,13 +71,13 @@ def bench_mjx(env: DeclutterEnv, n: int, steps: int, repeats: int):
     return best, int(final.info["overflow"].sum()), int(final.info["blowup"].sum())
 
 
-def bench_c(env: DeclutterEnv, n: int, steps: int, repeats: int, threads: int) -> float:
+def bench_c(env: FetchEnv, n: int, steps: int, repeats: int, threads: int) -> float:
     """Best wall time of mujoco.rollout: n rollouts of steps * substeps physics steps, `threads` MjData."""
     m = mujoco.MjModel.from_xml_string(env.mjcf)
     d = mujoco.MjData(m)
     # A jax-backend twin gives the reset state: Warp's batched Data holds arrays shared by all worlds (the
     # contact pool), which a per-env slice cannot take; the model and the reset draw are the same.
-    twin = env if env.impl == "jax" else DeclutterEnv(dataclasses.replace(env.cfg, impl="jax"), num_envs=n)
+    twin = env if env.impl == "jax" else make_env(dataclasses.replace(env.cfg, impl="jax"), num_envs=n)
     state = jax.vmap(twin.reset)(jax.random.PRNGKey(0)[None])
     twin.write_mujoco(jax.tree_util.tree_map(lambda x: x[0], state), m, d)
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -94,8 +102,8 @@ def bench_c(env: DeclutterEnv, n: int, steps: int, repeats: int, threads: int) -
     return best
 
 
-def main():
-    args = _args()
+def main(argv=None):
+    args = _args(argv)
     device = jax.devices()[0]
     meta = {"device": device.device_kind, "platform": device.platform, "cpu_count": os.cpu_count(),
             "c_threads": args.c_threads, "host": platform.node(), "jax": jax.__version__,
@@ -110,7 +118,7 @@ def main():
         for n in args.num_envs:
             c_row = {}
             for impl, rays in [(i, r) for i in args.impl for r in args.ray_count]:
-                env = DeclutterEnv(config.preset(name, impl=impl, ray_count=rays), num_envs=n)  # Warp: buffer for n
+                env = make_env(config.preset(name, impl=impl, ray_count=rays), num_envs=n)  # Warp: buffer for n
                 sub = env.cfg.substeps
                 t_mjx, overflow, blowup = bench_mjx(env, n, args.steps, args.repeats)
                 if not args.no_c and not c_row:
@@ -127,6 +135,7 @@ def main():
                 print(f"{name:<8}{n:>6}{env.impl:>5}{rays:>5}{sub:>9}{row['mjx_env_steps_per_s']:>14.0f}"
                       f"{row['mjx_physics_steps_per_s']:>15.0f}{c_env:>12.0f}{c_phys:>13.0f}"
                       f"{row['mjx_env_steps_per_s'] / c_env:>7.2f}{overflow:>9}{blowup:>7}", flush=True)
+                os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
                 with open(args.out, "w") as f:  # after every row, so a cut-off run keeps what it measured
                     json.dump({"meta": meta, "results": rows}, f, indent=1)
     print(f"wrote {args.out}")

@@ -11,7 +11,6 @@ transfers are not counted; the output is waited for with block_until_ready.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
@@ -26,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
-from mjx_declutter import contours, hed_flax  # noqa: E402
+from mjx_declutter import cli, contours, hed_flax  # noqa: E402
 from mjx_declutter.cli import parse_size  # noqa: E402
 
 SIZES = ("240x320", "360x420", "420x560", "560x720", "720x1080", "1080x2060")
@@ -126,7 +125,7 @@ def _render_env(frames: int):
     from mjx_declutter.config import preset
     from mjx_declutter.env import DeclutterEnv
 
-    env = DeclutterEnv(preset("multi"))
+    env = DeclutterEnv(preset("multi"), num_envs=frames)
     return env, jax.vmap(env.reset)(jax.random.split(jax.random.key(0), frames))
 
 
@@ -147,30 +146,41 @@ def time_render(h: int, w: int, frames: int) -> tuple[float | None, str]:
 # ---- END RENDER HOOK -----------------------------------------------------------------------------------
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def _args(argv=None):
+    p = cli.ArgumentParser(prog="hed_throughput", description=__doc__.split("\n\n")[0])
     p.add_argument("--sizes", nargs="+", type=parse_size, default=[parse_size(s) for s in SIZES],
                    help="image sizes HxW (default: 240x320 and thesis Table 7.3's five)")
-    p.add_argument("--batch", type=int, default=64, help="images per timed batch")
-    p.add_argument("--iters", type=int, default=5, help="timed batches per size and dtype")
+    p.add_argument("--batch", type=cli.at_least(1), default=64, help="images per timed batch")
+    p.add_argument("--iters", type=cli.at_least(1), default=5, help="timed batches per size and dtype")
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
-    p.add_argument("--chunk", type=int, default=0, help="images per device call (0: from device memory)")
-    p.add_argument("--matmul-n", type=int, default=0, help="matmul side for the rate (0: 8192 GPU, 1024 CPU)")
-    p.add_argument("--render-frames", type=int, default=16, help="frames for render ms/frame (0: skip)")
+    p.add_argument("--chunk", type=cli.at_least(1), default=None,
+                   help="images per device call (default: as many as device memory holds)")
+    p.add_argument("--matmul-n", type=cli.at_least(1), default=None,
+                   help="matmul side for the rate (default: 8192 on a GPU, 1024 on a CPU)")
+    p.add_argument("--render-frames", type=cli.at_least(0), default=16, help="frames for render ms/frame (0: skip)")
     p.add_argument("--precision", default=None, choices=["default", "high", "highest"],
                    help="lax precision of HED's convs and of the matmul (default: XLA's; TF32 for float32 "
                         "on recent NVIDIA GPUs)")
     p.add_argument("--cache-dir", default=None, help="HED weight cache (see hed_flax)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
+    if args.out:
+        try:
+            cli.check_writable(args.out, "--out")
+        except ValueError as e:
+            p.error(str(e))
+    return args
 
+
+def main(argv=None) -> int:
+    args = _args(argv)
     dev = jax.devices()[0]
     check = hed_flops(240, 320) + fuse_flops(240, 320)
     print(f"device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}")
     print(f"HED FLOPs at 240x320: {check / 1e9:.2f} GFLOP (issue 3 states 47.0)")
     assert abs(check / 1e9 - 47.0) < 0.05, "FLOP count disagrees with the 47.0 GFLOP reference"
 
-    n = args.matmul_n or (8192 if dev.platform == "gpu" else 1024)
+    n = args.matmul_n if args.matmul_n is not None else (8192 if dev.platform == "gpu" else 1024)
     rates = {d: matmul_rate(jnp.dtype(d), n, 10 if dev.platform == "gpu" else 2, args.precision)
              for d in args.dtypes}
     for d, r in rates.items():
@@ -191,7 +201,7 @@ def main(argv=None) -> int:
             render_ms, render_note = time_render(h, w, args.render_frames)
         flops = hed_flops(h, w) + fuse_flops(h, w)
         for d in args.dtypes:
-            chunk = args.chunk or auto_chunk(args.batch, h, w, d)
+            chunk = args.chunk if args.chunk is not None else auto_chunk(args.batch, h, w, d)
             sec, chunk = time_hed(fns[d], images, min(chunk, args.batch), args.iters)
             if contour_ms is None:
                 prob = np.asarray(fns[d](images[:min(args.batch, 16)]))

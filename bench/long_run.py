@@ -5,7 +5,7 @@
     python bench/long_run.py --minutes 2 --logdir /tmp/lr -- --num-envs 2 --n-cycles 1 --n-batches 2 \
         --episode-length 5 --render-height 60 --render-width 80 --hed-dtype float32     # CPU smoke
 
-It is the ``train`` command (train.run with the perception loop as its epoch-end hook) plus, in every JSONL line,
+It is the ``train`` command (runner.run with the perception loop as its epoch-end hook) plus, in every JSONL line,
 ``mem/host_rss_mb`` (this process's resident set), ``mem/device_mb`` and ``mem/device_peak_mb`` (bytes in use on
 device 0, from ``Device.memory_stats``) and ``mem/elapsed_s``. Epochs stop at the first epoch end past --minutes (that
 epoch is neither logged nor checkpointed). ``<logdir>/long_run.json`` then holds the per-epoch memory and a
@@ -15,7 +15,6 @@ summary: the growth of each series between the end of the first quarter and the 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -27,7 +26,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import psutil  # noqa: E402
 
-from mjx_declutter import cli, hed_flax, train  # noqa: E402
+from mjx_declutter import checkpoint, cli, hed_flax, job, runner  # noqa: E402
+
+
+PROG = "long_run"
 
 
 class Deadline(Exception):
@@ -56,27 +58,29 @@ def summary(rows: list[dict], flat_mb: float) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--minutes", type=float, default=60.0, help="wall time of training, compile included")
+    ap = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=cli.positive_float, default=60.0, help="wall time of training, compile included")
     ap.add_argument("--logdir", default="runs/long-run", help="train --logdir (must not hold checkpoints)")
-    ap.add_argument("--flat-mb", type=float, default=256.0, help="largest growth still called flat, MB")
+    ap.add_argument("--flat-mb", type=cli.at_least(0, float), default=256.0,
+                    help="largest growth still called flat, MB")
     ap.add_argument("train_args", nargs="*", help="train flags, after --")
     args = ap.parse_args(argv)
-    p = train.parser()
+    p = job.parser()
+    p.prog = PROG  # a bad train flag is this script's error
     flags = cli.given(p, [*args.train_args, "--logdir", args.logdir, "--epochs", "100000", "--no-progress"])
     try:
-        env_cfg, train_cfg, run_cfg = train.configs(flags)
+        configs = job.configs(flags, jax.device_count())
+        env_cfg, train_cfg, perception_cfg, run_cfg = configs.env, configs.train, configs.perception, configs.run
         cli.check_logdir(run_cfg.logdir)
-        if train.latest_epoch(run_cfg.logdir) is not None:
+        if checkpoint.latest_epoch(run_cfg.logdir) is not None:
             raise ValueError(f"{run_cfg.logdir} already holds checkpoints; choose another --logdir")
-        perception_cfg = train.perception_config(flags)
         params = hed_flax.load_params() if env_cfg.task == "declutter" and perception_cfg.perceive else None
     except (ValueError, hed_flax.WeightsError) as e:
-        cli.fail("long_run", e)
+        cli.fail(PROG, e)
 
-    from mjx_declutter.env import DeclutterEnv
+    from mjx_declutter.env import make_env
     from mjx_declutter.perception import PerceptionLoop
-    env = DeclutterEnv(env_cfg)
+    env = make_env(env_cfg, num_envs=train_cfg.num_envs)
     loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params) if params is not None else None
     t0, deadline = time.monotonic(), time.monotonic() + 60 * args.minutes
     rows = []
@@ -94,7 +98,7 @@ def main(argv=None) -> int:
     print(f"long run: {env_cfg.task} ({env_cfg.preset}), {train_cfg.num_envs} envs, {args.minutes:g} min on "
           f"{jax.devices()[0].device_kind}; logging to {run_cfg.logdir}", flush=True)
     try:
-        train.run(env_cfg, train_cfg, run_cfg, on_epoch_end=on_epoch_end, env=env)
+        runner.run(env_cfg, train_cfg, run_cfg, on_epoch_end=on_epoch_end, env=env)
     except Deadline:
         pass
     finally:

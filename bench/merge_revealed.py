@@ -8,11 +8,14 @@ writes the joint table, paired CIs and verdict with objects_revealed.report into
 
     python bench/merge_revealed.py OUT PART [PART ...]
 """
-import argparse, csv, json, sys
+import argparse
+import csv
+import json
+import sys
 sys.path.insert(0, "experiments")
 import numpy as np
 import objects_revealed as rev
-from mjx_declutter import config
+from mjx_declutter import cli, config
 from mjx_declutter.env import DeclutterEnv
 
 PROG = "bench/merge_revealed.py"
@@ -25,6 +28,10 @@ def main(argv=None):
     if len(argv) < 2:
         sys.exit(f"{PROG}: error: usage: {PROG} OUT PART [PART ...]")
     out, parts = argv[0], argv[1:]
+    try:
+        cli.check_writable(out, "OUT", folder=True)
+    except ValueError as e:
+        cli.fail(PROG, e)
     try:
         cards = [json.load(open(f"{p}/card.json")) for p in parts]
         tables = [list(csv.DictReader(open(f"{p}/objects_revealed.csv"))) for p in parts]

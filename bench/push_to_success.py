@@ -27,7 +27,8 @@ import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_declutter import train  # noqa: E402
+from mjx_declutter import cli, job  # noqa: E402
+from mjx_declutter.config import option  # noqa: E402
 from mjx_declutter.ddpg_her import make_train  # noqa: E402
 
 REFERENCE_ENV_STEPS = 20 * 19 * 2 * 50 * 50  # 1.9M: FetchPush ≈ 1.0 success (baselines her)
@@ -35,11 +36,11 @@ REFERENCE_ENV_STEPS = 20 * 19 * 2 * 50 * 50  # 1.9M: FetchPush ≈ 1.0 success (
 
 @dataclasses.dataclass(frozen=True)
 class Bench:
-    target: float = 0.9  # stop once the test success rate reaches this
-    max_minutes: float = 5.0  # wall-clock cap on training (compile excluded)
-    max_epochs: int = 1000  # epoch cap
-    out: str = "bench/push_to_success"  # output prefix: .csv, .png, .json
-    replot: str = ""  # only redraw the PNG of this CSV (from a machine without matplotlib) and exit
+    target: float = option(0.9, "stop once the test success rate reaches this")
+    max_minutes: float = option(5.0, "wall-clock cap on training (compile excluded)")
+    max_epochs: int = option(1000, "epoch cap")
+    out: str = option("bench/push_to_success", "output prefix: .csv, .png, .json")
+    replot: str = option("", "only redraw the PNG of this CSV (from a machine without matplotlib) and exit")
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
@@ -70,16 +71,27 @@ def replot(csv_path: Path) -> Path:
     return png
 
 
-def main(argv=None):
-    env_cfg, cfg, bench = train.bench_configs("push_to_success", __doc__.split("\n\n")[0], Bench, argv)
+def check(env_cfg, cfg, bench: Bench) -> None:
+    """Bench's own flags, before anything is built: a ValueError names the flag."""
+    if not 0 < bench.target <= 1:
+        raise ValueError(f"--target must be in (0, 1], got {bench.target}")
+    cli.check_number("--max-minutes", bench.max_minutes, 0, strict=True)
+    cli.check_number("--max-epochs", bench.max_epochs, 1)
     if bench.replot:
-        path = Path(bench.replot)
-        if not path.is_file():
-            raise SystemExit(f"push_to_success: --replot {path}: no such CSV")
-        print(f"wrote {replot(path)}")
+        if not Path(bench.replot).is_file():
+            raise ValueError(f"--replot {bench.replot}: no such CSV")
+        cli.check_writable(str(Path(bench.replot).with_suffix(".png")), "--replot")
+    else:
+        cli.check_writable(str(Path(bench.out).with_suffix(".csv")), "--out")
+
+
+def main(argv=None):
+    env_cfg, cfg, bench = job.bench_configs("push_to_success", __doc__.split("\n\n")[0], Bench, argv, check=check)
+    if bench.replot:
+        print(f"wrote {replot(Path(bench.replot))}")
         return None
-    from mjx_declutter.env import DeclutterEnv
-    env = DeclutterEnv(env_cfg)
+    from mjx_declutter.env import make_env
+    env = make_env(env_cfg, num_envs=cfg.num_envs)
     trainer = make_train(env, cfg)
     ts = trainer.init(jax.random.PRNGKey(cfg.seed))
     t0 = time.perf_counter()

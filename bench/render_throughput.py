@@ -14,7 +14,6 @@ when the HED weights are cached, the HED float32 contour counts of both renderer
 """
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import sys
@@ -25,9 +24,9 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
-from mjx_declutter import config  # noqa: E402
+from mjx_declutter import cli, config  # noqa: E402
 from mjx_declutter.cli import parse_size  # noqa: E402
-from mjx_declutter.env import DeclutterEnv  # noqa: E402
+from mjx_declutter.env import make_env  # noqa: E402
 from mjx_declutter.render import BatchRenderer, MjxBatchRenderer, RenderConfig  # noqa: E402
 
 
@@ -102,15 +101,21 @@ def compare(env, states, rcfg: RenderConfig, png: str) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--num-envs", nargs="+", type=int, default=[64, 4096], help="batch sizes")
+    p = cli.ArgumentParser(prog="render_throughput", description=__doc__.split("\n\n")[0])
+    p.add_argument("--num-envs", nargs="+", type=cli.at_least(1), default=[64, 4096], help="batch sizes")
     p.add_argument("--preset", default="multi", choices=config.PRESETS)
     p.add_argument("--size", type=parse_size, default=(240, 320), help="HxW (default 240x320, the perception's)")
-    p.add_argument("--iters", type=int, default=3, help="timed calls per batch size")
-    p.add_argument("--egl-envs", type=int, default=256, help="EGL is timed on at most this many states")
+    p.add_argument("--iters", type=cli.at_least(1), default=3, help="timed calls per batch size")
+    p.add_argument("--egl-envs", type=cli.at_least(1), default=256, help="EGL is timed on at most this many states")
     p.add_argument("--compare", default=None, help="write the EGL | mjx | diff panel here (first batch size)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
+    try:
+        for flag, path in (("--compare", args.compare), ("--out", args.out)):
+            if path:
+                cli.check_writable(path, flag)
+    except ValueError as e:
+        p.error(str(e))
 
     dev = jax.devices()[0]
     warp = config.warp_installed()
@@ -128,7 +133,7 @@ def main(argv=None) -> int:
     print(f"{'envs':>6} {'egl f/s':>9} {'mjx f/s':>9} {'mjx dev f/s':>11} {'mjx first s':>11} {'speed-up':>8}")
     cmp = None
     for n in args.num_envs:
-        env = DeclutterEnv(config.preset(args.preset, impl=impl), num_envs=n)
+        env = make_env(config.preset(args.preset, impl=impl), num_envs=n)
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
         egl = time_egl(env, take(states, min(n, args.egl_envs)), rcfg, args.iters)
         row = {"num_envs": n, "egl_fps": egl, "egl_envs_timed": min(n, args.egl_envs)}

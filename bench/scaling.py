@@ -26,16 +26,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from train_throughput import measure  # noqa: E402
 
-from mjx_declutter import sharding, train  # noqa: E402
+from mjx_declutter import cli, job, sharding  # noqa: E402
+from mjx_declutter.config import option  # noqa: E402
 from mjx_declutter.ddpg_her import TrainConfig  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
 class Scaling:
-    devices_list: tuple[int, ...] = ()  # device counts to measure; none: 1, 2, 4, … and all devices
-    strong: bool = False  # keep --num-envs and --batch-size global instead of per device
-    repeats: int = 2  # timed epochs per point (after the compiled first call)
-    out: str = "bench/results/scaling.json"  # JSON output path
+    devices_list: tuple[int, ...] = option((), "device counts to measure; none: 1, 2, 4, … and all devices")
+    strong: bool = option(False, "keep --num-envs and --batch-size global instead of per device")
+    repeats: int = option(2, "timed epochs per point (after the compiled first call)")
+    out: str = option("bench/results/scaling.json", "JSON output path")
 
 
 def device_counts(requested: tuple[int, ...], available: int) -> list[int]:
@@ -54,12 +55,16 @@ def main(argv=None):
     counts = []
 
     def check(env_cfg, base, bench):
+        cli.check_number("--repeats", bench.repeats, 1)
+        cli.check_writable(bench.out, "--out")
         counts.extend(device_counts(bench.devices_list, jax.device_count()))
         for d in counts:  # global sizes must split evenly (strong scaling)
             sharding.check_divisible(*_global(base, d, bench.strong), d)
 
-    env_cfg, base, bench = train.bench_configs("scaling", __doc__.split("\n\n")[0], Scaling, argv, "scaling", check)
-    from mjx_declutter.env import DeclutterEnv
+    # sharded=False: the sizes are per device (weak scaling), and check() splits them for every point
+    env_cfg, base, bench = job.bench_configs("scaling", __doc__.split("\n\n")[0], Scaling, argv, "scaling", check,
+                                             sharded=False)
+    from mjx_declutter.env import make_env
     device = jax.devices()[0]
     say = print if sharding.is_main() else (lambda *a, **k: None)
     say(f"task {env_cfg.task}, {device.device_kind} ({device.platform}) x{jax.device_count()}, "
@@ -70,7 +75,7 @@ def main(argv=None):
     for d in counts:
         num_envs, batch = _global(base, d, bench.strong)
         cfg = dataclasses.replace(base, num_envs=num_envs, batch_size=batch)
-        env = DeclutterEnv(env_cfg, num_envs=num_envs)  # per point, as train does (Warp sizes buffers for the batch)
+        env = make_env(env_cfg, num_envs=num_envs)  # per point, as train does (Warp sizes buffers for the batch)
         row = {"devices": d, "impl": env.impl,
                **measure(env, cfg, bench.repeats, sharding.make_mesh(jax.devices()[:d]))}
         row["speedup"] = row["env_steps_per_s"] / rows[0]["env_steps_per_s"] if rows else 1.0

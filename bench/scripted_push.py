@@ -11,8 +11,8 @@ commit 71d1cb4 (bench/RESULTS.md, "Push physics against FetchPush-v4").
 """
 from __future__ import annotations
 
-import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_declutter import config, scene  # noqa: E402
+from mjx_declutter import cli, config, scene  # noqa: E402
 
 FINGER_HALF = 0.012  # half width of the closed finger pair (m)
 
@@ -67,15 +67,15 @@ def run(env, resets: int, seed: int = 0):
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), resets))
     m = env.mj_model
     d = mujoco.MjData(m)
-    box = env._obj_body[0]
+    box = env.ids.obj_body[0]
     half = float(np.mean(env.cfg.free_size))
     ok, err, tilt = [], [], []
     for i in range(resets):
         env.write_mujoco(jax.tree_util.tree_map(lambda x: x[i], states), m, d)
         goal, phase, worst = np.asarray(states.info["goal"][i]), 0, 0.0
         for _ in range(env.episode_length):
-            a, phase = push_action(d.xpos[env._gripper].copy(), d.xpos[box].copy(), goal, phase, half,
-                                   float(env._grip_lo[2]))
+            a, phase = push_action(d.xpos[env.ids.gripper].copy(), d.xpos[box].copy(), goal, phase, half,
+                                   float(env.grip_lo[2]))
             env.step_mujoco(m, d, np.r_[a, 0.0])
             worst = max(worst, float(np.degrees(np.arccos(np.clip(d.xmat[box][8], -1.0, 1.0)))))
         e = float(np.linalg.norm(d.xpos[box] - goal))
@@ -86,22 +86,23 @@ def run(env, resets: int, seed: int = 0):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--resets", type=int, default=100, help="episodes, one per env reset")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--timestep", type=float, default=None, help="physics timestep (s); default: the preset's")
-    p.add_argument("--substeps", type=int, default=None, help="physics steps per control step")
+    p = cli.ArgumentParser(prog="scripted_push", description=__doc__.split("\n\n")[0])
+    p.add_argument("--resets", type=cli.at_least(1), default=100, help="episodes, one per env reset")
+    p.add_argument("--seed", type=cli.at_least(0), default=0)
+    p.add_argument("--timestep", type=cli.positive_float, default=None,
+                   help="physics timestep (s); default: the preset's")
+    p.add_argument("--substeps", type=cli.at_least(1), default=None, help="physics steps per control step")
     p.add_argument("--out", default=None, help="JSON output path")
     args = p.parse_args(argv)
-    if args.resets < 1:
-        p.error(f"--resets must be >= 1, got {args.resets}")
     over = {k: v for k, v in (("timestep", args.timestep), ("substeps", args.substeps)) if v is not None}
     try:
         cfg = config.preset("push", **over).validate()
+        if args.out:
+            cli.check_writable(args.out, "--out")
     except ValueError as e:
         p.error(str(e))
-    from mjx_declutter.env import DeclutterEnv
-    ok, err, tilt = run(DeclutterEnv(cfg), args.resets, args.seed)
+    from mjx_declutter.env import make_env
+    ok, err, tilt = run(make_env(cfg, num_envs=args.resets), args.resets, args.seed)
     row = {"timestep": cfg.timestep, "substeps": cfg.substeps, "resets": args.resets, "success": float(ok.mean()),
            "median_err_mm": float(np.median(err) * 1e3), "median_max_tilt_deg": float(np.median(tilt)),
            "tilt_over_30": float(np.mean(tilt > 30))}
@@ -109,6 +110,7 @@ def main(argv=None):
     print(f"{row['timestep']:>9}{row['substeps']:>9}{row['resets']:>7}{row['success']:>8.2f}"
           f"{row['median_err_mm']:>8.1f}{row['median_max_tilt_deg']:>9.1f}{row['tilt_over_30']:>8.2f}")
     if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         Path(args.out).write_text(json.dumps(row, indent=1))
     return row
 

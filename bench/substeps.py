@@ -28,6 +28,7 @@ import copy
 import dataclasses
 import datetime
 import json
+import math
 import os
 import platform
 import sys
@@ -40,8 +41,8 @@ import mujoco
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's package
-from mjx_declutter import config, scene  # noqa: E402
-from mjx_declutter.env import DeclutterEnv  # noqa: E402
+from mjx_declutter import cli, config, scene  # noqa: E402
+from mjx_declutter.env import make_env  # noqa: E402
 
 SETTINGS = ("1x40", "0.5x80", "2x20", "4x10", "5x8", "8x5", "10x4", "20x2")  # timestep in ms x substeps
 REFERENCE = "1x40"
@@ -50,19 +51,37 @@ CLEARANCE = 0.06  # no other object centre within this of the pre-push point (m)
 CLEAR_Z = scene.TABLE_TOP + 0.1  # grip point below this: rise straight up before moving sideways (m)
 
 
-def _args():
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def setting(text: str) -> str:
+    """argparse type of a setting 'MSxN': a finite timestep > 0 ms times N >= 1 substeps."""
+    try:
+        dt, n = parse(text)
+        ok = math.isfinite(dt) and dt > 0 and n >= 1
+    except ValueError:
+        ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"must be timestep (ms) x substeps, e.g. 5x8, with both > 0, got {text}")
+    return text
+
+
+def _args(argv=None):
+    p = cli.ArgumentParser(prog="substeps", description=__doc__.split("\n")[0])
     p.add_argument("--presets", nargs="+", default=["single", "multi", "dense", "push"], choices=config.PRESETS)
-    p.add_argument("--settings", nargs="+", default=list(SETTINGS), help="timestep (ms) x substeps")
-    p.add_argument("--reference", default=REFERENCE, help="the setting every push is compared against")
-    p.add_argument("--seeds", type=int, default=8, help="random reset scenes per preset")
-    p.add_argument("--steps", type=int, default=50, help="control steps per run (50 = 2 s at 40 ms)")
-    p.add_argument("--mjx", nargs="*", default=["5x8", "2x20"], help="settings also run in MJX (none: skip)")
+    p.add_argument("--settings", nargs="+", type=setting, default=list(SETTINGS), help="timestep (ms) x substeps")
+    p.add_argument("--reference", type=setting, default=REFERENCE,
+                   help="the setting every push is compared against")
+    p.add_argument("--seeds", type=cli.at_least(1), default=8, help="random reset scenes per preset")
+    p.add_argument("--steps", type=cli.at_least(1), default=50, help="control steps per run (50 = 2 s at 40 ms)")
+    p.add_argument("--mjx", nargs="*", type=setting, default=["5x8", "2x20"],
+                   help="settings also run in MJX (none given: skip)")
     p.add_argument("--mjx-presets", nargs="+", default=["single", "push"], choices=config.PRESETS)
     p.add_argument("--quick", action="store_true",
                    help="smoke run: single, 2 scenes, the reference, the default and 20x2, no MJX")
     p.add_argument("--out", default="substeps.json", help="JSON output path")
-    a = p.parse_args()
+    a = p.parse_args(argv)
+    try:
+        cli.check_writable(a.out, "--out")
+    except ValueError as e:
+        p.error(str(e))
     if a.quick:
         a.presets, a.seeds, a.settings, a.mjx = ["single"], 2, [a.reference, default_setting(), "20x2"], []
     a.settings = list(dict.fromkeys([a.reference] + a.settings))  # the reference first, no repeats
@@ -94,12 +113,12 @@ def _run(env, m, state_i, substeps, actions=None, plan=None):
     objs, grips, acts = [], [], []
     wall = 0.0
     for t in range(len(actions) if actions is not None else plan["steps"]):
-        a = actions[t] if actions is not None else _controller(env, plan, d.xpos[env._gripper], t)
+        a = actions[t] if actions is not None else _controller(env, plan, d.xpos[env.ids.gripper], t)
         t0 = time.perf_counter()
         peer.step_mujoco(m, d, a)
         wall += time.perf_counter() - t0
-        objs.append(d.xpos[env._obj_body].copy())
-        grips.append(d.xpos[env._gripper].copy())
+        objs.append(d.xpos[env.ids.obj_body].copy())
+        grips.append(d.xpos[env.ids.gripper].copy())
         acts.append(a)
     bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
     finite = np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() and np.isfinite(objs).all()
@@ -109,7 +128,7 @@ def _run(env, m, state_i, substeps, actions=None, plan=None):
 
 def push_plan(env, state_i, steps):
     """Waypoints of the scripted push, or None when no free object has a clear pre-push point."""
-    pos = np.asarray(state_i.data.xpos[env._obj_body])
+    pos = np.asarray(state_i.data.xpos[env.ids.obj_body])
     lo = np.subtract(scene.TABLE_POS, scene.TABLE_HALF) + 0.03  # pre-push point and push end stay on the table
     hi = np.add(scene.TABLE_POS, scene.TABLE_HALF) - 0.03
     # Boxes first: they slide; a lying capsule or a sphere rolls on past the push (single's free one is a capsule).
@@ -124,7 +143,7 @@ def push_plan(env, state_i, steps):
             end = pos[i, :2] + u * 0.12
             if (np.linalg.norm(others - pre, axis=-1).min(initial=1.0) > CLEARANCE
                 and (pre > lo).all() and (pre < hi).all() and (end > lo).all() and (end < hi).all()):
-                return {"obj": i, "shape": env.slots[i].shape, "u": u, "pre": pre, "low": float(env._grip_lo[2]),
+                return {"obj": i, "shape": env.slots[i].shape, "u": u, "pre": pre, "low": float(env.grip_lo[2]),
                         "steps": steps}
     return None
 
@@ -147,9 +166,9 @@ def _controller(env, plan, grip, t):
 
 def rest_stats(env, state_i, traj):
     """Largest displacement (m) of any object, and how many stacked upper objects fell > half their height."""
-    obj0 = np.asarray(state_i.data.xpos[env._obj_body])
+    obj0 = np.asarray(state_i.data.xpos[env.ids.obj_body])
     moved = float(np.linalg.norm(traj["obj"] - obj0, axis=-1).max()) if np.isfinite(traj["obj"]).all() else np.inf
-    hh = np.asarray(env._half_height(jnp.asarray(state_i.info["scene"]["size"])))
+    hh = np.asarray(env.half_height(jnp.asarray(state_i.info["scene"]["size"])))
     upper = np.array([i for i, s in enumerate(env.slots) if s.stack >= 0 and s.level >= 1], np.int32)
     fell = (traj["obj"][:, upper, 2].min(0) < obj0[upper, 2] - hh[upper]) if len(upper) else np.zeros(0, bool)
     return moved, int(fell.sum())
@@ -211,12 +230,12 @@ def sweep_mjx(name, states, settings, refs, plans, c_runs, steps):
                                          for k in range(n)]))
     for s in settings:
         dt, sub = parse(s)
-        env = DeclutterEnv(config.preset(name, timestep=dt, substeps=sub))
+        env = make_env(config.preset(name, timestep=dt, substeps=sub), num_envs=n)
 
         def rollout(state, actions):
             def body(st, a):
                 st = env.step(st, a)
-                return st, (st.data.xpos[env._obj_body], st.data.xpos[env._gripper])
+                return st, (st.data.xpos[env.ids.obj_body], st.data.xpos[env.ids.gripper])
             return jax.lax.scan(body, state, actions)[1]
 
         run = jax.jit(lambda sts, acts: jax.lax.map(lambda sa: rollout(*sa), (sts, acts)))
@@ -276,8 +295,8 @@ def _cpu() -> str:
         return platform.processor()
 
 
-def main():
-    a = _args()
+def main(argv=None):
+    a = _args(argv)
     meta = {"cpu": _cpu(), "cpu_count": os.cpu_count(), "platform": platform.platform(),
             "python": sys.version.split()[0], "mujoco": mujoco.__version__, "jax": jax.__version__,
             "jax_device": jax.devices()[0].device_kind,
@@ -289,7 +308,7 @@ def main():
               f"{'C env st/s':>11}")
     results, mjx_rows = [], {}
     for name in a.presets:
-        env = DeclutterEnv(config.preset(name))
+        env = make_env(config.preset(name), num_envs=a.seeds)
         meta.setdefault("solver", {"iterations": env.cfg.solver_iterations, "ls_iterations": env.cfg.ls_iterations,
                                    "integrator": "implicitfast", "cone": "pyramidal"})
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), a.seeds))
@@ -315,6 +334,7 @@ def main():
             same = c_push_runs(env, states, plans, refs, [s for s in a.mjx if s != a.reference], a.steps)
             same[a.reference] = refs
             mjx_rows[name] = sweep_mjx(name, states, a.mjx, refs, plans, same, a.steps)
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         with open(a.out, "w") as f:  # after every preset, so a cut-off run keeps what it measured
             json.dump({"meta": meta, "results": results, "mjx": mjx_rows}, f, indent=1)
     print(f"wrote {a.out}")

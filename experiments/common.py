@@ -28,7 +28,6 @@ The scripts that train nothing (exp6, exp5 --static) take only --quick, --out an
 """
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import csv
 import dataclasses
@@ -47,7 +46,7 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from mjx_declutter import cli  # noqa: E402
+from mjx_declutter import checkpoint, cli  # noqa: E402
 
 QUICK = ("--episode-length 4 --num-envs 2 --n-cycles 1 --n-batches 1 --n-test 1 --layers 1 --hidden 16 "
          "--batch-size 8 --buffer-size 64 --epochs 2 --render-height 60 --render-width 80").split()
@@ -84,8 +83,9 @@ def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool 
     p.add_argument("--out", default=None, help=f"output folder (default docs/results/{name})")
     p.add_argument("--only", nargs="+", default=(), choices=list(labels), help="run only these variants")
     if training:
-        p.add_argument("--seeds", type=int, default=None, help="seeds per variant (default 3, quick 1)")
-        p.add_argument("--jobs", type=int, default=1, help="trainings at once, as subprocesses (default 1: in-process)")
+        p.add_argument("--seeds", type=cli.at_least(1), default=None, help="seeds per variant (default 3, quick 1)")
+        p.add_argument("--jobs", type=cli.at_least(1), default=1,
+                       help="trainings at once, as subprocesses (default 1: in-process)")
         p.add_argument("--resume", action="store_true", help="continue the runs already in --out from their "
                                                              "checkpoints (a larger --epochs or a new --max-minutes)")
         p.add_argument("--redraw", action="store_true", help="train nothing: write the CSV, PNG and card.json again "
@@ -93,14 +93,14 @@ def parse(name: str, doc: str, labels: Sequence[str], argv=None, training: bool 
     p.set_defaults(seeds=None, jobs=1, resume=False, redraw=False)
     a = p.parse_args(argv)
     seeds = a.seeds if a.seeds is not None else (1 if a.quick else 3)
-    if seeds < 1:
-        cli.fail(prog, f"--seeds must be >= 1, got {seeds}")
-    if a.jobs < 1:
-        cli.fail(prog, f"--jobs must be >= 1, got {a.jobs}")
     out = a.out or (os.path.join("runs", "experiments-quick", name) if a.quick else os.path.join("docs", "results",
                                                                                                   name))
     if a.redraw and (a.resume or extra):
         cli.fail(prog, "--redraw trains nothing: it takes no --resume and no train flags after --")
+    try:
+        cli.check_writable(out, "--out", folder=True)
+    except ValueError as e:
+        cli.fail(prog, e)
     return Args(a.quick, out, seeds, tuple(a.only), extra, prog, a.jobs, a.resume, a.redraw)
 
 
@@ -150,19 +150,19 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
     """Train each variant x seed. With --jobs 1 a failure ends the program at once, with more the other runs
     finish first. Every run's rows are read back from its metrics.jsonl, so a resumed run's include the epochs
     of the earlier invocations."""
-    from mjx_declutter import train
-    size, train_parser = QUICK if args.quick else FULL, train.parser()  # parsed once per run for its --epochs
+    from mjx_declutter import job, train
+    size, train_parser = QUICK if args.quick else FULL, job.parser()  # parsed once per run for its --epochs
     runs, done = [], []  # (label, seed, logdir, argv) to train; (label, seed, logdir) already at their --epochs
     for label, seed, logdir in _logdirs(args, variants):
         argv = [*size, *base, *variants[label], "--seed", str(seed), "--logdir", logdir, "--no-progress", *args.extra]
-        latest = train.latest_epoch(logdir)
-        logged = train.logged_epoch(logdir) if latest is None else 0  # > 1: a run held only as its logs
+        latest = checkpoint.latest_epoch(logdir)
+        logged = checkpoint.logged_epoch(logdir) if latest is None else 0  # > 1: a run held only as its logs
         if (latest is not None or logged > 1) and not args.resume:
             cli.fail(args.prog, f"{logdir} already holds a run; pass --resume to continue it, remove it or "
                                 "pass another --out")
         # argv is parsed here only for a run already there: a flag train rejects is the child's error
         reached = latest or logged
-        if args.resume and reached and reached >= cli.given(train_parser, argv)["epochs"]:
+        if args.resume and reached and reached >= job.with_recipe(cli.given(train_parser, argv))["epochs"]:
             done.append((label, seed, logdir))
         elif logged > 1:
             cli.fail(args.prog, f"{logdir} holds the logs of {logged} epochs but no checkpoint to continue "

@@ -90,7 +90,7 @@ def static(argv):
                           training=False)
     import jax
     import numpy as np
-    from mjx_declutter import cli, config, hed_flax, play
+    from mjx_declutter import cli, config, hed_flax, rollout
     from mjx_declutter.env import DeclutterEnv
     from mjx_declutter.perception import Perception, PerceptionConfig
     from objects_revealed import HELD_OUT_KEY
@@ -100,8 +100,8 @@ def static(argv):
         params = hed_flax.load_params()
     except hed_flax.WeightsError as e:
         cli.fail(args.prog, e)
-    env = DeclutterEnv(config.preset("multi", **({"episode_length": 8} if args.quick else {})))
-    start, end = play.run_episode(env, play.sweep_policy(env), jax.random.PRNGKey(HELD_OUT_KEY), n)
+    env = DeclutterEnv(config.preset("multi", **({"episode_length": 8} if args.quick else {})), num_envs=n)
+    start, end = rollout.run_episode(env, rollout.sweep_policy(env), jax.random.PRNGKey(HELD_OUT_KEY), n)
     rows, table = [], []
     for h, w in sizes:
         # One image per HED call above 720x1080: a 1080x2060 float32 VGG holds gigabytes of activations.

@@ -51,7 +51,7 @@ def main(argv=None):
         cli.fail(args.prog, e)
     rows = []
     for n in levels:
-        env = DeclutterEnv(clutter(n))
+        env = DeclutterEnv(clutter(n), num_envs=scenes)
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1000 + n), scenes))
         p = Perception(env, PerceptionConfig(render_height=size[0], render_width=size[1]), params)
         try:

@@ -4,7 +4,7 @@ Metric: ground-truth visible objects (segmentation render, render.py; arm hidden
 episode start, on held-out `multi` scenes (keys from HELD_OUT_KEY; train runs draw theirs from
 PRNGKey(--seed), seeds 0-2 in experiments/, so no scene is shared). Four policies play the same scenes: the
 trained declutter policy (--checkpoint), a uniformly random policy, a scripted sweep across the table
-(play.sweep_policy) and no-op. Reports a table with 95% bootstrap confidence intervals, the paired
+(rollout.sweep_policy) and no-op. Reports a table with 95% bootstrap confidence intervals, the paired
 differences against the trained policy, and a plot.
 
     python experiments/objects_revealed.py --quick --checkpoint DIR   # toy: 4 scenes, 4 steps, 60x80, CPU
@@ -26,7 +26,8 @@ import os
 import sys
 
 import common
-from mjx_declutter import cli
+from mjx_declutter import checkpoint, cli, config, rollout
+from mjx_declutter.ddpg_her import make_policy
 
 PROG = "experiments/objects_revealed.py"
 HELD_OUT_KEY = 0x5EED_0B5  # root of the evaluation scenes; never a training --seed
@@ -39,25 +40,31 @@ def _integer(text: str) -> int:
     return int(text, 0)
 
 
+_integer.__name__ = "int"
+scene_key = cli.at_least(0, _integer)  # argparse type of --scene-key: a PRNG seed, so not negative
+
+
 def parser():
     p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", metavar="DIR", help="logdir of the trained declutter run")
-    p.add_argument("--epoch", type=int, default=None, help="the checkpoint's epoch (default: the newest)")
+    p.add_argument("--epoch", type=cli.at_least(1), default=None, help="the checkpoint's epoch (default: the newest)")
     p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
     p.add_argument("--out", default=None, help="output folder (default docs/results/objects_revealed)")
-    p.add_argument("--scenes", type=int, default=None, help="held-out scenes (default 128, quick 4)")
+    p.add_argument("--scenes", type=cli.at_least(2), default=None,
+                   help="held-out scenes, at least 2 for a confidence interval (default 128, quick 4)")
     p.add_argument("--policies", nargs="+", choices=POLICIES, default=POLICIES,
                    help="policies to compare (trained needs --checkpoint)")
-    p.add_argument("--batch", type=int, default=128, help="scenes rolled out at once (vmapped)")
-    p.add_argument("--scene-key", type=_integer, default=HELD_OUT_KEY,
+    p.add_argument("--batch", type=cli.at_least(1), default=128, help="scenes rolled out at once (vmapped)")
+    p.add_argument("--scene-key", type=scene_key, default=HELD_OUT_KEY,
                    help=f"root key of the held-out scenes (default {HELD_OUT_KEY:#x}); another draws other scenes")
     p.add_argument("--baselines", metavar="DIR", help="reuse the baseline rows of an earlier run's folder "
                                                        "(same scenes) instead of playing them again")
-    p.add_argument("--preset", default="multi", help="EnvConfig preset of the scenes")
-    p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: the preset's, "
-                                                                     "quick 4)")
-    p.add_argument("--render-height", type=int, default=None, help="render rows (default 240, quick 60)")
-    p.add_argument("--render-width", type=int, default=None, help="render columns (default 320, quick 80)")
+    p.add_argument("--preset", default="multi", choices=config.PRESETS, help="EnvConfig preset of the scenes")
+    p.add_argument("--episode-length", type=cli.at_least(1), default=None,
+                   help="steps per episode (default: the preset's, quick 4)")
+    p.add_argument("--render-height", type=cli.at_least(8), default=None, help="render rows (default 240, quick 60)")
+    p.add_argument("--render-width", type=cli.at_least(8), default=None,
+                   help="render columns (default 320, quick 80)")
     return p
 
 
@@ -89,12 +96,11 @@ def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT
     start measurement for the next policy's call: the scenes' keys, and so their start, are the same."""
     import jax
     import numpy as np
-    from mjx_declutter import play
     keys = jax.random.split(jax.random.PRNGKey(scene_key), (n + batch - 1) // batch)
     out = {k: [] for k in COLUMNS}
     for i, key in enumerate(keys):
         m = min(batch, n - i * batch)
-        start, end, (blown, off) = play.rollout(env, act, key, m, record=_blowup_and_off)
+        start, end, (blown, off) = rollout.rollout(env, act, key, m, record=_blowup_and_off)
         blown, off = np.asarray(blown).any(0), np.asarray(off).sum(0)
         a = starts.get(i) if starts is not None else None
         if a is None:
@@ -128,7 +134,6 @@ def read_policy(rows: list[dict], name: str) -> dict:
 def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
     """The baseline policies' per-scene results in an earlier output folder, as evaluate() returns them;
     ValueError unless that run played the scenes described by ``want`` (card.json fields)."""
-    import numpy as np
     try:
         with open(os.path.join(folder, "card.json")) as f:
             card = json.load(f)
@@ -155,34 +160,35 @@ def load_baselines(folder: str, want: dict, scene_view: dict) -> dict:
 def main(argv=None):
     p = parser()
     a = p.parse_args(argv)
-    from mjx_declutter import config, hed_flax, play
+    from mjx_declutter import hed_flax
     from mjx_declutter.env import DeclutterEnv
     from mjx_declutter.perception import Perception, PerceptionConfig
-    n = a.scenes or (4 if a.quick else 128)
-    h, w = a.render_height or (60 if a.quick else 240), a.render_width or (80 if a.quick else 320)
+    pick = lambda value, quick, full: value if value is not None else (quick if a.quick else full)
+    n, h, w = pick(a.scenes, 4, 128), pick(a.render_height, 60, 240), pick(a.render_width, 80, 320)
     out = a.out or os.path.join("docs", "results", "objects_revealed")
     try:
-        if n < 2 or a.batch < 1:
-            raise ValueError(f"--scenes must be >= 2 and --batch >= 1, got {n}, {a.batch}")
-        if a.checkpoint and not os.path.isdir(a.checkpoint):
-            raise ValueError(f"--checkpoint {a.checkpoint}: no such directory")
+        for flag, folder in (("--checkpoint", a.checkpoint), ("--baselines", a.baselines)):
+            if folder and not os.path.isdir(folder):
+                raise ValueError(f"{flag} {folder}: no such directory")
         if "trained" in a.policies and a.policies != POLICIES and not a.checkpoint:
             raise ValueError("--policies trained needs --checkpoint DIR")
-        length = {"episode_length": a.episode_length or 4} if a.quick or a.episode_length else {}
+        cli.check_writable(out, "--out", folder=True)
+        length = {"episode_length": pick(a.episode_length, 4, None)} if a.quick or a.episode_length else {}
         if a.checkpoint:  # the scenes are the preset's; what the policy sees follows the run it was trained in
-            trained_env, train_cfg, ts, a.epoch = play.load_checkpoint(a.checkpoint, a.epoch)  # the card names it
+            trained_env, train_cfg, ts, a.epoch = checkpoint.load_checkpoint(a.checkpoint, a.epoch)  # the card names it
             length.update({k: getattr(trained_env.cfg, k) for k in POLICY_VIEW})
-        env = DeclutterEnv(config.preset(a.preset, **length))
+        env = DeclutterEnv(config.preset(a.preset, **length), num_envs=min(a.batch, n))
         # The baselines never read the count, and ray-casting it every step is most of a CPU rollout's time: they
         # play the same scenes and physics without it (test_baselines_play_the_same_episodes_without_ray_counts).
-        blind = DeclutterEnv(config.preset(a.preset, **{**length, "ray_count": 0})) if env.cfg.ray_count else env
-        policies = {"random": (blind, play.random_policy(blind)), "sweep": (blind, play.sweep_policy(blind)),
-                    "noop": (blind, play.noop_policy(blind))}
+        blind = (DeclutterEnv(config.preset(a.preset, **{**length, "ray_count": 0}), num_envs=env.num_envs)
+                 if env.cfg.ray_count else env)
+        policies = {"random": (blind, rollout.random_policy(blind)), "sweep": (blind, rollout.sweep_policy(blind)),
+                    "noop": (blind, rollout.noop_policy(blind))}
         if a.checkpoint:
             if (trained_env.obs_size, trained_env.goal_size) != (env.obs_size, env.goal_size):
                 raise ValueError(f"the checkpoint's policy takes obs/goal sizes {trained_env.obs_size}/"
                                  f"{trained_env.goal_size}, the {a.preset} scenes give {env.obs_size}/{env.goal_size}")
-            policies = {"trained": (env, play.trained_policy(env, train_cfg, ts)), **policies}
+            policies = {"trained": (env, make_policy(env, train_cfg).mean(ts)), **policies}
         policies = {k: v for k, v in policies.items() if k in a.policies}
         results = {}
         if a.baselines:
@@ -218,7 +224,6 @@ def ordered(results: dict) -> dict:
 
 
 def report(out, results, a, n, size, env, quiet: bool = False):
-    import numpy as np
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "objects_revealed.csv"), "w", newline="") as f:
         wr = csv.writer(f)

@@ -22,21 +22,20 @@ import sys
 
 import common
 import objects_revealed as rev
-from mjx_declutter import cli
+from mjx_declutter import checkpoint, cli
 
 PROG = "experiments/select_epoch.py"
 
 
 def candidates(spec: str) -> tuple[str, list[int]]:
     """'DIR' (every epoch it keeps) or 'DIR:16-18,25' -> (DIR, epochs); ValueError naming the problem."""
-    from mjx_declutter import train
     logdir, _, epochs = spec.partition(":") if not os.path.isdir(spec) else (spec, "", "")
     if not os.path.isdir(logdir):
         raise ValueError(f"--checkpoint {logdir}: no such directory")
-    kept = sorted(set(train.saved_epochs(logdir)) | set(train.saved_epochs(logdir, train.POLICY)))
+    kept = sorted(set(checkpoint.saved_epochs(logdir)) | set(checkpoint.saved_epochs(logdir, checkpoint.POLICY)))
     if not epochs:
         if not kept:
-            raise ValueError(f"--checkpoint {logdir} holds no checkpoint (pass the --logdir of a train run)")
+            raise ValueError(f"--checkpoint {logdir} holds no checkpoint (--checkpoint takes a train run's logdir)")
         return logdir, kept
     out = []
     for part in epochs.split(","):
@@ -55,9 +54,10 @@ def parser():
     p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", nargs="+", required=True, metavar="DIR[:EPOCHS]",
                    help="train logdirs, each with the epochs to consider (default every kept epoch)")
-    p.add_argument("--scene-key", type=rev._integer, required=True,
+    p.add_argument("--scene-key", type=rev.scene_key, required=True,
                    help="root of the validation scenes; report the chosen epoch on another")
-    p.add_argument("--scenes", type=int, default=128, help="validation scenes per candidate")
+    p.add_argument("--scenes", type=cli.at_least(2), default=128,
+                   help="validation scenes per candidate, at least 2 for a confidence interval")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
     return p
@@ -78,12 +78,11 @@ def played(folder: str, epoch: int, scenes: int, key: int, quick: bool) -> bool:
 def main(argv=None):
     a = parser().parse_args(argv)
     try:
-        if a.scenes < 2:
-            raise ValueError(f"--scenes must be >= 2 (a confidence interval), got {a.scenes}")
         if a.scene_key == rev.HELD_OUT_KEY:
             raise ValueError(f"--scene-key {a.scene_key:#x} is objects_revealed's default report scenes; choose the "
                              "epoch on another key")
         runs = [candidates(s) for s in a.checkpoint]
+        cli.check_writable(a.out, "--out", folder=True)
     except ValueError as e:
         cli.fail(PROG, e)
     rows = []

@@ -2,9 +2,10 @@
 
 Each field ``name`` becomes ``--name`` (underscores as dashes), typed from its annotation: bool →
 ``--name/--no-name``, ``Literal[...]`` → choices, ``Optional[X]`` → X or ``none``, ``Tuple[X, ...]`` →
-several values. Help text is the field's ``metadata["help"]`` or else its trailing ``# comment`` in the
-class source. Every flag defaults to "not given", so that callers can tell explicit flags from defaults
-(presets and ``--resume`` need that); the help shows the dataclass default.
+several values. Help text is the field's ``metadata["help"]``, which ``config.option(default, help)`` sets;
+a field without one is a TypeError when the parser is built. Every flag defaults to "not given", so that
+callers can tell explicit flags from defaults (presets and ``--resume`` need that); the help shows the
+dataclass default.
 
 User errors (bad flags, bad values, ``ValueError`` from a config's ``validate()``) end the program with one
 line on stderr and exit status 2, never a traceback.
@@ -13,28 +14,62 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
-import io
+import importlib.util
+import math
 import os
+import re
+import signal
 import sys
 import tempfile
-import tokenize
 import typing
-from typing import Any, Iterable, Mapping, NoReturn, Sequence
+from typing import Any, Callable, Iterable, Mapping, NoReturn, Sequence
+
+
+class Interrupted(Exception):
+    """SIGINT or SIGTERM stopped a command. ``str(e)`` is the one line for the user (where it stopped, how to go
+    on); ``status`` the exit status, 128 + the signal: 130, 143."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.status = 128 + signum
+
+
+def exit_on_signals(prog: str) -> None:
+    """SIGINT and SIGTERM end the program at once, in one line and status 128 + signal: a command's handling while
+    it has nothing to save (starting, loading); its long work installs handlers of its own and then restores
+    these."""
+    def handle(signum, frame):
+        print(f"{prog}: {signal.Signals(signum).name}: stopped outside the epochs, with the checkpoints on disk as "
+              "they were", file=sys.stderr, flush=True)
+        os._exit(128 + signum)
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, handle)
+
+
+def ignore_signals_at_exit() -> None:
+    """After a command's work, as the program ends: SIGINT and SIGTERM are ignored. Python's teardown resets a
+    Python handler to the default one, which a signal in that window would die by (status −2), with nothing left
+    to save; an ignored signal is not reset. Only for a program's own end, never inside a caller's process."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line on stderr and exit status 2."""
+    """An ArgumentParser whose errors are one line on stderr and exit status 2.
+
+    A value refused by a bound type (``at_least``, ``above``, ``finite``) reads as train's config errors do:
+    ``--steps must be >= 1, got 0``, not argparse's ``argument --steps: must be >= 1, got 0``."""
 
     def error(self, message: str) -> NoReturn:
-        fail(self.prog, message)
+        fail(self.prog, re.sub(r"^argument ([^:/]+)(?:/[^:]+)?: (must be .*)$", r"\1 \2", message))
 
 
-def fail(prog: str, message: Any) -> NoReturn:
-    """Print ``prog: error: message`` as one line on stderr and exit with status 2."""
+def fail(prog: str, message: Any, status: int = 2) -> NoReturn:
+    """Print ``prog: error: message`` as one line on stderr and exit with ``status`` (2: a refused input)."""
     text = " ".join(str(message).split())
     sys.stderr.write(f"{prog}: error: {text}\n")
-    sys.exit(2)
+    sys.exit(status)
 
 
 def parse_size(s: str) -> tuple[int, int]:
@@ -47,51 +82,115 @@ def parse_size(s: str) -> tuple[int, int]:
     return h, w
 
 
-def check_logdir(path: str) -> None:
-    """Raise a one-line ValueError unless ``path`` is, or can be created as, a writable directory.
+def _problem(value, low, strict: bool) -> str | None:
+    """What ``value`` breaks of "finite, and >= low (> low if strict)", or None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "finite" if low is None else f"finite and {'>' if strict else '>='} {low}"
+    if low is not None and (value <= low if strict else value < low):
+        return f"{'>' if strict else '>='} {low}"
+    return None
 
-    Probes the directory (or its nearest existing parent) with a temporary directory that it removes again, so
-    that nothing is created or changed; unlike ``os.access`` this also answers right for root and read-only mounts.
-    """
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"--logdir {path} is a file, not a directory")
+
+def check_number(flag: str, value, low=None, strict: bool = False) -> None:
+    """Raise a one-line ValueError unless ``value`` (of ``flag``) is finite and >= ``low`` (> ``low`` if strict):
+    for flags that a dataclass declares (the learner benchmarks), checked after parsing."""
+    problem = _problem(value, low, strict)
+    if problem:
+        raise ValueError(f"{flag} must be {problem}, got {value}")
+
+
+def _bounded(kind: Callable, low, strict: bool) -> Callable:
+    def parse(text: str):
+        value = kind(text)  # a ValueError here is argparse's "invalid int value: 'abc'"
+        problem = _problem(value, low, strict)
+        if problem:
+            raise argparse.ArgumentTypeError(f"must be {problem}, got {text}")
+        return value
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def at_least(low, kind: Callable = int) -> Callable:
+    """argparse type: a number of ``kind`` (int, or float: finite too) >= ``low``. 0 is never a stand-in for a
+    default: a flag whose default depends on other flags defaults to None."""
+    return _bounded(kind, low, strict=False)
+
+
+def above(low, kind: Callable = float) -> Callable:
+    """argparse type: a finite number of ``kind`` > ``low``."""
+    return _bounded(kind, low, strict=True)
+
+
+positive_float = above(0)
+finite_float = _bounded(float, None, strict=False)
+
+
+def _probe(path: str, flag: str, shown: str | None = None) -> None:
+    """Raise a one-line ValueError (naming ``flag`` and ``shown``, the path as typed, default ``path``) unless the
+    nearest existing folder at or above ``path`` takes a new entry.
+
+    The probe is a temporary directory that it removes again, so that nothing is created or changed; unlike
+    ``os.access`` this also answers right for root and read-only mounts."""
+    shown = path if shown is None else shown
     parent = os.path.abspath(path)
     while not os.path.exists(parent):
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent):
-        raise ValueError(f"--logdir {path}: {parent} is a file, not a directory")
+        raise ValueError(f"{flag} {shown}: {parent} is a file, not a directory")
     try:
         os.rmdir(tempfile.mkdtemp(prefix=".probe-", dir=parent))
     except OSError as e:
-        raise ValueError(f"--logdir {path} is not writable: {e.strerror} in {parent}") from None
+        raise ValueError(f"{flag} {shown} is not writable: {e.strerror} in {parent}") from None
 
 
-def field_comments(cls: type) -> dict[str, str]:
-    """Trailing ``# comment`` of each ``name: type = default`` line in a dataclass's source, with the comment-only
-    lines right below it that continue it."""
-    try:
-        source = inspect.getsource(cls)
-    except (OSError, TypeError):
-        return {}
-    out, line_start = {}, {}
-    last = None  # (field, line) of the comment being continued
-    tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
-    for i, tok in enumerate(tokens):
-        if tok.type == tokenize.NAME and i + 1 < len(tokens) and tokens[i + 1].string == ":":
-            prev = tokens[i - 1] if i else None
-            if prev is None or prev.type in (tokenize.INDENT, tokenize.NEWLINE, tokenize.NL, tokenize.DEDENT):
-                line_start.setdefault(tok.start[0], tok.string)
-        elif tok.type == tokenize.COMMENT:
-            text = tok.string.lstrip("#").strip()
-            if tok.start[0] in line_start and line_start[tok.start[0]] not in out:
-                last = (line_start[tok.start[0]], tok.start[0])
-                out[last[0]] = text
-            elif last and tok.start[0] == last[1] + 1 and tok.line.lstrip().startswith("#"):
-                last = (last[0], tok.start[0])
-                out[last[0]] += " " + text
-            else:
-                last = None
-    return out
+def check_logdir(path: str, flag: str = "--logdir") -> None:
+    """Raise a one-line ValueError unless ``path`` is, or can be created as, a writable directory."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"{flag} {path} is a file, not a directory")
+    _probe(path, flag)
+
+
+def check_writable(path: str, flag: str, folder: bool = False) -> None:
+    """Raise a one-line ValueError unless ``path`` can be written: an output folder (``folder``, as
+    ``check_logdir``) or an output file, whose folders may still be missing (the writer creates them) but which is
+    not a directory itself. Call it before any work, so that a bad ``--out`` costs nothing."""
+    if folder:
+        return check_logdir(path, flag)
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path} is a directory, not a file")
+    if os.path.exists(path):
+        try:
+            open(path, "a").close()  # neither truncates nor changes the file's bytes or mtime
+        except OSError as e:
+            raise ValueError(f"{flag} {path} is not writable: {e.strerror}") from None
+        return
+    _probe(os.path.dirname(os.path.abspath(path)), flag, path)
+
+
+def check_module(module: str, package: str, flag: str) -> None:
+    """Raise a one-line ValueError unless ``module`` can be imported (found, not yet imported)."""
+    if importlib.util.find_spec(module) is None:
+        raise ValueError(f"{flag} needs the {package} package, which is not installed (pip install {package})")
+
+
+def flag(name: str) -> str:
+    """The flag of field ``name``: num_envs -> --num-envs."""
+    return "--" + name.replace("_", "-")
+
+
+def as_flags(values: Mapping[str, Any]) -> str:
+    """Field values as the flags that give them (what ``given`` parses back): --name value, --name / --no-name for
+    a bool, several values for a tuple, ``none`` for None, a whole float without its ``.0``."""
+    def shown(v):
+        text = "none" if v is None else repr(v) if isinstance(v, float) else str(v)
+        return text[:-2] if isinstance(v, float) and text.endswith(".0") else text
+    out = []
+    for name, v in values.items():
+        if isinstance(v, bool):
+            out.append(flag(name) if v else "--no-" + flag(name)[2:])
+        else:
+            out.append(" ".join([flag(name), *map(shown, v if isinstance(v, tuple) else (v,))]))
+    return " ".join(out)
 
 
 def _parse_optional(inner):
@@ -133,15 +232,17 @@ def add_dataclass(parser: argparse.ArgumentParser, cls: type, title: str,
     """
     choices, defaults, helps = choices or {}, defaults or {}, helps or {}
     hints = typing.get_type_hints(cls)
-    comments = field_comments(cls)
     group = parser.add_argument_group(title)
     for f in dataclasses.fields(cls):
+        if not f.metadata.get("help"):
+            raise TypeError(f"field {f.name!r} of {cls.__name__} has no help: declare it with "
+                            "config.option(default, help)")
         default = defaults.get(f.name, f.default if f.default is not dataclasses.MISSING else None)
         shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
-        text = helps.get(f.name) or f.metadata.get("help") or comments.get(f.name, "")
+        text = helps.get(f.name) or f.metadata["help"]
         kw = _kwargs(hints[f.name], choices.get(f.name))
         help_text = f"{text} (default: {shown})".replace("%", "%%")
-        group.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=None, help=help_text, **kw)
+        group.add_argument(flag(f.name), dest=f.name, default=None, help=help_text, **kw)
 
 
 def build_parser(prog: str, description: str, sections: Iterable[tuple]) -> ArgumentParser:

@@ -14,62 +14,78 @@ IMPLS = ("auto", "jax", "warp")
 GOAL_SIDES = ("gripper", "registered")
 
 
+def option(default, help: str, **kw):  # pylint: disable=redefined-builtin (argparse's name for it)
+    """A config dataclass field with its ``--help`` text, which cli.add_dataclass reads (every field needs one)."""
+    return dataclasses.field(default=default, metadata={"help": help}, **kw)
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    task: str = "declutter"  # reach | push (FetchReach/FetchPush known-answer tasks) | declutter (thesis)
-    preset: str = "single"  # name of the preset this config came from (informational)
-    n_objects: int = 3  # objects on the table (reach: 0, push: 1)
-    n_stacks: int = 1  # number of stacks; each holds `stack_height` objects, the rest lie free
-    stack_height: int = 2  # objects per stack, bottom to top
-    shapes: Tuple[str, ...] = SHAPES  # shapes drawn for free and behind objects; stacks are boxes
-    size_min: float = 0.008  # bound: no object half-size (m, any dimension) is smaller; the ranges below obey it
-    size_max: float = 0.055  # bound: no object half-size is larger (<= 0.06, the gripper opening)
-    free_size: Tuple[float, float] = (0.02, 0.035)  # half-size range (m, per dimension) of free objects
-    base_size: Tuple[float, float] = (0.012, 0.016)  # half footprint range (m, x and y) of a stack's bottom box
-    base_half_height: Tuple[float, float] = (0.013, 0.015)  # half-height range (m) of a stack's bottom box
-    cover_half_height: Tuple[float, float] = (0.015, 0.025)  # half-height range (m) of the box on a stack's
-    # bottom (level 1) and half-size range of boxes above it; kept low so the light bottom box sinks < 1 mm
-    stack_cover: float = 1.2  # level 1 overhangs the bottom box by stack_cover x its height on every side, so
-    # the 45° camera cannot see under it (1.0 hides it exactly at 45° elevation; far cells are seen at ~37°);
-    # 0: plain stacks, every level drawn like a free object (box base, any shape above)
-    n_behind: int = 0  # free objects hidden behind a stack: on the arm side, along the camera ray (<= n_stacks)
-    behind_size: Tuple[float, float] = (0.015, 0.025)  # half-size range (m, per dimension) of those objects
-    behind_gap: float = 0.004  # horizontal gap between a stack and the object behind it (m)
-    density: float = 400.0  # object density (kg/m^3); mass follows the per-episode size
-    randomize_size: bool = True  # draw object sizes per episode (else every range's midpoint)
-    randomize_color: bool = True  # draw object colours per episode (else a fixed palette)
-    scene_seed: int = 0  # seed of the compile-time shape assignment per object slot
-    spawn_half_extent: Tuple[float, float] = (0.2, 0.28)  # xy half extents of the spawn area around table centre
-    cell_margin: float = 0.003  # free space kept around the largest unit in a spawn-grid cell (m)
-    cell_jitter: float = 0.01  # units move up to this far (m, per axis) from their cell centre, within the margin
-    n_registered: int = 3  # registered objects (thesis §4.2): positions observed; ids 0..n_registered-1
-    n_registered_occluded: int = 2  # of those, how many are lower objects of stacks (occluded); rest unoccluded
-    reward: str = "exp6"  # declutter reward function, thesis Table 7.1
-    obs_goal: int = 3  # declutter observation/goal structure, thesis Table 7.2
-    goal_side: str = "gripper"  # achieved goal holds the gripper (HER relabels reach targets) | registered (Table 7.2)
-    near_threshold: float = 0.1  # "distance to registered object < 0.1" (thesis Table 7.1), m
-    off_table_penalty: float = 5.0  # declutter: reward -this per object that leaves the table (parked out of view)
-    # at that step; 5 is one contour at exp6's scale, 0 turns it off (docs/design.md, "Objects that leave the table")
-    ray_count: int = 0  # declutter: > 0, the env counts the objects the scene camera sees (raycount.py, a grid of
-    # this many ray rows) at reset and after every step, as its contour count: a dense ground-truth oracle that the
-    # perception loop does not overwrite (docs/perception.md, "Ray-cast count"); 0: counts come from perception
-    obs_time: bool = False  # append the episode's elapsed fraction t / episode_length to the observation: the
-    # episode has a fixed horizon, so without it the state is not Markov (docs/design.md, "Time in the observation")
-    distance_threshold: float = 0.05  # reach/push success radius (Fetch), m
-    target_range: float = 0.15  # reach/push goal offset range around the initial gripper (Fetch), m
-    obj_range: float = 0.15  # push object offset range around the initial gripper (Fetch), m
-    min_obj_gripper_dist: float = 0.1  # push: object starts at least this far from the gripper (Fetch), m
-    timestep: float = 0.005  # physics timestep (s); see docs/design.md "Physics setting"
-    substeps: int = 8  # physics steps per control step (control period = timestep * substeps)
-    solver_iterations: int = 8  # Newton solver iterations per physics step
-    ls_iterations: int = 8  # line-search iterations per solver iteration
-    max_geom_pairs: int = -1  # MJX broad-phase cap on candidate pairs per collision-function group (-1: all)
-    max_contact_points: int = -1  # MJX cap on emitted contacts per condim group (-1: all)
-    episode_length: int = 50  # control steps per episode (thesis §7.1)
-    action_scale: float = 0.05  # metres of mocap motion per unit action (Fetch)
-    impl: str = "jax"  # MJX backend: jax | warp (MuJoCo Warp, the [warp] extra) | auto (warp on a CUDA GPU if there)
-    nconmax: Optional[int] = None  # warp: contact slots per env; x num_envs = MJX's naconmax (None: sized from scene)
-    njmax: Optional[int] = None  # warp: constraint rows per env (None: sized from the scene, config.budget)
+    task: str = option("declutter", "reach | push (FetchReach/FetchPush known-answer tasks) | declutter (thesis)")
+    preset: str = option("single", "name of the preset this config came from (informational)")
+    n_objects: int = option(3, "objects on the table (reach: 0, push: 1)")
+    n_stacks: int = option(1, "number of stacks; each holds `stack_height` objects, the rest lie free")
+    stack_height: int = option(2, "objects per stack, bottom to top")
+    shapes: Tuple[str, ...] = option(SHAPES, "shapes drawn for free and behind objects; stacks are boxes")
+    size_min: float = option(0.008, "bound: no object half-size (m, any "
+                             "dimension) is smaller; the ranges below obey it")
+    size_max: float = option(0.055, "bound: no object half-size is larger (<= 0.06, the gripper opening)")
+    free_size: Tuple[float, float] = option((0.02, 0.035), "half-size range (m, per dimension) of free objects")
+    base_size: Tuple[float, float] = option((0.012, 0.016), "half footprint range (m, x and y) of a stack's bottom box")
+    base_half_height: Tuple[float, float] = option((0.013, 0.015), "half-height range (m) of a stack's bottom box")
+    cover_half_height: Tuple[float, float] = option((0.015, 0.025), "half-height range (m) of the box on a "
+                                                    "stack's bottom (level 1) and half-size range of boxes "
+                                                    "above it; kept low so the light bottom box sinks < 1 mm")
+    stack_cover: float = option(1.2, "level 1 overhangs the bottom box by stack_cover x its height on "
+                                "every side, so the 45° camera cannot see under it (1.0 hides it exactly "
+                                "at 45° elevation; far cells are seen at ~37°); 0: plain stacks, every "
+                                "level drawn like a free object (box base, any shape above)")
+    n_behind: int = option(0, "free objects hidden behind a stack: on the arm side, along the camera ray (<= n_stacks)")
+    behind_size: Tuple[float, float] = option((0.015, 0.025), "half-size range (m, per dimension) of those objects")
+    behind_gap: float = option(0.004, "horizontal gap between a stack and the object behind it (m)")
+    density: float = option(400.0, "object density (kg/m^3); mass follows the per-episode size")
+    randomize_size: bool = option(True, "draw object sizes per episode (else every range's midpoint)")
+    randomize_color: bool = option(True, "draw object colours per episode (else a fixed palette)")
+    scene_seed: int = option(0, "seed of the compile-time shape assignment per object slot")
+    spawn_half_extent: Tuple[float, float] = option((0.2, 0.28), "xy half extents of "
+                                                    "the spawn area around table centre")
+    cell_margin: float = option(0.003, "free space kept around the largest unit in a spawn-grid cell (m)")
+    cell_jitter: float = option(0.01, "units move up to this far (m, per axis) "
+                                "from their cell centre, within the margin")
+    n_registered: int = option(3, "registered objects (thesis §4.2): positions observed; ids 0..n_registered-1")
+    n_registered_occluded: int = option(2, "of those, how many are lower objects of stacks (occluded); rest unoccluded")
+    reward: str = option("exp6", "declutter reward function, thesis Table 7.1")
+    obs_goal: int = option(3, "declutter observation/goal structure, thesis Table 7.2")
+    goal_side: str = option("gripper", "achieved goal holds the gripper (HER "
+                            "relabels reach targets) | registered (Table 7.2)")
+    near_threshold: float = option(0.1, '"distance to registered object < 0.1" (thesis Table 7.1), m')
+    off_table_penalty: float = option(5.0, "declutter: reward -this per object that leaves the table "
+                                      "(parked out of view) at that step; 5 is one contour at exp6's scale, "
+                                      "0 turns it off (docs/design.md, \"Objects that leave the table\")")
+    ray_count: int = option(0, 'declutter: > 0, the env counts the objects the scene camera sees '
+                            '(raycount.py, a grid of this many ray rows) at reset and after every step, as '
+                            'its contour count: a dense ground-truth oracle that the perception loop does not '
+                            'overwrite (docs/perception.md, "Ray-cast count"); 0: counts come from perception')
+    obs_time: bool = option(False, "append the episode's elapsed fraction t / episode_length to "
+                            "the observation: the episode has a fixed horizon, so without it the "
+                            "state is not Markov (docs/design.md, \"Time in the observation\")")
+    distance_threshold: float = option(0.05, "reach/push success radius (Fetch), m")
+    target_range: float = option(0.15, "reach/push goal offset range around the initial gripper (Fetch), m")
+    obj_range: float = option(0.15, "push object offset range around the initial gripper (Fetch), m")
+    min_obj_gripper_dist: float = option(0.1, "push: object starts at least this far from the gripper (Fetch), m")
+    timestep: float = option(0.005, 'physics timestep (s); see docs/design.md "Physics setting"')
+    substeps: int = option(8, "physics steps per control step (control period = timestep * substeps)")
+    solver_iterations: int = option(8, "Newton solver iterations per physics step")
+    ls_iterations: int = option(8, "line-search iterations per solver iteration")
+    max_geom_pairs: int = option(-1, "MJX broad-phase cap on candidate pairs per collision-function group (-1: all)")
+    max_contact_points: int = option(-1, "MJX cap on emitted contacts per condim group (-1: all)")
+    episode_length: int = option(50, "control steps per episode (thesis §7.1)")
+    action_scale: float = option(0.05, "metres of mocap motion per unit action (Fetch)")
+    impl: str = option("jax", "MJX backend: jax | warp (MuJoCo Warp, the "
+                       "[warp] extra) | auto (warp on a CUDA GPU if there)")
+    nconmax: Optional[int] = option(None, "warp: contact slots per env; x num_envs "
+                                    "= MJX's naconmax (None: sized from scene)")
+    njmax: Optional[int] = option(None, "warp: constraint rows per env (None: sized from the scene, config.budget)")
 
     @property
     def control_dt(self) -> float:
@@ -77,6 +93,7 @@ class EnvConfig:
 
     def validate(self) -> "EnvConfig":
         """Host-side check of user input; raises ValueError with a one-line message. Returns self."""
+        check_finite(self)
         _check(self.task in TASKS, f"task must be one of {TASKS}, got {self.task!r}")
         _check(self.reward in REWARDS, f"reward must be one of {REWARDS}, got {self.reward!r}")
         _check(self.obs_goal in (1, 2, 3), f"obs_goal must be 1, 2 or 3, got {self.obs_goal!r}")
@@ -116,6 +133,11 @@ class EnvConfig:
                f"need timestep > 0 and substeps >= 1, got {self.timestep}, {self.substeps}")
         _check(self.episode_length >= 1, f"episode_length must be >= 1, got {self.episode_length}")
         _check(self.action_scale > 0, f"action_scale must be > 0, got {self.action_scale}")
+        for name in ("density", "near_threshold", "distance_threshold"):
+            _check(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("target_range", "obj_range", "min_obj_gripper_dist"):
+            _check(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
+        _check(min(self.spawn_half_extent) > 0, f"spawn_half_extent must be > 0, got {self.spawn_half_extent}")
         _check(self.solver_iterations >= 1 and self.ls_iterations >= 1,
                f"solver_iterations and ls_iterations must be >= 1, got {self.solver_iterations}, {self.ls_iterations}")
         if self.task == "reach":
@@ -165,6 +187,16 @@ def budget(cfg: EnvConfig) -> Tuple[int, int]:
 def _check(ok: bool, message: str) -> None:
     if not ok:
         raise ValueError(message)
+
+
+def check_finite(cfg) -> None:
+    """ValueError naming the first float field of the config dataclass ``cfg`` (alone or in a tuple) that is NaN
+    or infinite. Each config's validate() runs it first: a range check such as ``x < 0`` reads NaN as in range."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        values = value if isinstance(value, tuple) else (value,)
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise ValueError(f"{f.name} must be finite, got {value}")
 
 
 _PRESETS = {

@@ -13,9 +13,10 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_declutter.camera import REF_AREA
+
 MODES = {"external": cv2.RETR_EXTERNAL, "list": cv2.RETR_LIST, "ccomp": cv2.RETR_CCOMP,
          "tree": cv2.RETR_TREE}
-_REF_AREA = 240 * 320  # the image area min_area is stated at (render.py's default size)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,7 +123,7 @@ def find_contours(prob, cfg: ContourConfig = ContourConfig(), roi=None) -> list[
     masks = edge_masks(prob, cfg, roi)
     added = masks.ndim == 2
     masks = masks[None] if added else masks
-    min_area = cfg.min_area * masks.shape[1] * masks.shape[2] / _REF_AREA
+    min_area = cfg.min_area * masks.shape[1] * masks.shape[2] / REF_AREA
     out = []
     for m in masks:
         contours, _ = cv2.findContours(m, MODES[cfg.mode], cv2.CHAIN_APPROX_SIMPLE)

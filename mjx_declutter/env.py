@@ -1,14 +1,18 @@
-"""DeclutterEnv: the MJX environment of thesis §5 / §7.2-7.3, plus FetchReach / FetchPush known-answer tasks.
+"""The MJX environments of thesis §5 / §7.2-7.3: decluttering, plus the FetchReach / FetchPush known-answer tasks.
 
-The class does every untraced thing (MJCF, `mjx.put_model`, id lookups, settling the arm onto the mocap
-with MuJoCo C). `reset(key)` and `step(state, action)` are pure and unbatched; batch them with
-`jax.vmap` and auto-reset with `AutoReset`. See docs/design.md for the contract, the goal layout and the
-contour semantics.
+`GoalEnv` is the contract every task keeps (docs/design.md, "The environment contract"). `FetchEnv` holds what
+the tasks share: the Fetch-style arm on its mocap weld, the table objects and their physics, the health checks
+and Fetch's sparse distance reward. `ReachEnv`, `PushEnv` and `DeclutterEnv` add their placement, observation
+and reward; `make_env(cfg, num_envs)` returns the one cfg.task names.
+
+The classes do every untraced thing (MJCF, `mjx.put_model`, id lookups, settling the arm onto the mocap with
+MuJoCo C). `reset(key)` and `step(state, action)` are pure and unbatched; batch them with `jax.vmap` over
+`num_envs` envs and auto-reset with `AutoReset`. See docs/design.md for the goal layout and the contour semantics.
 """
-from typing import Any, Dict, Tuple
-
+import abc
 import contextlib
 import io
+from typing import Any, Dict, NamedTuple, Optional, Tuple
 
 import flax.struct
 import jax
@@ -22,7 +26,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # MJX prints "Failed to import 
 from mjx_declutter import config, raycount, scene
 from mjx_declutter.config import EnvConfig
 
-# Reward scales per thesis Table 7.1 over the raw terms of `DeclutterEnv._reward_terms`.
+# Reward scales per thesis Table 7.1 over the raw terms of `DeclutterEnv.compute_terms`.
 REWARD_SCALES = {
     "exp1": {"contours_vs_prev": 1.0},
     "exp2": {"contours_vs_prev": 1.0, "near_registered": 1.0},
@@ -37,9 +41,13 @@ CONTOUR_KEYS = ("contours", "contours_prev", "contours_start", "contours_max", "
 WORKSPACE_MARGIN = 0.02  # an object centre this far beyond the table top's edge is out of the workspace
 FAR = 1e6
 # MuJoCo Warp's overflow bits (mujoco_warp OverflowType) that mean a budget was too small and contacts or
-# constraint rows were dropped: NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, NVMAX. Solver and line-search
-# iteration limits (bits 9, 10) are not budgets and are left out.
+# constraint rows were dropped: NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, NVMAX. They stay set until reset.
 WARP_BUDGET_BITS = (1 << 0) | (1 << 1) | (1 << 2) | (1 << 3) | (1 << 4) | (1 << 7)
+# ITERATIONS and LS_ITERATIONS: the solver, or a line search, stopped at its iteration limit. Not budgets: the
+# step is only less converged. `step` clears them before its substeps, so they count this step's.
+WARP_SOLVER_LIMIT, WARP_LS_LIMIT = 1 << 9, 1 << 10
+WARP_LIMIT_BITS = WARP_SOLVER_LIMIT | WARP_LS_LIMIT
+WARP_FLAGS = ("overflow", "solver_limit", "ls_limit")  # the step metrics that overflow_flags fills
 
 
 @flax.struct.dataclass
@@ -52,15 +60,107 @@ class State:
     info: Dict[str, Any]
 
 
-class DeclutterEnv:
-    """Fetch-style arm on a cluttered table; tasks `reach`, `push` and `declutter` (cfg.task).
+class Ids(NamedTuple):
+    """MuJoCo ids and addresses of the scene, looked up once on the host (numpy). Object i is body `obj{i}`;
+    the first `n_registered` are the registered objects."""
+    gripper: int  # body id of `gripper`, whose position is the grip point
+    obj_body: np.ndarray  # (n_objects,) body ids of obj0..obj{n-1}
+    obj_geom: np.ndarray  # (n_objects,) their geom ids (`obj{i}_geom`)
+    obj_qpos: np.ndarray  # (n_objects,) qpos address of each free joint: position at +0..2, quaternion at +3..6
+    obj_qvel: np.ndarray  # (n_objects,) dof address of each free joint: linear at +0..2, angular at +3..5
+    obj_dofs: np.ndarray  # (n_objects, 6) the six dof addresses of each free joint
+    arm_qpos: np.ndarray  # (7,) qpos addresses of scene.ARM_JOINTS
+    finger_qpos: np.ndarray  # (2,) qpos addresses of the left and right finger slides
+    finger_qvel: np.ndarray  # (2,) their dof addresses
 
-    `num_envs` matters only under the Warp backend, where all vmapped envs share one contact buffer of
-    nconmax x num_envs slots: pass the batch size that reset/step will be vmapped over.
+
+def lookup_ids(m: mujoco.MjModel, n_objects: int) -> Ids:
+    """Host: the `Ids` of a compiled scene with `n_objects` objects."""
+    obj_body = np.array([m.body(f"obj{i}").id for i in range(n_objects)], np.int32)
+    obj_qvel = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in obj_body], np.int32)
+    fingers = [m.joint(j).id for j in ("left_finger", "right_finger")]
+    return Ids(
+        gripper=m.body("gripper").id, obj_body=obj_body,
+        obj_geom=np.array([m.geom(f"obj{i}_geom").id for i in range(n_objects)], np.int32),
+        obj_qpos=np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in obj_body], np.int32), obj_qvel=obj_qvel,
+        obj_dofs=(obj_qvel[:, None] + np.arange(6)).astype(np.int32),
+        arm_qpos=np.array([m.jnt_qposadr[m.joint(j).id] for j in scene.ARM_JOINTS], np.int32),
+        finger_qpos=np.array([m.jnt_qposadr[j] for j in fingers]),
+        finger_qvel=np.array([m.jnt_dofadr[j] for j in fingers]))
+
+
+class GoalEnv(abc.ABC):
+    """The goal-env contract (docs/design.md, "The environment contract") that the learner and AutoReset use.
+
+    `reset`/`step` are pure and unbatched over `State`; `compute_reward` and `is_success` are pure over
+    (possibly relabelled) goals and broadcast over leading axes. `num_envs` is the batch that reset/step will be
+    vmapped over: the env owns it because MuJoCo Warp sizes one contact buffer for the whole batch when the env
+    is built.
     """
+    obs_size: int
+    goal_size: int
+    action_size: int
+    episode_length: int
+    num_envs: int
+    reward_terms: Tuple[str, ...] = ()  # raw reward terms (compute_terms), logged as metrics "reward/<term>"
+    reward_info_keys: Tuple[str, ...] = ()  # the info keys compute_reward reads; a learner keeps them for HER
+    reward_range: Optional[Tuple[float, float]] = None  # (lo, hi) of one step's reward, where exactly bounded
+
+    @abc.abstractmethod
+    def reset(self, key: jax.Array) -> State:
+        """A fresh episode. Pure and unbatched."""
+
+    @abc.abstractmethod
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step. Pure and unbatched."""
+
+    @abc.abstractmethod
+    def compute_reward(self, achieved_goal, desired_goal, info) -> jax.Array:
+        """Pure reward for (possibly relabelled) goals; broadcasts over leading axes of goals and info."""
+
+    @abc.abstractmethod
+    def is_success(self, achieved_goal, desired_goal) -> jax.Array:
+        """Pure success flag; broadcasts over leading axes."""
+
+    @abc.abstractmethod
+    def set_contours(self, state: State, counts: jax.Array) -> State:
+        """Inject a measured contour count (pure, unbatched)."""
+
+    def compute_terms(self, achieved_goal, desired_goal, info) -> Dict[str, jax.Array]:
+        """The raw reward terms named in `reward_terms`, before scaling; broadcasts like compute_reward."""
+        del achieved_goal, desired_goal, info
+        return {}
+
+
+def make_env(cfg: EnvConfig, num_envs: int = 1) -> "FetchEnv":
+    """The env of cfg.task (`ReachEnv`, `PushEnv` or `DeclutterEnv`), for `num_envs` vmapped envs."""
+    tasks = {"reach": ReachEnv, "push": PushEnv, "declutter": DeclutterEnv}
+    if cfg.task not in tasks:
+        raise ValueError(f"task must be one of {tuple(tasks)}, got {cfg.task!r}")
+    return tasks[cfg.task](cfg, num_envs=num_envs)
+
+
+class FetchEnv(GoalEnv):
+    """The Fetch-style arm on a table, shared by the tasks: a mocap weld moves the gripper by action[:3] x
+    action_scale per control step, within `grip_lo`..`grip_hi`; objects are free bodies whose size, colour and
+    mass each episode draws (`_sample_scene`). Reward and success are Fetch's: -1/0 by `distance_threshold`.
+
+    A task class sets `task` and `n_registered` and implements `_place` (object poses and goal at reset) and
+    `_task_obs` (its observation and goals).
+    """
+    task: str = ""  # the cfg.task this class serves
+    n_registered = 0  # registered objects (thesis §4.2): the first ids, whose positions are observed
+    action_size = 4
+    reward_range = (-1.0, 0.0)  # Fetch's sparse reward: -1 until the goal is within distance_threshold
+    ray_counter: Optional[raycount.RayCounter] = None  # the env's own visible-object count (DeclutterEnv)
 
     def __init__(self, cfg: EnvConfig, num_envs: int = 1):
         self.cfg = cfg.validate()
+        if cfg.task != self.task:
+            raise ValueError(f"{type(self).__name__} serves task {self.task!r}, not {cfg.task!r}: "
+                             "build the env with make_env(cfg)")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.impl = resolve_impl(cfg.impl)  # "jax" or "warp"; cfg.impl may say "auto"
         self.num_envs = num_envs
         self.nconmax, self.njmax = config.budget(cfg)
@@ -68,6 +168,8 @@ class DeclutterEnv:
         self.mjcf = scene.build_mjcf(cfg)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.mx = mjx.put_model(self.mj_model, impl=self.impl)
+        if self.impl == "warp":
+            self.mx = _quiet_limits(self.mx)
         # XLA:CPU runs MJX's vmapped kinematics ~100x slower per env than one env at a time, so on a CPU the
         # JAX backend's physics maps over a vmapped batch instead (docs/design.md, "Batching on the CPU").
         mapped = self.impl == "jax" and jax.default_backend() == "cpu"
@@ -76,65 +178,68 @@ class DeclutterEnv:
         # Warp's make_data takes the MjModel and the budgets; build it once and copy it in reset.
         self._data0 = None if self.impl == "jax" else mjx.make_data(
             self.mj_model, impl="warp", naconmax=self.nconmax * num_envs, njmax=self.njmax)
-        m = self.mj_model
         self.n_objects = cfg.n_objects
-        self.n_registered = {"declutter": cfg.n_registered, "push": 1, "reach": 0}[cfg.task]
         self.episode_length = cfg.episode_length
-        self.action_size = 4
-        self._gripper = m.body("gripper").id
-        self._obj_body = np.array([m.body(f"obj{i}").id for i in range(self.n_objects)], np.int32)
-        self._obj_geom = np.array([m.geom(f"obj{i}_geom").id for i in range(self.n_objects)], np.int32)
-        self._obj_qpos = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
-        self._obj_qvel = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in self._obj_body], np.int32)
-        self._obj_dofs = (self._obj_qvel[:, None] + np.arange(6)).astype(np.int32)
-        self._subtreemass0 = m.body_subtreemass.copy()  # compiled values; write_mujoco may edit mj_model
-        self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in scene.ARM_JOINTS], np.int32)
-        self._finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
-        self._finger_qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
-        self._rays = raycount.RayCounter(m, self._obj_geom, cfg.ray_count) if cfg.ray_count else None
+        self.ids = lookup_ids(self.mj_model, self.n_objects)
+        self._subtreemass0 = self.mj_model.body_subtreemass.copy()  # compiled values; write_mujoco may edit mj_model
         self._shape = np.array([["box", "sphere", "capsule"].index(s.shape) for s in self.slots], np.int32)
-        self._grid, self._cell = scene.grid(cfg)
-        self._layout_ids()
+        self._size_ids()
         self._grip_init = np.array(scene.GRIPPER_INIT[cfg.task], np.float32)
-        self._grip_lo = np.array([scene.TABLE_POS[0] - scene.TABLE_HALF[0] - 0.1,
-                                  scene.TABLE_POS[1] - scene.TABLE_HALF[1] - 0.1,
-                                  scene.TABLE_TOP + scene.FINGER_HALF_LENGTH + 0.003], np.float32)
-        self._grip_hi = np.array([scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1,
-                                  scene.TABLE_POS[1] + scene.TABLE_HALF[1] + 0.1, scene.TABLE_TOP + 0.6], np.float32)
+        # The mocap target's box: the table top + 0.1 m around, fingertips 3 mm above the table up to 0.6 m over it.
+        self.grip_lo = np.array([scene.TABLE_POS[0] - scene.TABLE_HALF[0] - 0.1,
+                                 scene.TABLE_POS[1] - scene.TABLE_HALF[1] - 0.1,
+                                 scene.TABLE_TOP + scene.FINGER_HALF_LENGTH + 0.003], np.float32)
+        self.grip_hi = np.array([scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1,
+                                 scene.TABLE_POS[1] + scene.TABLE_HALF[1] + 0.1, scene.TABLE_TOP + 0.6], np.float32)
         self._qpos0 = self._settled_qpos()
-        sizes = {"reach": (10, 3), "push": (25, 3)}
-        r, s = self.n_registered, cfg.obs_goal
-        self.obs_size, self.goal_size = sizes.get(cfg.task, (10 + 6 * r + (s >= 2), 3 * r + (s >= 2)))
-        self.obs_size += int(cfg.obs_time)
-        # Declutter parks an object that leaves the table (a counted part of the episode); push ends the episode
-        # as a blowup, as before: parked positions would become HER goals no push can reach.
-        self._parks = cfg.task == "declutter"
-        self._park_xy = scene.park_xy(self.n_objects).astype(np.float32)
-        # Raw reward terms (logged as metrics): off_table only with a penalty, so that runs without one store, and
-        # checkpoints of runs from before the field restore, the same per-transition info as before.
-        self.reward_terms = ()
-        if cfg.task == "declutter":
-            self.reward_terms = REWARD_TERMS + ((OFF_TABLE_TERM,) if cfg.off_table_penalty else ())
-        # The info keys compute_reward reads; a learner keeps these per transition for HER.
-        self.reward_info_keys = ("contours", "contours_prev", "contours_start") if cfg.task == "declutter" else ()
-        if cfg.task == "declutter" and cfg.off_table_penalty:
-            self.reward_info_keys += ("off_table",)
+        obs_size, self.goal_size = self._sizes()
+        self.obs_size = obs_size + int(cfg.obs_time)
+
+    # ---------------------------------------------------------------- task hooks
+    @abc.abstractmethod
+    def _sizes(self) -> Tuple[int, int]:
+        """(observation size without the time feature, goal size)."""
+
+    @abc.abstractmethod
+    def _place(self, keys, size: jax.Array, grip0: jax.Array):
+        """(object positions (n, 3) or None, quaternions (n, 4) or None, goal (3,)) of a fresh episode, from
+        keys (placement, goal, object) and the episode's object sizes."""
+
+    @abc.abstractmethod
+    def _task_obs(self, data: mjx.Data, info: Dict[str, Any], arm) -> Tuple[jax.Array, jax.Array, jax.Array]:
+        """(observation, achieved goal, desired goal) before the time feature; arm = (grip position, its
+        displacement over the last control step, finger positions, finger velocities x dt)."""
+
+    def _grip_command(self, action):
+        """The finger command in [-1, 1]: Fetch blocks the gripper for reach and push."""
+        del action
+        return 0.0
+
+    def _left_table(self, model, data, parked, left, size):
+        """(data, parked, ends) for the objects that left the table at this step (`left`): Fetch ends the episode
+        as a blowup (parked positions would become HER goals no push can reach)."""
+        del model, size
+        return data, parked, left.any()
+
+    def _measure(self, model: mjx.Model, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, Any]:
+        """info after a look at the scene: a task without its own count leaves it unmeasured."""
+        del model, data
+        return info
 
     # ---------------------------------------------------------------- setup (host)
     def _settled_qpos(self) -> np.ndarray:
         """Arm joint angles holding the gripper at its start pose: 1 s of MuJoCo C from an elbow-up guess."""
         m, d = self.mj_model, mujoco.MjData(self.mj_model)
-        d.qpos[self._arm_qpos] = scene.ARM_QPOS_GUESS
+        d.qpos[self.ids.arm_qpos] = scene.ARM_QPOS_GUESS
         d.mocap_pos[0] = self._grip_init
-        for i, q in zip(self._obj_qpos, range(self.n_objects)):
+        for i, q in zip(self.ids.obj_qpos, range(self.n_objects)):
             d.qpos[i:i + 3] = (3.0 + 0.2 * q, 0.0, 0.1)  # parked, out of the way
         for _ in range(int(1.0 / m.opt.timestep)):
             mujoco.mj_step(m, d)
         return d.qpos.copy()
 
-    # ---------------------------------------------------------------- per-episode scene
-    def _layout_ids(self) -> None:
-        """Host lookups for the per-episode layout: size draws per slot and which slot goes where."""
+    def _size_ids(self) -> None:
+        """Host lookups for the per-episode sizes: each slot's draw range, and which box a stack cover covers."""
         cfg, sl = self.cfg, self.slots
         rng = [scene.draw_range(cfg, x) for x in sl]
         self._size_lo = np.array([r[0] for r in rng], np.float32).reshape(-1, 3)
@@ -142,24 +247,6 @@ class DeclutterEnv:
         self._is_cover = np.array([scene.size_kind(cfg, x) == "cover" for x in sl], bool)
         bases = {x.stack: i for i, x in enumerate(sl) if x.stack >= 0 and x.level == 0}
         self._base_of = np.array([bases.get(x.stack, 0) for x in sl], np.int32)
-        self._stacked = np.array([i for i, x in enumerate(sl) if x.stack >= 0], np.int32)
-        self._stack_of = np.array([sl[i].stack for i in self._stacked], np.int32)
-        self._member = np.zeros((cfg.n_stacks, len(sl)), bool)  # [stack, slot]
-        self._member[self._stack_of, self._stacked] = True
-        self._open = np.array([i for i, x in enumerate(sl) if x.role == "free"], np.int32)
-        behind = sorted((x.anchor, i) for i, x in enumerate(sl) if x.role == "behind")
-        self._behind = np.array([i for _, i in behind], np.int32)
-        self._anchor = np.array([a for a, _ in behind], np.int32)
-        # Unit per slot (one yaw each): stacks 0..S-1, then free objects, then objects behind stacks.
-        unit = np.zeros(len(sl), np.int32)
-        unit[self._stacked] = self._stack_of
-        unit[self._open] = cfg.n_stacks + np.arange(len(self._open))
-        unit[self._behind] = cfg.n_stacks + len(self._open) + np.arange(len(self._behind))
-        self._unit = unit
-        self._plain = cfg.stack_cover == 0 and len(self._behind) == 0
-        if cfg.task == "declutter" and not self._plain:
-            self._pairs, self._singles = scene.tiling(cfg)
-            self._ny = len(self._grid) // len(np.unique(self._grid[:, 0]))
 
     # ---------------------------------------------------------------- per-episode scene
     def _sample_scene(self, key: jax.Array) -> Dict[str, jax.Array]:
@@ -192,11 +279,12 @@ class DeclutterEnv:
         rgba = jnp.concatenate([rgb, jnp.ones((n, 1))], -1)
         return {"size": size, "rgba": rgba, "mass": mass, "inertia": inertia}
 
-    def _model(self, scene_params: Dict[str, jax.Array]) -> mjx.Model:
-        """The MJX model with this env's per-episode object fields (batched under vmap)."""
+    def episode_model(self, scene_params: Dict[str, jax.Array]) -> mjx.Model:
+        """The MJX model of one episode: `mx` with the object fields of `scene_params` (state.info["scene"];
+        batched under vmap). Physics, kinematics and ray casts of that episode run on it."""
         if self.n_objects == 0:
             return self.mx
-        g, b, v = self._obj_geom, self._obj_body, self._obj_dofs
+        g, b, v = self.ids.obj_geom, self.ids.obj_body, self.ids.obj_dofs
         body_iw, dof_iw = _invweight(scene_params["mass"], scene_params["inertia"])
         return self.mx.tree_replace({
             "geom_size": self.mx.geom_size.at[g].set(scene_params["size"]),
@@ -212,7 +300,7 @@ class DeclutterEnv:
 
     def _subtreemass(self, mass, xp=jnp):
         """body_subtreemass with new object masses (objects are children of the world body)."""
-        base, b = self._subtreemass0, self._obj_body
+        base, b = self._subtreemass0, self.ids.obj_body
         delta = mass.sum() - base[b].sum()
         if xp is jnp:
             return jnp.asarray(base).at[b].set(mass).at[0].add(delta)
@@ -221,9 +309,329 @@ class DeclutterEnv:
         out[0] += delta
         return out
 
-    def _half_height(self, size: jax.Array) -> jax.Array:
-        """Vertical half extent of each object at rest (boxes upright, capsules lying)."""
+    def half_height(self, size: jax.Array) -> jax.Array:
+        """Vertical half extent of each object at rest (boxes upright, capsules lying), from its scene size."""
         return jnp.where(jnp.asarray(self._shape) == 0, size[:, 2], size[:, 0])
+
+    # ---------------------------------------------------------------- reset / step
+    def reset(self, key: jax.Array) -> State:
+        """A fresh episode. Pure and unbatched."""
+        k_rng, k_scene, k_place, k_goal, k_obj = jax.random.split(key, 5)
+        scene_params = self._sample_scene(k_scene)
+        data = mjx.make_data(self.mx, impl="jax") if self._data0 is None else self._data0
+        ftype = data.qpos.dtype  # float32 unless jax_enable_x64
+        qpos = jnp.asarray(self._qpos0, ftype)
+        grip0 = jnp.asarray(self._grip_init, ftype)
+        pos, quat, goal = self._place((k_place, k_goal, k_obj), scene_params["size"], grip0)
+        if self.n_objects:
+            adr = jnp.asarray(self.ids.obj_qpos)[:, None]
+            qpos = qpos.at[adr + jnp.arange(3)].set(pos).at[adr + 3 + jnp.arange(4)].set(quat)
+        data = data.replace(qpos=qpos.astype(ftype), mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu, ftype))
+        # Kinematics is all the observation needs; mjx.step runs the full forward pass before integrating.
+        model = self.episode_model(scene_params)
+        data = self._kinematics(model, data)
+        zero, no = jnp.zeros(()), jnp.zeros((), bool)
+        info = {
+            "rng": k_rng, "t": jnp.zeros((), jnp.int32), "goal": goal, "scene": scene_params,
+            "prev_grip": data.xpos[self.ids.gripper], "blowup": no, "overflow": no, "truncated": no,
+            "contours": zero, "contours_prev": zero, "contours_start": zero, "contours_max": zero,
+            "contours_measured": no, "parked": jnp.zeros(self.n_objects, bool), "off_table": zero,
+        }
+        info = self._measure(model, data, info)  # the starting count of the episode, where the env counts
+        obs = self._obs(data, info)
+        metrics = {"blowup": zero, "off_table": zero, "is_success": zero, "reward": zero,
+                   **{k: zero for k in WARP_FLAGS}, **{f"reward/{k}": zero for k in self.reward_terms}}
+        return State(data=data, obs=obs, reward=zero, done=jnp.zeros(()), metrics=metrics, info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step: move the mocap by action[:3] * action_scale, command the fingers, substep."""
+        self._check_action(action)
+        finite = jnp.isfinite(action).all()  # under jit a NaN/inf action cannot raise: it ends the episode as a blowup
+        action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
+        grip = state.data.xpos[self.ids.gripper]
+        model = self.episode_model(state.info["scene"])
+        data = self._physics(model, self._actuate(state.data, grip, action))
+
+        finite_state, out = self._health(data)  # before parking, which would overwrite a parked object's NaN
+        left = out & ~state.info["parked"]  # objects that left the table at this step (parked ones stay outside it)
+        data, parked, ends = self._left_table(model, data, state.info["parked"], left, state.info["scene"]["size"])
+        physical = ~finite_state | ends | ~finite
+        off_table = jnp.where(finite_state, left.sum(), 0).astype(jnp.float32)
+        flags = self.warp_flags(data)
+        # A budget overflow dropped contacts or rows: the physics is wrong, so it ends the episode like a blow-up
+        # and keeps the episode out of the replay buffer (info["blowup"] is what the learner reads).
+        blowup = physical | flags["overflow"]
+        t = state.info["t"] + 1
+        truncated = t >= self.cfg.episode_length
+        info = {**state.info, "t": t, "blowup": blowup, "overflow": flags["overflow"], "truncated": truncated,
+                "prev_grip": grip, "parked": parked, "off_table": off_table}
+        info = self._measure(model, data, info)  # poses one substep behind qpos, as mjx.step leaves them
+        obs = self._obs(data, info)
+        reward, terms = self._reward_and_terms(obs["achieved_goal"], obs["desired_goal"], info)
+        success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
+        reward = jnp.where(blowup, 0.0, reward)
+        done = (truncated | blowup).astype(jnp.float32)
+        # off_table counts the objects that left the table top at this step, in a finite state (push: its blowups).
+        metrics = {"blowup": physical.astype(jnp.float32), "off_table": off_table,
+                   **{k: v.astype(jnp.float32) for k, v in flags.items()},
+                   "is_success": success.astype(jnp.float32), "reward": reward,
+                   **{f"reward/{k}": v for k, v in terms.items()}}
+        return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+
+    def _actuate(self, data: mjx.Data, grip: jax.Array, action: jax.Array) -> mjx.Data:
+        """data with the mocap target and finger command of a clipped, finite action (Warp: this step's
+        iteration-limit bits cleared)."""
+        # Fetch re-anchors the mocap on the gripper each step, so the command never winds up.
+        target = jnp.clip(grip + action[:3] * self.cfg.action_scale, self.grip_lo, self.grip_hi)
+        fingers = data.qpos[self.ids.finger_qpos]
+        ctrl = jnp.clip(fingers + self._grip_command(action) * 0.05, *scene.FINGER_RANGE)
+        data = data.replace(mocap_pos=target[None].astype(data.mocap_pos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
+        if self.impl != "warp":
+            return data
+        bits = data._impl.overflow  # pylint: disable=protected-access (MuJoCo Warp's per-env overflow bitfield)
+        return data.replace(_impl=data._impl.replace(overflow=clear_limits(bits)))  # pylint: disable=protected-access
+
+    def _substeps(self, model: mjx.Model, data: mjx.Data) -> mjx.Data:
+        return jax.lax.fori_loop(0, self.cfg.substeps, lambda _, d: mjx.step(model, d), data)
+
+    def _check_action(self, action) -> None:
+        """Host-side check of an action given through the API: its shape always, its values when concrete.
+
+        Under jit or vmap the values are traced and cannot raise; `step` then treats a non-finite action as a blowup.
+        """
+        shape = action.shape if hasattr(action, "shape") else np.shape(action)
+        if shape != (self.action_size,):
+            raise ValueError(f"action must have shape ({self.action_size},), got {shape}")
+        if not isinstance(action, jax.core.Tracer) and not np.isfinite(np.asarray(action, np.float64)).all():
+            raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
+
+    def warp_flags(self, data: mjx.Data) -> Dict[str, jax.Array]:
+        """Bool flags of `WARP_FLAGS` for one env's data: a Warp budget overflowed in this episode (sticky until
+        reset), the solver or a line search hit its iteration limit in this step. Always false under JAX."""
+        if self.impl != "warp":
+            return {k: jnp.zeros((), bool) for k in WARP_FLAGS}
+        return overflow_flags(data._impl.overflow)  # pylint: disable=protected-access
+
+    def _health(self, data: mjx.Data) -> Tuple[jax.Array, jax.Array]:
+        """(finite: qpos, qvel and object positions are finite; out (n_objects,): the object's centre is outside
+        the table top (+ margin) or its height band, pushed off or launched; false where it is not finite)."""
+        finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
+        p = data.xpos[self.ids.obj_body]
+        half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
+        out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any(-1)
+        out_z = (p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)
+        return finite & jnp.isfinite(p).all(), out_xy | out_z
+
+    # ---------------------------------------------------------------- observations, rewards, contours
+    def _obs(self, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, jax.Array]:
+        """Goal-env observation dict. Velocities are per control step (Fetch multiplies by dt)."""
+        cfg, dt = self.cfg, self.cfg.control_dt
+        grip = data.xpos[self.ids.gripper]
+        grip_velp = grip - info["prev_grip"]  # displacement over the last control step = velp * dt
+        arm = (grip, grip_velp, data.qpos[self.ids.finger_qpos], data.qvel[self.ids.finger_qvel] * dt)
+        obs, ag, dg = self._task_obs(data, info, arm)
+        if cfg.obs_time:
+            obs = jnp.concatenate([obs, (info["t"] / cfg.episode_length)[None].astype(obs.dtype)])
+        clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=FAR, neginf=-FAR).astype(jnp.float32)
+        return {"observation": clean(obs), "achieved_goal": clean(ag), "desired_goal": clean(dg)}
+
+    def _reward_and_terms(self, achieved_goal, desired_goal, info):
+        """(reward, raw terms): Fetch's -(distance > distance_threshold), with no terms."""
+        del info
+        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
+        return -(d > self.cfg.distance_threshold).astype(jnp.float32), {}
+
+    def compute_reward(self, achieved_goal, desired_goal, info) -> jax.Array:
+        """Pure reward for (possibly relabelled) goals; broadcasts over leading axes of goals and info."""
+        return self._reward_and_terms(achieved_goal, desired_goal, info)[0]
+
+    def is_success(self, achieved_goal, desired_goal) -> jax.Array:
+        """Fetch: the achieved goal within distance_threshold (0.05 m) of the desired one."""
+        return jnp.linalg.norm(achieved_goal - desired_goal, axis=-1) < self.cfg.distance_threshold
+
+    def set_contours(self, state: State, counts: jax.Array) -> State:
+        """Inject a measured contour count (pure, unbatched; vmap for a batch).
+
+        The first measurement after reset sets current, previous, starting and max to `counts`; later ones
+        shift current into previous and raise max. The observation is refreshed; the reward is not.
+        """
+        info = _with_count(state.info, counts)
+        return state.replace(info=info, obs=self._obs(state.data, info))
+
+    # ---------------------------------------------------------------- host helpers
+    def write_mujoco(self, state_i: State, mj_model: mujoco.MjModel, mj_data: mujoco.MjData) -> None:
+        """Host: copy ONE env's state (qpos, qvel, mocap, ctrl, object size/rgba/mass/inertia) into MuJoCo C.
+
+        NOT a pure jittable method. Also refreshes geom_rbound/geom_aabb so MuJoCo C's broad phase matches.
+        """
+        d = state_i.data
+        mj_data.qpos[:] = np.asarray(d.qpos)
+        mj_data.qvel[:] = np.asarray(d.qvel)
+        mj_data.act[:] = np.asarray(d.act)
+        mj_data.ctrl[:] = np.asarray(d.ctrl)
+        mj_data.mocap_pos[:] = np.asarray(d.mocap_pos)
+        mj_data.mocap_quat[:] = np.asarray(d.mocap_quat)
+        mj_data.qacc_warmstart[:] = np.asarray(d.qacc_warmstart)
+        mj_data.time = float(d.time)
+        if self.n_objects:
+            self._write_scene(jax.tree_util.tree_map(np.asarray, state_i.info["scene"]), mj_model)
+        mujoco.mj_forward(mj_model, mj_data)
+
+    def _write_scene(self, sp: Dict[str, np.ndarray], mj_model: mujoco.MjModel) -> None:
+        """Host: one episode's object fields (state.info["scene"], numpy) into a MuJoCo C model."""
+        g, b, v = self.ids.obj_geom, self.ids.obj_body, self.ids.obj_dofs
+        mj_model.geom_size[g] = sp["size"]
+        mj_model.geom_rgba[g] = sp["rgba"]
+        mj_model.body_mass[b] = sp["mass"]
+        mj_model.body_inertia[b] = sp["inertia"]
+        body_iw, dof_iw = _invweight(sp["mass"], sp["inertia"], np)
+        mj_model.body_invweight0[b] = body_iw
+        mj_model.dof_invweight0[v] = dof_iw
+        # MuJoCo C's contact regularisation reads these too (stale values blow up light objects).
+        mj_model.dof_M0[v] = _dof_m0(sp["mass"], sp["inertia"], np)
+        mj_model.body_subtreemass[:] = self._subtreemass(sp["mass"], np)
+        aabb = _half_extents(self._shape, sp["size"])
+        mj_model.geom_aabb[g] = np.concatenate([np.zeros_like(aabb), aabb], -1)
+        mj_model.geom_rbound[g] = np.where(self._shape == 0, np.linalg.norm(sp["size"], axis=-1), aabb[:, 2])
+
+    def step_mujoco(self, mj_model: mujoco.MjModel, mj_data: mujoco.MjData, action) -> None:
+        """Host: the MuJoCo C peer of `step`'s physics (same mocap and finger rules, same substeps).
+
+        NOT a pure jittable method; no observation or reward. Used by MJX-vs-C tests and tools.
+        """
+        self._check_action(action)
+        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        grip = mj_data.xpos[self.ids.gripper].copy()
+        mj_data.mocap_pos[0] = np.clip(grip + a[:3] * self.cfg.action_scale, self.grip_lo, self.grip_hi)
+        ctrl = mj_data.qpos[self.ids.finger_qpos] + self._grip_command(a) * 0.05
+        mj_data.ctrl[:] = np.clip(ctrl, *scene.FINGER_RANGE)
+        mujoco.mj_step(mj_model, mj_data, nstep=self.cfg.substeps)
+
+
+class ReachEnv(FetchEnv):
+    """FetchReach: bring the gripper to a goal drawn within target_range of its start (no objects)."""
+    task = "reach"
+
+    def _sizes(self) -> Tuple[int, int]:
+        return 10, 3
+
+    def _place(self, keys, size, grip0):
+        cfg, (_, k_goal, _) = self.cfg, keys
+        return None, None, grip0 + jax.random.uniform(k_goal, (3,), minval=-cfg.target_range, maxval=cfg.target_range)
+
+    def _task_obs(self, data, info, arm):
+        grip, grip_velp, gripper_state, gripper_vel = arm
+        return jnp.concatenate([grip, gripper_state, grip_velp, gripper_vel]), grip, info["goal"]
+
+
+class PushEnv(FetchEnv):
+    """FetchPush: push one box to a goal on the table, the fingers blocked (docs/design.md, "The push scene")."""
+    task = "push"
+    n_registered = 1
+
+    def _sizes(self) -> Tuple[int, int]:
+        return 25, 3
+
+    def _place(self, keys, size, grip0):
+        """Fetch: the object's xy within obj_range of the gripper, at least min_obj_gripper_dist away; the goal's
+        within target_range, at the object's height."""
+        cfg, (_, k_goal, k_obj) = self.cfg, keys
+        offs = jax.random.uniform(k_obj, (16, 2), minval=-cfg.obj_range, maxval=cfg.obj_range)
+        ok = jnp.linalg.norm(offs, axis=-1) >= cfg.min_obj_gripper_dist
+        off = offs[jnp.argmax(ok)]
+        hh = self.half_height(size)
+        pos = jnp.concatenate([grip0[:2] + off, scene.TABLE_TOP + hh[:1]])[None]
+        quat = jnp.array([[1.0, 0.0, 0.0, 0.0]])
+        goal = jnp.concatenate([grip0[:2] + jax.random.uniform(k_goal, (2,), minval=-cfg.target_range,
+                                                               maxval=cfg.target_range), pos[0, 2:]])
+        return pos, quat, goal
+
+    def _task_obs(self, data, info, arm):
+        grip, grip_velp, gripper_state, gripper_vel = arm
+        dt = self.cfg.control_dt
+        b, v = self.ids.obj_body[0], self.ids.obj_qvel[0]
+        obj = data.xpos[b]
+        rot = _mat2euler(data.xmat[b])
+        velp = data.qvel[v:v + 3] * dt - grip_velp
+        velr = data.xmat[b] @ data.qvel[v + 3:v + 6] * dt  # free-joint angular velocity is in the body frame
+        obs = jnp.concatenate([grip, obj, obj - grip, gripper_state, rot, velp, velr, grip_velp, gripper_vel])
+        return obs, obj, info["goal"]
+
+
+class DeclutterEnv(FetchEnv):
+    """The thesis's decluttering task: push apart a cluttered table so the static camera sees more objects.
+
+    The gripper opens and closes (action[3]); an object that leaves the table is parked out of view and the
+    episode goes on; the reward is a thesis Table 7.1 function of contour counts (`set_contours`, or the env's
+    own `ray_counter` with cfg.ray_count) and of the registered objects' distance to the gripper.
+    """
+    task = "declutter"
+    reward_range = None  # bounded only through the scene's objects and Table 7.1's scales: no target clip
+
+    def __init__(self, cfg: EnvConfig, num_envs: int = 1):
+        super().__init__(cfg, num_envs)
+        if cfg.ray_count:
+            self.ray_counter = raycount.RayCounter(self.mj_model, self.ids.obj_geom, cfg.ray_count)
+        self._grid, self._cell = scene.grid(cfg)
+        self._layout_ids()
+        self._park_xy = scene.park_xy(self.n_objects).astype(np.float32)
+        # Raw reward terms (logged as metrics): off_table only with a penalty, so that runs without one store, and
+        # checkpoints of runs from before the field restore, the same per-transition info as before.
+        self.reward_terms = REWARD_TERMS + ((OFF_TABLE_TERM,) if cfg.off_table_penalty else ())
+        # The info keys compute_reward reads; a learner keeps these per transition for HER.
+        self.reward_info_keys = ("contours", "contours_prev", "contours_start")
+        if cfg.off_table_penalty:
+            self.reward_info_keys += ("off_table",)
+
+    @property
+    def n_registered(self) -> int:
+        return self.cfg.n_registered
+
+    def _sizes(self) -> Tuple[int, int]:
+        r, s = self.n_registered, self.cfg.obs_goal
+        return 10 + 6 * r + (s >= 2), 3 * r + (s >= 2)
+
+    def _grip_command(self, action):
+        return action[3]
+
+    def _left_table(self, model, data, parked, left, size):
+        """A counted part of the episode: the object rests out of view (`_park`) and the episode goes on."""
+        parked = parked | left
+        return self._park(model, data, parked, size), parked, jnp.zeros((), bool)
+
+    def _measure(self, model, data, info):
+        """With cfg.ray_count, the objects the camera sees become the contour count (reset: the starting one)."""
+        if self.ray_counter is None:
+            return info
+        return _with_count(info, self.ray_counter(model, data))
+
+    # ---------------------------------------------------------------- placement
+    def _place(self, keys, size, grip0):
+        del grip0
+        pos, yaw = self._place_declutter(keys[0], size)
+        return pos, self._object_quat(yaw), jnp.zeros(3)
+
+    def _layout_ids(self) -> None:
+        """Host lookups for the per-episode layout: which slot goes where."""
+        cfg, sl = self.cfg, self.slots
+        self._stacked = np.array([i for i, x in enumerate(sl) if x.stack >= 0], np.int32)
+        self._stack_of = np.array([sl[i].stack for i in self._stacked], np.int32)
+        self._member = np.zeros((cfg.n_stacks, len(sl)), bool)  # [stack, slot]
+        self._member[self._stack_of, self._stacked] = True
+        self._open = np.array([i for i, x in enumerate(sl) if x.role == "free"], np.int32)
+        behind = sorted((x.anchor, i) for i, x in enumerate(sl) if x.role == "behind")
+        self._behind = np.array([i for _, i in behind], np.int32)
+        self._anchor = np.array([a for a, _ in behind], np.int32)
+        # Unit per slot (one yaw each): stacks 0..S-1, then free objects, then objects behind stacks.
+        unit = np.zeros(len(sl), np.int32)
+        unit[self._stacked] = self._stack_of
+        unit[self._open] = cfg.n_stacks + np.arange(len(self._open))
+        unit[self._behind] = cfg.n_stacks + len(self._open) + np.arange(len(self._behind))
+        self._unit = unit
+        self._plain = cfg.stack_cover == 0 and len(self._behind) == 0
+        if not self._plain:
+            self._pairs, self._singles = scene.tiling(cfg)
+            self._ny = len(self._grid) // len(np.unique(self._grid[:, 0]))
 
     def _footprint(self, size: jax.Array, yaw: jax.Array, u: jax.Array = None) -> jax.Array:
         """Footprint radius of each object, or with `u` (..., 2) unit directions its support along u: how far
@@ -303,7 +711,7 @@ class DeclutterEnv:
 
     def _stack_z(self, size: jax.Array) -> jax.Array:
         """Centre heights: table top + the heights of the objects below in the same stack + own half height."""
-        hh = self._half_height(size)
+        hh = self.half_height(size)
         below = np.array([[1.0 if (p.stack == q.stack and p.stack >= 0 and p.level < q.level) else 0.0
                            for p in self.slots] for q in self.slots], np.float32).reshape(self.n_objects, -1)
         return scene.TABLE_TOP + jnp.asarray(below) @ (2 * hh) + hh
@@ -315,134 +723,6 @@ class DeclutterEnv:
         qlie = jax.vmap(_quat_mul, (0, None))(qyaw, lie)
         return jnp.where((jnp.asarray(self._shape) == 2)[:, None], qlie, qyaw)
 
-    # ---------------------------------------------------------------- reset / step
-    def reset(self, key: jax.Array) -> State:
-        """A fresh episode. Pure and unbatched."""
-        cfg = self.cfg
-        k_rng, k_scene, k_place, k_goal, k_obj = jax.random.split(key, 5)
-        scene_params = self._sample_scene(k_scene)
-        data = mjx.make_data(self.mx, impl="jax") if self._data0 is None else self._data0
-        ftype = data.qpos.dtype  # float32 unless jax_enable_x64
-        qpos = jnp.asarray(self._qpos0, ftype)
-        grip0 = jnp.asarray(self._grip_init, ftype)
-        goal = jnp.zeros(3)
-        if cfg.task == "declutter":
-            pos, yaw = self._place_declutter(k_place, scene_params["size"])
-            quat = self._object_quat(yaw)
-        elif cfg.task == "push":
-            # FetchPush: object xy within obj_range of the gripper, at least min_obj_gripper_dist away.
-            offs = jax.random.uniform(k_obj, (16, 2), minval=-cfg.obj_range, maxval=cfg.obj_range)
-            ok = jnp.linalg.norm(offs, axis=-1) >= cfg.min_obj_gripper_dist
-            off = offs[jnp.argmax(ok)]
-            hh = self._half_height(scene_params["size"])
-            pos = jnp.concatenate([grip0[:2] + off, scene.TABLE_TOP + hh[:1]])[None]
-            quat = jnp.array([[1.0, 0.0, 0.0, 0.0]])
-            goal = jnp.concatenate([grip0[:2] + jax.random.uniform(k_goal, (2,), minval=-cfg.target_range,
-                                                                   maxval=cfg.target_range), pos[0, 2:]])
-        else:
-            pos = quat = None
-            goal = grip0 + jax.random.uniform(k_goal, (3,), minval=-cfg.target_range, maxval=cfg.target_range)
-        if self.n_objects:
-            adr = jnp.asarray(self._obj_qpos)[:, None]
-            qpos = qpos.at[adr + jnp.arange(3)].set(pos).at[adr + 3 + jnp.arange(4)].set(quat)
-        data = data.replace(qpos=qpos.astype(ftype), mocap_pos=grip0[None], ctrl=jnp.zeros(self.mj_model.nu, ftype))
-        # Kinematics is all the observation needs; mjx.step runs the full forward pass before integrating.
-        model = self._model(scene_params)
-        data = self._kinematics(model, data)
-        zero = jnp.zeros(())
-        info = {
-            "rng": k_rng, "t": jnp.zeros((), jnp.int32), "goal": goal, "scene": scene_params,
-            "prev_grip": data.xpos[self._gripper], "blowup": jnp.zeros((), bool), "overflow": jnp.zeros((), bool),
-            "truncated": jnp.zeros((), bool), "contours": zero, "contours_prev": zero,
-            "contours_start": zero, "contours_max": zero, "contours_measured": jnp.zeros((), bool),
-            "parked": jnp.zeros(self.n_objects, bool), "off_table": zero,
-        }
-        if self._rays is not None:  # the starting count of the episode
-            info = _with_count(info, self._rays(model, data))
-        obs = self._obs(data, info)
-        metrics = {"blowup": zero, "off_table": zero, "overflow": zero, "is_success": zero, "reward": zero,
-                   **{f"reward/{k}": zero for k in self.reward_terms}}
-        return State(data=data, obs=obs, reward=zero, done=jnp.zeros(()), metrics=metrics, info=info)
-
-    def step(self, state: State, action: jax.Array) -> State:
-        """One control step: move the mocap by action[:3] * action_scale, command the fingers, substep."""
-        cfg = self.cfg
-        self._check_action(action)
-        finite = jnp.isfinite(action).all()  # under jit a NaN/inf action cannot raise: it ends the episode as a blowup
-        action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
-        data = state.data
-        grip = data.xpos[self._gripper]
-        # Fetch re-anchors the mocap on the gripper each step, so the command never winds up.
-        target = jnp.clip(grip + action[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
-        grip_cmd = action[3] if cfg.task == "declutter" else 0.0  # Fetch blocks the gripper for reach/push
-        fingers = data.qpos[self._finger_qpos]
-        ctrl = jnp.clip(fingers + grip_cmd * 0.05, *scene.FINGER_RANGE)
-        data = data.replace(mocap_pos=target[None].astype(data.mocap_pos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
-        model = self._model(state.info["scene"])
-        data = self._physics(model, data)
-
-        finite_state, out = self._health(data)  # before parking, which would overwrite a parked object's NaN
-        parked = state.info["parked"]
-        left = out & ~parked  # objects that left the table at this step (parked ones stay outside it)
-        if self._parks:  # a counted part of the episode: the object rests out of view, the episode goes on
-            parked = parked | left
-            data = self._park(model, data, parked, state.info["scene"]["size"])
-            physical = ~finite_state | ~finite
-        else:
-            physical = ~finite_state | left.any() | ~finite
-        off_table = jnp.where(finite_state, left.sum(), 0).astype(jnp.float32)
-        overflow = self._overflow(data)
-        # A budget overflow dropped contacts or rows: the physics is wrong, so it ends the episode like a blow-up
-        # and keeps the episode out of the replay buffer (info["blowup"] is what the learner reads).
-        blowup = physical | overflow
-        t = state.info["t"] + 1
-        truncated = t >= cfg.episode_length
-        info = {**state.info, "t": t, "blowup": blowup, "overflow": overflow, "truncated": truncated,
-                "prev_grip": grip, "parked": parked, "off_table": off_table}
-        if self._rays is not None:  # poses one substep behind qpos, as mjx.step leaves them (parked ones current)
-            info = _with_count(info, self._rays(model, data))
-        obs = self._obs(data, info)
-        reward, terms = self._reward_and_terms(obs["achieved_goal"], obs["desired_goal"], info)
-        success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
-        reward = jnp.where(blowup, 0.0, reward)
-        done = (truncated | blowup).astype(jnp.float32)
-        # off_table counts the objects that left the table top at this step, in a finite state (push: its blowups).
-        metrics = {"blowup": physical.astype(jnp.float32), "off_table": off_table,
-                   "overflow": overflow.astype(jnp.float32),
-                   "is_success": success.astype(jnp.float32), "reward": reward,
-                   **{f"reward/{k}": v for k, v in terms.items()}}
-        return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
-
-    def _substeps(self, model: mjx.Model, data: mjx.Data) -> mjx.Data:
-        return jax.lax.fori_loop(0, self.cfg.substeps, lambda _, d: mjx.step(model, d), data)
-
-    def _check_action(self, action) -> None:
-        """Host-side check of an action given through the API: its shape always, its values when concrete.
-
-        Under jit or vmap the values are traced and cannot raise; `step` then treats a non-finite action as a blowup.
-        """
-        shape = action.shape if hasattr(action, "shape") else np.shape(action)
-        if shape != (self.action_size,):
-            raise ValueError(f"action must have shape ({self.action_size},), got {shape}")
-        if not isinstance(action, jax.core.Tracer) and not np.isfinite(np.asarray(action, np.float64)).all():
-            raise ValueError(f"action must be finite, got {np.asarray(action).tolist()}")
-
-    def _overflow(self, data: mjx.Data) -> jax.Array:
-        """Warp: a contact or constraint budget overflowed in this episode (its flags are sticky until reset)."""
-        if self.impl != "warp":
-            return jnp.zeros((), bool)
-        return (data._impl.overflow & WARP_BUDGET_BITS) != 0  # pylint: disable=protected-access
-
-    def _health(self, data: mjx.Data) -> Tuple[jax.Array, jax.Array]:
-        """(finite: qpos, qvel and object positions are finite; out (n_objects,): the object's centre is outside
-        the table top (+ margin) or its height band, pushed off or launched; false where it is not finite)."""
-        finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
-        p = data.xpos[self._obj_body]
-        half = jnp.asarray(scene.TABLE_HALF) + WORKSPACE_MARGIN
-        out_xy = (jnp.abs(p[:, :2] - jnp.asarray(scene.TABLE_POS)) > half).any(-1)
-        out_z = (p[:, 2] < scene.TABLE_TOP - 0.05) | (p[:, 2] > scene.TABLE_TOP + 1.0)
-        return finite & jnp.isfinite(p).all(), out_xy | out_z
-
     def _park(self, model: mjx.Model, data: mjx.Data, parked: jax.Array, size: jax.Array) -> mjx.Data:
         """Objects flagged in `parked` (n_objects,) at rest at their parking places (scene.park_xy: behind
         scene_cam, far beyond the gripper's reach), upright on the table top's collision plane, which is infinite
@@ -451,9 +731,9 @@ class DeclutterEnv:
         Their poses come from MJX's kinematics at the new qpos. Every other body keeps the poses the physics left
         (one substep behind qpos, as mjx.step leaves them), so a step without a parked object is unchanged.
         """
-        adr = jnp.asarray(self._obj_qpos)[:, None] + jnp.arange(7)
-        dofs = jnp.asarray(self._obj_dofs)
-        xyz = jnp.concatenate([jnp.asarray(self._park_xy), (scene.TABLE_TOP + self._half_height(size))[:, None]], -1)
+        adr = jnp.asarray(self.ids.obj_qpos)[:, None] + jnp.arange(7)
+        dofs = jnp.asarray(self.ids.obj_dofs)
+        xyz = jnp.concatenate([jnp.asarray(self._park_xy), (scene.TABLE_TOP + self.half_height(size))[:, None]], -1)
         pose = jnp.concatenate([xyz, self._object_quat(jnp.zeros(self.n_objects))], -1).astype(data.qpos.dtype)
         keep = parked[:, None]
         moved = data.replace(
@@ -461,54 +741,34 @@ class DeclutterEnv:
             qvel=data.qvel.at[dofs].set(jnp.where(keep, 0.0, data.qvel[dofs])),
             qacc_warmstart=data.qacc_warmstart.at[dofs].set(jnp.where(keep, 0.0, data.qacc_warmstart[dofs])))
         kin = self._kinematics(model, moved)
-        body = jnp.zeros(self.mj_model.nbody, bool).at[self._obj_body].set(parked)
-        geom = jnp.zeros(self.mj_model.ngeom, bool).at[self._obj_geom].set(parked)
+        body = jnp.zeros(self.mj_model.nbody, bool).at[self.ids.obj_body].set(parked)
+        geom = jnp.zeros(self.mj_model.ngeom, bool).at[self.ids.obj_geom].set(parked)
         pick = lambda mask, new, old: jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
         poses = {f: pick(body, getattr(kin, f), getattr(data, f)) for f in ("xpos", "xquat", "xmat", "xipos", "ximat")}
         poses.update({f: pick(geom, getattr(kin, f), getattr(data, f)) for f in ("geom_xpos", "geom_xmat")})
         return moved.replace(**poses)
 
-    # ---------------------------------------------------------------- observations and goals
-    def _obs(self, data: mjx.Data, info: Dict[str, Any]) -> Dict[str, jax.Array]:
-        """Goal-env observation dict. Velocities are per control step (Fetch multiplies by dt)."""
-        cfg, dt = self.cfg, self.cfg.control_dt
-        grip = data.xpos[self._gripper]
-        grip_velp = grip - info["prev_grip"]  # displacement over the last control step = velp * dt
-        gripper_state = data.qpos[self._finger_qpos]
-        gripper_vel = data.qvel[self._finger_qvel] * dt
-        if cfg.task == "reach":
-            obs = jnp.concatenate([grip, gripper_state, grip_velp, gripper_vel])
-            ag, dg = grip, info["goal"]
-        elif cfg.task == "push":
-            b, v = self._obj_body[0], self._obj_qvel[0]
-            obj = data.xpos[b]
-            rot = _mat2euler(data.xmat[b])
-            velp = data.qvel[v:v + 3] * dt - grip_velp
-            velr = data.xmat[b] @ data.qvel[v + 3:v + 6] * dt  # free-joint angular velocity is in the body frame
-            obs = jnp.concatenate([grip, obj, obj - grip, gripper_state, rot, velp, velr, grip_velp, gripper_vel])
-            ag, dg = obj, info["goal"]
-        else:
-            reg = data.xpos[self._obj_body[:self.n_registered]]
-            parts = [grip, gripper_state, grip_velp, gripper_vel, reg.ravel(), (reg - grip).ravel()]
-            # The reward reads only |ag_i - dg_i|, so swapping the sides leaves every real reward as it is. What
-            # changes is HER: it relabels desired goals with achieved ones, so with the gripper achieved it teaches
-            # reaching, and with the registered objects achieved it teaches nothing the arm can do.
-            ag_parts, dg_parts = [reg.ravel()], [jnp.tile(grip, self.n_registered)]
-            if cfg.goal_side == "gripper":
-                ag_parts, dg_parts = dg_parts, ag_parts
-            if cfg.obs_goal >= 2:
-                target = info["contours_prev"] if cfg.obs_goal == 2 else info["contours_max"]
-                parts.append(info["contours"][None])
-                ag_parts.append(info["contours"][None])
-                dg_parts.append(target[None])
-            obs, ag, dg = (jnp.concatenate(p) for p in (parts, ag_parts, dg_parts))
-        if cfg.obs_time:
-            obs = jnp.concatenate([obs, (info["t"] / cfg.episode_length)[None].astype(obs.dtype)])
-        clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=FAR, neginf=-FAR).astype(jnp.float32)
-        return {"observation": clean(obs), "achieved_goal": clean(ag), "desired_goal": clean(dg)}
 
-    # ---------------------------------------------------------------- rewards
-    def _reward_terms(self, achieved_goal, desired_goal, info) -> Dict[str, jax.Array]:
+    # ---------------------------------------------------------------- observations, rewards
+    def _task_obs(self, data, info, arm):
+        """Structures 1..3 of thesis Table 7.2 (docs/design.md, "Observation and goal sizes")."""
+        cfg, (grip, grip_velp, gripper_state, gripper_vel) = self.cfg, arm
+        reg = data.xpos[self.ids.obj_body[:self.n_registered]]
+        parts = [grip, gripper_state, grip_velp, gripper_vel, reg.ravel(), (reg - grip).ravel()]
+        # The reward reads only |ag_i - dg_i|, so swapping the sides leaves every real reward as it is. What
+        # changes is HER: it relabels desired goals with achieved ones, so with the gripper achieved it teaches
+        # reaching, and with the registered objects achieved it teaches nothing the arm can do.
+        ag_parts, dg_parts = [reg.ravel()], [jnp.tile(grip, self.n_registered)]
+        if cfg.goal_side == "gripper":
+            ag_parts, dg_parts = dg_parts, ag_parts
+        if cfg.obs_goal >= 2:
+            target = info["contours_prev"] if cfg.obs_goal == 2 else info["contours_max"]
+            parts.append(info["contours"][None])
+            ag_parts.append(info["contours"][None])
+            dg_parts.append(target[None])
+        return tuple(jnp.concatenate(p) for p in (parts, ag_parts, dg_parts))
+
+    def compute_terms(self, achieved_goal, desired_goal, info) -> Dict[str, jax.Array]:
         """Raw terms of thesis Table 7.1 (docs/design.md fixes the readings). Broadcasts over leading axes."""
         r = self.n_registered
         batch = achieved_goal.shape[:-1]
@@ -524,88 +784,20 @@ class DeclutterEnv:
         return terms
 
     def _reward_and_terms(self, achieved_goal, desired_goal, info):
-        if self.cfg.task != "declutter":
-            d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-            return -(d > self.cfg.distance_threshold).astype(jnp.float32), {}
-        terms = self._reward_terms(achieved_goal, desired_goal, info)
+        terms = self.compute_terms(achieved_goal, desired_goal, info)
         scales = {**REWARD_SCALES[self.cfg.reward], OFF_TABLE_TERM: -self.cfg.off_table_penalty}
         reward = sum(scales[k] * terms[k] for k in scales if k in terms)
         return jnp.asarray(reward, jnp.float32), terms
 
-    def compute_reward(self, achieved_goal, desired_goal, info) -> jax.Array:
-        """Pure reward for (possibly relabelled) goals; broadcasts over leading axes of goals and info."""
-        return self._reward_and_terms(achieved_goal, desired_goal, info)[0]
-
     def is_success(self, achieved_goal, desired_goal) -> jax.Array:
-        """reach/push: d < 0.05. declutter: current contours >= the contour target (structures 2/3),
-        or every registered object within near_threshold of the gripper (structure 1)."""
-        if self.cfg.task != "declutter":
-            return jnp.linalg.norm(achieved_goal - desired_goal, axis=-1) < self.cfg.distance_threshold
+        """Current contours >= the contour target (structures 2/3), or every registered object within
+        near_threshold of the gripper (structure 1)."""
         r = self.n_registered
         if self.cfg.obs_goal >= 2:
             return (achieved_goal[..., 3 * r] >= desired_goal[..., 3 * r]) & (achieved_goal[..., 3 * r] > 0)
         batch = achieved_goal.shape[:-1]
         d = jnp.linalg.norm((achieved_goal - desired_goal).reshape(batch + (r, 3)), axis=-1)
         return (d < self.cfg.near_threshold).all(-1)
-
-    # ---------------------------------------------------------------- contours
-    def set_contours(self, state: State, counts: jax.Array) -> State:
-        """Inject a measured contour count (pure, unbatched; vmap for a batch).
-
-        The first measurement after reset sets current, previous, starting and max to `counts`; later ones
-        shift current into previous and raise max. The observation is refreshed; the reward is not.
-        """
-        info = _with_count(state.info, counts)
-        return state.replace(info=info, obs=self._obs(state.data, info))
-
-    # ---------------------------------------------------------------- host helpers
-    def write_mujoco(self, state_i: State, mj_model: mujoco.MjModel, mj_data: mujoco.MjData) -> None:
-        """Host: copy ONE env's state (qpos, qvel, mocap, ctrl, object size/rgba/mass/inertia) into MuJoCo C.
-
-        NOT a pure jittable method. Also refreshes geom_rbound/geom_aabb so MuJoCo C's broad phase matches.
-        """
-        d = state_i.data
-        mj_data.qpos[:] = np.asarray(d.qpos)
-        mj_data.qvel[:] = np.asarray(d.qvel)
-        mj_data.act[:] = np.asarray(d.act)
-        mj_data.ctrl[:] = np.asarray(d.ctrl)
-        mj_data.mocap_pos[:] = np.asarray(d.mocap_pos)
-        mj_data.mocap_quat[:] = np.asarray(d.mocap_quat)
-        mj_data.qacc_warmstart[:] = np.asarray(d.qacc_warmstart)
-        mj_data.time = float(d.time)
-        if self.n_objects:
-            sp = jax.tree_util.tree_map(np.asarray, state_i.info["scene"])
-            g, b = self._obj_geom, self._obj_body
-            mj_model.geom_size[g] = sp["size"]
-            mj_model.geom_rgba[g] = sp["rgba"]
-            mj_model.body_mass[b] = sp["mass"]
-            mj_model.body_inertia[b] = sp["inertia"]
-            body_iw, dof_iw = _invweight(sp["mass"], sp["inertia"], np)
-            mj_model.body_invweight0[b] = body_iw
-            mj_model.dof_invweight0[self._obj_dofs] = dof_iw
-            # MuJoCo C's contact regularisation reads these too (stale values blow up light objects).
-            mj_model.dof_M0[self._obj_dofs] = _dof_m0(sp["mass"], sp["inertia"], np)
-            mj_model.body_subtreemass[:] = self._subtreemass(sp["mass"], np)
-            aabb = _half_extents(self._shape, sp["size"])
-            mj_model.geom_aabb[g] = np.concatenate([np.zeros_like(aabb), aabb], -1)
-            mj_model.geom_rbound[g] = np.where(self._shape == 0, np.linalg.norm(sp["size"], axis=-1),
-                                               aabb[:, 2])
-        mujoco.mj_forward(mj_model, mj_data)
-
-
-    def step_mujoco(self, mj_model: mujoco.MjModel, mj_data: mujoco.MjData, action) -> None:
-        """Host: the MuJoCo C peer of `step`'s physics (same mocap and finger rules, same substeps).
-
-        NOT a pure jittable method; no observation or reward. Used by MJX-vs-C tests and tools.
-        """
-        cfg = self.cfg
-        self._check_action(action)
-        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-        grip = mj_data.xpos[self._gripper].copy()
-        mj_data.mocap_pos[0] = np.clip(grip + a[:3] * cfg.action_scale, self._grip_lo, self._grip_hi)
-        grip_cmd = a[3] if cfg.task == "declutter" else 0.0
-        mj_data.ctrl[:] = np.clip(mj_data.qpos[self._finger_qpos] + grip_cmd * 0.05, *scene.FINGER_RANGE)
-        mujoco.mj_step(mj_model, mj_data, nstep=cfg.substeps)
 
 
 class AutoReset:
@@ -616,7 +808,7 @@ class AutoReset:
     fresh episode (unmeasured).
     """
 
-    def __init__(self, env: DeclutterEnv):
+    def __init__(self, env: GoalEnv):
         self.env = env
 
     def __getattr__(self, name):
@@ -643,7 +835,7 @@ class AutoReset:
 # -------------------------------------------------------------------- backends
 def _with_count(info: Dict[str, Any], counts) -> Dict[str, Any]:
     """info with a new contour count: the first after reset sets current, previous, starting and max; later
-    ones shift current into previous and raise max (DeclutterEnv.set_contours)."""
+    ones shift current into previous and raise max (FetchEnv.set_contours)."""
     c = jnp.asarray(counts, jnp.float32).reshape(())
     measured = info["contours_measured"]
     return {**info,
@@ -652,6 +844,26 @@ def _with_count(info: Dict[str, Any], counts) -> Dict[str, Any]:
             "contours_start": jnp.where(measured, info["contours_start"], c),
             "contours_max": jnp.where(measured, jnp.maximum(info["contours_max"], c), c),
             "contours_measured": jnp.ones((), bool)}
+
+
+def overflow_flags(bits: jax.Array) -> Dict[str, jax.Array]:
+    """`WARP_FLAGS` of MuJoCo Warp's per-env overflow bitfield (`data._impl.overflow`): a budget overflowed,
+    the solver hit its iteration limit, a line search hit its own (docs/design.md, "Iteration limits")."""
+    return {"overflow": (bits & WARP_BUDGET_BITS) != 0, "solver_limit": (bits & WARP_SOLVER_LIMIT) != 0,
+            "ls_limit": (bits & WARP_LS_LIMIT) != 0}
+
+
+def clear_limits(bits: jax.Array) -> jax.Array:
+    """The bitfield without its iteration-limit bits (the budget bits stay)."""
+    return bits & ~WARP_LIMIT_BITS
+
+
+def _quiet_limits(mx: mjx.Model) -> mjx.Model:
+    """Host: a Warp model whose kernels do not print when the solver or a line search hits its iteration limit
+    (MuJoCo Warp prints per world and substep unless opt.warn_overflow clears the bit; the step metrics count
+    them). Budget overflows still print: they drop contacts."""
+    warn = mx.opt._impl.warn_overflow  # pylint: disable=protected-access (compiled into the kernels: static)
+    return mx.tree_replace({"opt._impl.warn_overflow": warn & ~WARP_LIMIT_BITS})
 
 
 def resolve_impl(impl: str) -> str:
@@ -669,6 +881,7 @@ def _sequential_under_vmap(fn):
     for 8 envs one after another and 254 ms vmapped (the rest of `mjx.step` costs the same either way), so
     one vmapped physics step of 8 envs took 250 ms against 3.4 ms mapped. Arguments that are not batched (the
     shared model of `reach`) are closed over, not broadcast. The result is the same function of each env's inputs.
+    Nested vmaps (several runs of a batch) map within maps: two vmaps of a vectorised body took 200 times as long.
     """
     fn = jax.custom_batching.custom_vmap(fn)
 
@@ -680,7 +893,8 @@ def _sequential_under_vmap(fn):
 
         def one(xs):
             it = iter(xs)
-            return fn.fun(*jax.tree_util.tree_unflatten(tree, [next(it) if b else x for x, b in zip(leaves, flags)]))
+            # fn, not fn.fun: under a second vmap (make_train's runs) this body maps again rather than vectorise
+            return fn(*jax.tree_util.tree_unflatten(tree, [next(it) if b else x for x, b in zip(leaves, flags)]))
 
         out = jax.lax.map(one, [x for x, b in zip(leaves, flags) if b])
         return out, jax.tree_util.tree_map(lambda _: True, out)

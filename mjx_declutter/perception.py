@@ -10,21 +10,23 @@ into the env state with ``env.set_contours``, and the measured episodes go into 
 with the contour part of the goal, and the cost and reward density of each setting.
 
     loop = PerceptionLoop(env, train_cfg, PerceptionConfig())
-    ts, metrics = loop(env, ts)          # the ``on_epoch_end`` hook of train.run
+    ts, metrics = loop(env, ts)          # the ``on_epoch_end`` hook of runner.run
 """
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import dataclasses
+import os
 import time
-from typing import Any, Literal, NamedTuple, Optional
+from typing import Callable, Literal, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_declutter import contours, ddpg_her, hed_flax, noisy, play, replay
-from mjx_declutter.networks import Actor
+from mjx_declutter import contours, ddpg_her, hed_flax, replay, rollout
+from mjx_declutter.config import check_finite, option
 from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer
 
 Measure = Literal["episode", "step"]
@@ -32,29 +34,44 @@ HedDtype = Literal["bfloat16", "float32"]
 ContourMode = Literal["external", "list", "ccomp", "tree"]  # contours.MODES
 Renderer = Literal["egl", "mjx"]  # render.RENDERERS
 CountSource = Literal["contours", "visible"]
+CountEvery = Literal["epoch", "episode"]
 COUNT_SOURCES = ("contours", "visible")
 
 
 @dataclasses.dataclass(frozen=True)
 class PerceptionConfig:
     """The perception loop of the declutter task; train.py builds the CLI from these fields."""
-    perceive: bool = True  # run the perception loop at every epoch end (declutter task); off: counts stay 0
-    render_height: int = 240  # rows of the perception render (Table 7.3 sizes are HxW, e.g. 360x420)
-    render_width: int = 320  # columns of the perception render
-    renderer: Renderer = "egl"  # egl: MuJoCo OpenGL, env by env; mjx: Warp ray tracer, whole batch (--impl warp)
-    hed_dtype: HedDtype = "bfloat16"  # HED backbone precision (docs/hed.md: same counts as float32)
-    hed_batch: int = 256  # images per HED call; larger batches are split (device memory)
-    contour_threshold: float = 0.5  # HED probability counted as edge (docs/hed.md, "Threshold")
-    contour_min_area: float = 20.0  # smallest contour area counted, px^2 at 240x320 (scaled with the size)
-    contour_mode: ContourMode = "external"  # cv2 retrieval, counted inside the table-top ROI (render.table_roi)
-    measure: Measure = "episode"  # episode: render after reset and after the last step; step: after every step
-    perceived_episodes: int = 1  # measured episodes per env slot per epoch, inserted into the HER buffer
-    perceive_explore: bool = True  # measured episodes use the training exploration (else the mean policy)
-    count_source: CountSource = "contours"  # count set_contours writes: HED contours, or visible (ground-truth oracle)
-    demo_episodes: int = 0  # measured episodes per env slot per epoch of the scripted sweep, stored as demonstrations
+    perceive: bool = option(True, "run the perception loop at every epoch end (declutter task); off: counts stay 0")
+    render_height: int = option(240, "rows of the perception render (Table 7.3 sizes are HxW, e.g. 360x420)")
+    render_width: int = option(320, "columns of the perception render")
+    renderer: Renderer = option("egl", "egl: MuJoCo OpenGL, env by env; mjx: "
+                                "Warp ray tracer, whole batch (--impl warp)")
+    hed_dtype: HedDtype = option("bfloat16", "HED backbone precision (docs/hed.md: same counts as float32)")
+    hed_batch: int = option(256, "images per HED call; larger batches are split (device memory)")
+    contour_threshold: float = option(0.5, 'HED probability counted as edge (docs/hed.md, "Threshold")')
+    contour_min_area: float = option(20.0, "smallest contour area counted, px^2 at 240x320 (scaled with the size)")
+    contour_mode: ContourMode = option("external", "cv2 retrieval, counted inside the table-top ROI (render.table_roi)")
+    measure: Measure = option("episode", "episode: render after reset and after the last step; step: after every step")
+    perceived_episodes: int = option(1, "measured episodes per env slot per epoch, inserted into the HER buffer")
+    perceive_explore: bool = option(True, "measured episodes use the training exploration (else the mean policy)")
+    count_source: CountSource = option("contours", "count set_contours writes: HED "
+                                       "contours, or visible (ground-truth oracle)")
+    demo_episodes: int = option(0, "measured episodes per env slot per epoch of "
+                                "the scripted sweep, stored as demonstrations")
+    count_every: CountEvery = option("epoch", "epoch: the thesis's loop measures perceived_episodes extra episodes "
+                                     "on the host at each epoch end; episode: every episode the compiled epoch "
+                                     "rolls out is measured after its reset and its last step, in the program "
+                                     "(docs/perception.md, \"Cadence\")")
 
     def validate(self) -> "PerceptionConfig":
-        RenderConfig(self.render_height, self.render_width).validate()
+        check_finite(self)
+        # RenderConfig's and ContourConfig's bounds, in the fields' own names (named_flags makes them flags)
+        for name, ok, bound in (("render_height", self.render_height >= 8, ">= 8"),
+                                ("render_width", self.render_width >= 8, ">= 8"),
+                                ("contour_threshold", 0 < self.contour_threshold < 1, "in (0, 1)"),
+                                ("contour_min_area", self.contour_min_area >= 0, ">= 0")):
+            if not ok:
+                raise ValueError(f"{name} must be {bound}, got {getattr(self, name)}")
         self.contour_config().validate()
         if self.hed_batch < 1 or self.perceived_episodes < 1:
             raise ValueError(f"hed_batch and perceived_episodes must be >= 1, got {self.hed_batch}, "
@@ -69,6 +86,11 @@ class PerceptionConfig:
             raise ValueError(f"hed_dtype must be bfloat16 or float32, got {self.hed_dtype!r}")
         if self.count_source not in COUNT_SOURCES:
             raise ValueError(f"count_source must be one of {COUNT_SOURCES}, got {self.count_source!r}")
+        if self.count_every not in ("epoch", "episode"):
+            raise ValueError(f"count_every must be 'epoch' or 'episode', got {self.count_every!r}")
+        if self.count_every == "episode" and (self.measure == "step" or self.demo_episodes):
+            flag = "measure step" if self.measure == "step" else f"demo_episodes {self.demo_episodes}"
+            raise ValueError(f"{flag} is the epoch-end loop's: it needs count_every epoch")
         return self
 
     def contour_config(self) -> contours.ContourConfig:
@@ -80,8 +102,8 @@ def check_count_source(env_cfg, cfg: PerceptionConfig) -> bool:
     """Whether the env writes its own count (EnvConfig.ray_count); ValueError if the loop would write one too."""
     env_counts = getattr(env_cfg, "ray_count", 0) > 0
     if env_counts and cfg.count_source != "contours":
-        raise ValueError(f"count_source {cfg.count_source!r} and ray_count {env_cfg.ray_count} both set the "
-                         "count the reward reads; pick one")
+        raise ValueError(f"count_source {cfg.count_source} and ray_count {env_cfg.ray_count} both set the "
+                         "rewarded count; pick one")
     return env_counts
 
 
@@ -144,54 +166,57 @@ class Perception:
         return Measurement(counts, visible, rgb if keep_images else None, prob if keep_images else None)
 
 
-# ---------------------------------------------------------------------------------- behaviour policy
-class Policy(NamedTuple):
-    act: Any         # act(ts, obs, noise, key, explore) -> (n, action_size), in [-max_u, max_u]
-    new_noise: Any   # new_noise(ts, key, n) -> per-env NoisyNet ε (None without NoisyNet)
-    max_u: float
+# ------------------------------------------------------------------------- inside the compiled epoch
+class DeviceMeasure(NamedTuple):
+    """``measure(states) -> (count, stats)`` inside a compiled program (make_train's ``measure``): the render (the
+    Warp ray tracer on the device, or EGL through one host callback), HED on the device in chunks of hed_batch,
+    and the OpenCV count through one host callback over all cores. ``count`` is what count_source writes with
+    set_contours; ``stats`` holds the HED ``contours`` and the ground-truth ``visible`` objects, each (…, N)."""
+    measure: Callable
+    perception: "Perception"
+
+    def close(self):
+        self.perception.close()
 
 
-def make_policy(env, cfg) -> Policy:
-    """The learner's behaviour policy, from a TrainConfig: the rules of ddpg_her's ``act`` (Gaussian +
-    random actions, or NoisyNet ε held fixed per env and episode; ``explore=False`` is the mean policy)."""
-    noise_kind = {"noisy-independent": "independent", "noisy-factorised": "factorised"}.get(cfg.noise)
-    actor = Actor(env.action_size, (cfg.hidden,) * cfg.layers, cfg.max_u, noise_kind)
-    og0 = jnp.zeros((env.obs_size + env.goal_size,))
-    noise0 = noisy.zeros(jax.eval_shape(actor.init, jax.random.PRNGKey(0), og0).get("noise", {}))
+def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=None,
+                        perception: "Perception | None" = None) -> DeviceMeasure:
+    """The device-side twin of ``Perception.measure`` (the reference, tests/test_perception.py checks they agree)."""
+    p = perception or Perception(env, cfg, params)
+    workers = concurrent.futures.ThreadPoolExecutor(os.cpu_count() or 1)  # OpenCV releases the GIL
 
-    def pi(params, noise, og):
-        return actor.apply({"params": params, "noise": noise}, og)
+    def count_host(prob):
+        lead = prob.shape[:-2]
+        flat = prob.reshape(-1, *prob.shape[-2:])
+        parts = np.array_split(np.arange(len(flat)), min(len(flat), os.cpu_count() or 1))
+        counts = workers.map(lambda idx: contours.count_contours(flat[idx], p.contour_cfg, p.roi), parts)
+        return np.concatenate(list(counts)).reshape(lead).astype(np.int32)
 
-    def act(ts, obs, noise, key, explore):
-        o = ts.obs_norm.normalise(jnp.clip(obs["observation"], -cfg.clip_obs, cfg.clip_obs), cfg.norm_eps,
-                                  cfg.norm_clip)
-        g = ts.goal_norm.normalise(jnp.clip(obs["desired_goal"], -cfg.clip_obs, cfg.clip_obs), cfg.norm_eps,
-                                   cfg.norm_clip)
-        og = jnp.concatenate([o, g], axis=-1)
-        if noise_kind:
-            noise = jax.tree.map(lambda e: jnp.where(explore, e, 0.0), noise)
-            return jax.vmap(pi, in_axes=(None, 0, 0))(ts.actor_params, noise, og)
-        u = pi(ts.actor_params, noise0, og)
-        if cfg.noise == "gaussian":
-            k_n, k_r, k_p = jax.random.split(key, 3)
-            noisy_u = jnp.clip(u + cfg.noise_eps * cfg.max_u * jax.random.normal(k_n, u.shape), -cfg.max_u,
-                               cfg.max_u)
-            rand = jax.random.uniform(k_r, u.shape, minval=-cfg.max_u, maxval=cfg.max_u)
-            noisy_u = jnp.where(jax.random.bernoulli(k_p, cfg.random_eps, (u.shape[0], 1)), rand, noisy_u)
-            u = jnp.where(explore, noisy_u, u)
-        return u
+    def measure(states):
+        rgb, seg = p.renderer.render_traced(states)
+        prob = _chunked(p.hed, rgb, cfg.hed_batch)
+        counts = jax.pure_callback(count_host, jax.ShapeDtypeStruct(prob.shape[:-2], jnp.int32), prob,
+                                   vmap_method="expand_dims")
+        visible = p.renderer.visible_traced(seg)
+        count = visible if cfg.count_source == "visible" else counts
+        return count, {"contours": counts, "visible": visible}
 
-    def new_noise(ts, key, n):
-        if not noise_kind:
-            return None
-        return jax.vmap(lambda k: noisy.resample(noise0, k, noise_kind))(jax.random.split(key, n))
+    return DeviceMeasure(measure, p)
 
-    return Policy(act, new_noise, cfg.max_u)
+
+def _chunked(fn, x, chunk: int):
+    """fn over the leading axis of x in chunks of ``chunk`` (the last padded), one compiled chunk in a loop."""
+    n = x.shape[0]
+    chunk = min(chunk, n)
+    pad = -n % chunk
+    xs = jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]) if pad else x
+    out = jax.lax.map(fn, xs.reshape(-1, chunk, *x.shape[1:]))
+    return out.reshape(-1, *out.shape[2:])[:n]
 
 
 # ---------------------------------------------------------------------------------- the loop
 class PerceptionLoop:
-    """The ``on_epoch_end(env, ts) -> (ts, metrics)`` hook of train.run for the declutter task.
+    """The ``on_epoch_end(env, ts) -> (ts, metrics)`` hook of runner.run for the declutter task.
 
     NOT a pure jittable class: the host loop over the T steps of a measured episode, with a render -> HED ->
     count at the measurement points, then one jitted insert of the measured episodes into the HER buffer.
@@ -204,12 +229,13 @@ class PerceptionLoop:
         # EnvConfig.ray_count: the env counts at reset and every step itself, and the loop only observes.
         self.env_counts = check_count_source(env.cfg, cfg)
         self.perception = perception or Perception(env, cfg, params)
-        self.policy = make_policy(env, train_cfg)
+        ddpg_her.check_env(env, train_cfg, rollout.demo_policy(env, train_cfg))
+        self.policy = ddpg_her.make_policy(env, train_cfg)
         tc, policy = train_cfg, self.policy
-        n, horizon = train_cfg.num_envs, env.episode_length
+        n, horizon = env.num_envs, env.episode_length
         self.n, self.horizon = n, horizon
 
-        sweep = play.sweep_policy(env)
+        sweep = rollout.sweep_policy(env)
 
         def step(ts, states, noise, key, explore):  # -> (next states, action, with --dagger the sweep's action)
             u = policy.act(ts, states.obs, noise, key, explore)
@@ -223,7 +249,7 @@ class PerceptionLoop:
         # The trainer's replay layout (Trainer.layout); make_train's default mesh spans every device.
         layout = replay.Layout(jax.device_count(), n) if layout is None else layout
 
-        def rollout(ts, states, noise, keys, explore, demo):  # steps with no measurement in between, compiled
+        def scan_steps(ts, states, noise, keys, explore, demo):  # steps with no measurement in between, compiled
             play = demo_step if demo else step
 
             def body(states, k):
@@ -238,9 +264,9 @@ class PerceptionLoop:
         self._reset = jax.jit(lambda keys: jax.vmap(env.reset)(keys))
         self._step = jax.jit(step)
         self._demo_step = jax.jit(demo_step)
-        self._rollout = jax.jit(rollout, static_argnums=5)
+        self._rollout = jax.jit(scan_steps, static_argnums=5)
         self._set = jax.jit(jax.vmap(env.set_contours))
-        self._noise = jax.jit(policy.new_noise, static_argnums=2)
+        self._noise = jax.jit(policy.new_noise, static_argnums=1)
         self._store = jax.jit(store, donate_argnums=0)
         self._stats = jax.jit(self._episode_stats)
 
@@ -279,7 +305,7 @@ class PerceptionLoop:
         src = self.cfg.count_source  # what set_contours writes; the logged contour stats stay the HED counts
         if not self.env_counts:
             states = self._set(states, jnp.asarray(start.source(src)))
-        noise = self._noise(ts, k_noise, self.n)
+        noise = self._noise(k_noise, self.n)
         keys = jax.random.split(k_steps, self.horizon)
         # measure="episode": the steps before the last one measure nothing, so they run as one compiled scan
         # (one dispatch instead of T-1; on a GPU shared by several runs, the dispatches dominated the hook)
@@ -331,7 +357,7 @@ class PerceptionLoop:
         r = env.compute_reward(ag2, episodes.g, episodes.info)
         out = {"return": (r.sum(1) * valid).sum() / w, "blowup_rate": 1.0 - valid.mean(),
                "success_rate": (env.is_success(episodes.ag[:, -1], episodes.g[:, -1]) * valid).sum() / w}
-        if hasattr(env, "_reward_terms") and env.cfg.task == "declutter":
-            for name, v in env._reward_terms(ag2, episodes.g, episodes.info).items():
+        if hasattr(env, "compute_terms") and env.cfg.task == "declutter":
+            for name, v in env.compute_terms(ag2, episodes.g, episodes.info).items():
                 out[f"reward/{name}"] = (v.mean(1) * valid).sum() / w
         return out

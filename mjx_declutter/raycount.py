@@ -22,10 +22,10 @@ from mujoco import mjx
 import jax
 import jax.numpy as jnp
 
-from mjx_declutter.render import _REF_AREA, ROBOT_GROUP, RenderConfig, pinhole
+from mjx_declutter.camera import CAMERA, MIN_PIXELS, REF_AREA, ROBOT_GROUP, pinhole
 
 
-def camera_rays(mj_model: mujoco.MjModel, rows: int, cols: int, camera: str = "scene_cam"):
+def camera_rays(mj_model: mujoco.MjModel, rows: int, cols: int, camera: str = CAMERA):
     """Origin (3,) and unit directions (rows * cols, 3) of the pixel-centre rays of `camera` (world frame)."""
     cam = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
     if cam < 0:
@@ -54,7 +54,7 @@ class RayCounter:
         self.rows, self.cols = rows, cols
         self.origin, self.dirs = camera_rays(mj_model, rows, cols)
         self.obj_geom = np.asarray(obj_geom, np.int32)
-        scaled = RenderConfig.min_pixels * rows * cols / _REF_AREA
+        scaled = MIN_PIXELS * rows * cols / REF_AREA
         self.min_rays = max(1.0, scaled) if min_rays is None else float(min_rays)
         groups = [1] * mujoco.mjNGROUP
         groups[ROBOT_GROUP] = 0

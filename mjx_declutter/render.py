@@ -16,8 +16,11 @@ device, for the Warp backend (`--renderer mjx`, docs/perception.md "GPU batch re
 """
 from __future__ import annotations
 
+import concurrent.futures
 import copy
 import dataclasses
+import functools
+from typing import NamedTuple
 
 import cv2
 import jax
@@ -25,31 +28,23 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-ROBOT_GROUP = 1  # geom group of the arm and gripper (docs/design.md, scene conventions)
-_REF_AREA = 240 * 320
+from mjx_declutter import config, scene
+from mjx_declutter.camera import CAMERA, MIN_PIXELS, REF_AREA, ROBOT_GROUP, pinhole
+
 
 
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
     height: int = 240  # image rows
     width: int = 320  # image columns
-    camera: str = "scene_cam"  # the static camera opposite the arm, pitched 45°
+    camera: str = CAMERA  # the static camera opposite the arm, pitched 45°
     hide_robot: bool = True  # hide geom group ROBOT_GROUP (the arm "moves away" for the view)
-    min_pixels: float = 10.0  # pixels an object must show at 240x320 to count as visible (scaled by area)
+    min_pixels: float = MIN_PIXELS  # pixels an object must show at 240x320 to count as visible (scaled by area)
     roi_margin: float = 6.0  # pixels at 240 rows (scaled) the table-top region of interest stays inside its edge
 
     def validate(self):
         if self.height < 8 or self.width < 8:
             raise ValueError(f"render size must be at least 8x8, got {self.height}x{self.width}")
-
-
-def pinhole(model: mujoco.MjModel, camera: int, height: int):
-    """World position (3,), rotation (3, 3; columns: camera x right, y up, z back) and focal length in pixels of
-    an image `height` rows tall, for `camera` at the model's reference pose."""
-    d = mujoco.MjData(model)
-    mujoco.mj_forward(model, d)
-    f = 0.5 * height / np.tan(np.radians(model.cam_fovy[camera]) / 2)
-    return d.cam_xpos[camera].copy(), d.cam_xmat[camera].reshape(3, 3).copy(), f
 
 
 def batch_size(states) -> int:
@@ -66,6 +61,7 @@ class BatchRenderer:
     def __init__(self, env, cfg: RenderConfig = RenderConfig()):
         self._setup(env, cfg)
         self._renderer = mujoco.Renderer(self.model, cfg.height, cfg.width)
+        self._worker = None  # render_traced's thread and its own GL context, model and data (made on first use)
 
     def _setup(self, env, cfg: RenderConfig):
         """Everything but the renderer itself: private model, camera, hidden groups, object lookup."""
@@ -85,7 +81,7 @@ class BatchRenderer:
             self.option.geomgroup[ROBOT_GROUP] = 0
         self.n_objects = int(env.n_objects)
         self.geom_to_object = self._geom_to_object()
-        self.min_pixels = cfg.min_pixels * cfg.height * cfg.width / _REF_AREA
+        self.min_pixels = cfg.min_pixels * cfg.height * cfg.width / REF_AREA
 
     def _geom_to_object(self) -> np.ndarray:
         """Lookup from geom id to object index (obj{i} bodies), -1 for everything else."""
@@ -101,17 +97,17 @@ class BatchRenderer:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if getattr(self, "_worker", None) is not None:
+            pool, (renderer, _, _) = self._worker
+            pool.submit(renderer.close).result()  # a GL context is closed on the thread it is current on
+            pool.shutdown()
+            self._worker = None
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
-
-    def _states_on_host(self, states):
-        # Backend buffers stay behind: write_mujoco reads none, and Warp's contact buffer is shared, not per env.
-        host = jax.device_get(states.replace(data=states.data.replace(_impl=None)))
-        return host, batch_size(host)
 
     def render(self, states, segmentation: bool = True):
         """Renders a batch of env states.
@@ -120,23 +116,55 @@ class BatchRenderer:
         each pixel, or -1 for table, floor and background (None when segmentation=False). An unbatched state
         renders as a batch of one.
         """
-        host, n = self._states_on_host(states)
-        if n == 0:
+        host = jax.device_get(written(states))  # only what write_mujoco reads comes to the host
+        if np.ndim(host.data.time) == 0:
             host = jax.tree.map(lambda x: np.asarray(x)[None], host)
-            n = 1
+        return self._render_host(host, segmentation)
+
+    def render_traced(self, states):
+        """``render`` inside a compiled program: (rgb, seg) as arrays, the batch (leading axes) rendered on the
+        host by one callback. Under a further vmap (make_train's runs) the callback gets every run's envs."""
+        h, w = self.cfg.height, self.cfg.width
+        lead = jnp.shape(states.data.time)
+        shapes = (jax.ShapeDtypeStruct((*lead, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((*lead, h, w), jnp.int32))
+
+        def host(part):
+            shape = np.shape(part.data.time)
+            n = int(np.prod(shape))  # not -1: a leaf may be empty (act, for no actuators with state)
+            flat = jax.tree.map(lambda x: np.reshape(np.asarray(x), (n, *np.shape(x)[len(shape):])), part)
+            pool, own = self._render_worker()
+            rgb, seg = pool.submit(self._render_host, flat, True, *own).result()
+            return rgb.reshape(*shape, h, w, 3), seg.reshape(*shape, h, w)
+
+        return jax.pure_callback(host, shapes, written(states), vmap_method="expand_dims")
+
+    def _render_worker(self):
+        """The thread that renders for render_traced: XLA runs callbacks on threads of its own, and a GL context
+        is current on one thread only. It keeps its own context, model and data."""
+        if self._worker is None:
+            pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="render")
+            model = copy.copy(self.model)
+            make = lambda: mujoco.Renderer(model, self.cfg.height, self.cfg.width)
+            self._worker = pool, (pool.submit(make).result(), model, mujoco.MjData(model))
+        return self._worker
+
+    def _render_host(self, host, segmentation: bool, r=None, model=None, data=None):
+        """Render a batch of ``Written`` states (NumPy, leading axis N) env by env, with renderer ``r`` on
+        ``model`` and ``data`` (default: this one's own, on the thread that made it)."""
+        r, model, data = (self._renderer, self.model, self.data) if r is None else (r, model, data)
+        n = int(np.shape(host.data.time)[0])
         h, w = self.cfg.height, self.cfg.width
         rgb = np.empty((n, h, w, 3), np.uint8)
         seg = np.empty((n, h, w), np.int32) if segmentation else None
-        r = self._renderer
         for i in range(n):
             state_i = jax.tree.map(lambda x: x[i], host)
-            self.env.write_mujoco(state_i, self.model, self.data)
-            mujoco.mj_forward(self.model, self.data)
-            r.update_scene(self.data, camera=self.camera, scene_option=self.option)
+            self.env.write_mujoco(state_i, model, data)
+            mujoco.mj_forward(model, data)
+            r.update_scene(data, camera=self.camera, scene_option=self.option)
             rgb[i] = r.render()
             if segmentation:
                 r.enable_segmentation_rendering()
-                r.update_scene(self.data, camera=self.camera, scene_option=self.option)
+                r.update_scene(data, camera=self.camera, scene_option=self.option)
                 ids = r.render()
                 r.disable_segmentation_rendering()
                 geom = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
@@ -150,7 +178,6 @@ class BatchRenderer:
         table and the floor tiles whatever the clutter (docs/perception.md). The camera is static, so the
         region is the projection of the four table-top corners through the pinhole of `camera`.
         """
-        from mjx_declutter import scene
         h, w = self.cfg.height, self.cfg.width
         pos, rot, f = pinhole(self.model, self.camera, h)
         corners = []
@@ -166,17 +193,50 @@ class BatchRenderer:
             mask = cv2.erode(mask, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8), borderValue=0)
         return mask.astype(bool)
 
-    def visible_pixels(self, seg: np.ndarray) -> np.ndarray:
+    def visible_pixels(self, seg) -> np.ndarray:
         """Pixels each object shows: int (N, n_objects)."""
-        seg = np.asarray(seg).reshape(seg.shape[0], -1)
-        counts = np.zeros((seg.shape[0], self.n_objects + 1), np.int64)
-        for i in range(seg.shape[0]):
-            counts[i] = np.bincount(seg[i] + 1, minlength=self.n_objects + 1)[: self.n_objects + 1]
-        return counts[:, 1:]
+        return np.asarray(visible_pixels(jnp.asarray(seg), self.n_objects))
 
-    def visible_objects(self, seg: np.ndarray) -> np.ndarray:
+    def visible_objects(self, seg) -> np.ndarray:
         """Number of objects showing at least `min_pixels` pixels: int (N,)."""
-        return (self.visible_pixels(seg) >= self.min_pixels).sum(axis=1)
+        return np.asarray(self.visible_traced(jnp.asarray(seg)))
+
+    def visible_traced(self, seg: jax.Array) -> jax.Array:
+        """``visible_objects`` of traced segmentations (…, H, W), inside a compiled program."""
+        return (visible_pixels(seg, self.n_objects) >= self.min_pixels).sum(-1).astype(jnp.int32)
+
+
+class Kinematics(NamedTuple):
+    """What `write_mujoco` reads of an env's MJX data."""
+    qpos: jax.Array
+    qvel: jax.Array
+    act: jax.Array
+    ctrl: jax.Array
+    mocap_pos: jax.Array
+    mocap_quat: jax.Array
+    qacc_warmstart: jax.Array
+    time: jax.Array
+
+
+class Written(NamedTuple):
+    """The part of env states that `write_mujoco` reads (data and the episode's scene): what a host render needs,
+    a small share of the whole state (contacts, constraint rows and the Warp buffers stay on the device)."""
+    data: Kinematics
+    info: dict
+
+
+def written(states) -> Written:
+    d = states.data
+    scene = {"scene": states.info["scene"]} if "scene" in states.info else {}
+    return Written(Kinematics(*(getattr(d, f) for f in Kinematics._fields)), scene)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def visible_pixels(seg: jax.Array, n_objects: int) -> jax.Array:
+    """Pixels each object shows in segmentations (…, H, W) of object indices (−1: none): int32 (…, n_objects)."""
+    flat = seg.reshape(-1, seg.shape[-2] * seg.shape[-1])
+    counts = jax.vmap(lambda s: jnp.bincount(s + 1, length=n_objects + 1))(flat)[:, 1:]
+    return counts.reshape(*seg.shape[:-2], n_objects).astype(jnp.int32)
 
 
 # ------------------------------------------------------------------------------- GPU batch renderer (Warp)
@@ -188,7 +248,6 @@ def check_mjx_renderer(impl: str) -> None:
     if impl != "warp":
         raise ValueError(f"renderer 'mjx' needs the Warp backend (--impl warp), got impl {impl!r}; "
                          "or use --renderer egl")
-    from mjx_declutter import config
     if not config.warp_installed():
         raise ValueError("renderer 'mjx' needs warp-lang: pip install 'mjx-declutter[warp]' (or use --renderer egl)")
 
@@ -248,7 +307,7 @@ class MjxBatchRenderer(BatchRenderer):
         npix, ngeom = cfg.height * cfg.width, self.model.ngeom
 
         def one(state):
-            m = env._model(state.info["scene"])  # pylint: disable=protected-access (per-env sizes, colours)
+            m = env.episode_model(state.info["scene"])  # per-env sizes, colours
             d = mjx.kinematics(m, state.data)
             f = d.cam_xpos.dtype
             d = d.replace(cam_xpos=jnp.asarray(cam_xpos, f), cam_xmat=jnp.asarray(cam_xmat, f))
@@ -272,3 +331,7 @@ class MjxBatchRenderer(BatchRenderer):
         """As BatchRenderer.render, from states on the device (env impl 'warp')."""
         rgb, seg = jax.device_get(self._render_fn(batch_size(states))(states))
         return np.asarray(rgb), (np.asarray(seg, np.int32) if segmentation else None)
+
+    def render_traced(self, states):
+        """As BatchRenderer.render_traced, on the device: the ray tracer is part of the compiled program."""
+        return self._render_fn(batch_size(states))(states)

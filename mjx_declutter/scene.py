@@ -1,4 +1,9 @@
-"""MJCF builder: a Fetch-style 7-DoF arm, a mocap-driven gripper, a table and the object slots of a preset.
+"""MJCF builder: the fixed parts in assets/ (a Fetch-style 7-DoF arm, a mocap-driven gripper, a table, the
+camera) and the object slots of a preset.
+
+The asset files are MJCF templates: every number that other code reads (TABLE_POS, TABLE_TOP, FINGER_RANGE,
+camera_pos, ...) stays a constant here and fills a ${...} placeholder, so it is written once; ARM_JOINTS is
+read from arm.xml. `build_mjcf` fills the parts, appends them in PARTS order and adds the object bodies.
 
 Geometry follows gymnasium-robotics Fetch where it matters for the known-answer tasks: the table top is
 at z = 0.4 centred at (1.3, 0.75), the gripper points down and is driven by a mocap body welded to it. For push
@@ -25,7 +30,10 @@ objects touch the table, each other and the robot colliders (forearm, palm, fing
 touch each other or the table; every other robot geom is visual only.
 """
 import dataclasses
-from typing import List, Tuple
+import string
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Dict, List, Tuple
 
 import numpy as np
 
@@ -41,15 +49,17 @@ GRIP_DOWN_QUAT = (0.70710678, 0.0, 0.70710678, 0.0)  # gripper approach axis (bo
 FINGER_RANGE = (0.0, 0.05)  # finger slide range (m); 0 is closed
 FINGER_HALF_LENGTH = 0.025  # fingertips reach this far below the grip point
 # push: FetchPush's initial gripper xy (gripper_extra_height 0: at the box, not FetchReach's 0.535 m), at the
-# lowest mocap height (env._grip_lo: fingertips 3 mm above the table, over the box's lower 47 mm).
+# lowest mocap height (env.grip_lo: fingertips 3 mm above the table, over the box's lower 47 mm).
 GRIPPER_INIT = {"reach": (1.34, 0.75, 0.6), "push": (1.3629, 0.7491, TABLE_TOP + FINGER_HALF_LENGTH + 0.003),
                 "declutter": (1.3, 0.75, 0.7)}
 # Contact softness (default class): FetchPush's box and table use MuJoCo's defaults; the decluttering presets
 # keep the stiffer contacts their stacks were tuned with.
 CONTACT_SOL = {"push": ("0.02 1", "0.9 0.95 0.001")}
 CONTACT_SOL_DEFAULT = ("0.01 1", "0.95 0.99 0.001")
-ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "upperarm_roll", "elbow_flex", "forearm_roll",
-              "wrist_flex", "wrist_roll")
+ASSETS = Path(__file__).parent / "assets"  # the fixed parts of the MJCF, as templates
+PARTS = ("scene.xml", "table.xml", "arm.xml")  # world and camera, table, arm with gripper and mocap: in body order
+# The arm's hinge joints, base to wrist, as arm.xml declares them.
+ARM_JOINTS = tuple(j.get("name") for j in ET.parse(ASSETS / "arm.xml").iter("joint") if j.get("type") == "hinge")
 # An elbow-up configuration near the declutter start; the env settles the arm onto the mocap from here.
 ARM_QPOS_GUESS = (0.0, -0.62, 0.0, 1.88, 0.0, 0.31, 0.0)
 # scene_cam sits on the 45° line through the table centre, on the side opposite the arm. At 4:3 the table
@@ -81,7 +91,7 @@ def slots(cfg: EnvConfig) -> List[Slot]:
     rng = np.random.default_rng(cfg.scene_seed)
     n_free = cfg.n_objects - cfg.n_stacks * cfg.stack_height
     n_behind = cfg.n_behind if cfg.task == "declutter" else 0
-    lower = [(s, l, -1) for s in range(cfg.n_stacks) for l in range(cfg.stack_height - 1)]
+    lower = [(s, lvl, -1) for s in range(cfg.n_stacks) for lvl in range(cfg.stack_height - 1)]
     tops = [(s, cfg.stack_height - 1, -1) for s in range(cfg.n_stacks)]
     lower.sort(key=lambda sl: (sl[1], sl[0]))
     free = [(-1, 0, -1)] * (n_free - n_behind)
@@ -92,18 +102,18 @@ def slots(cfg: EnvConfig) -> List[Slot]:
     n_unocc = max(0, n_reg - n_occ)
     ordered = lower[:n_occ] + unoccluded[:n_unocc] + lower[n_occ:] + unoccluded[n_unocc:] + behind
     out = []
-    for s, l, a in ordered:
+    for s, lvl, a in ordered:
         if a >= 0:
             role = "behind"
         else:
-            role = "free" if s < 0 else ("top" if l == cfg.stack_height - 1 else "lower")
+            role = "free" if s < 0 else ("top" if lvl == cfg.stack_height - 1 else "lower")
         # Covered stacks are boxes (a sphere or capsule on a box rolls off a wide one and cannot cover it): the
         # bottom one flat, the one on it wider. Plain stacks (stack_cover = 0) have a box base and any top.
-        if cfg.task == "push" or (s >= 0 and (l == 0 or cfg.stack_cover > 0)):
+        if cfg.task == "push" or (s >= 0 and (lvl == 0 or cfg.stack_cover > 0)):
             shape = "box"
         else:
             shape = str(rng.choice(list(cfg.shapes)))
-        out.append(Slot(shape=shape, role=role, stack=s, level=l, anchor=a))
+        out.append(Slot(shape=shape, role=role, stack=s, level=lvl, anchor=a))
     return out
 
 
@@ -220,112 +230,45 @@ def camera_pos() -> np.ndarray:
     return np.array([TABLE_POS[0] + c45, TABLE_POS[1], TABLE_TOP + c45])
 
 
-def build_mjcf(cfg: EnvConfig) -> str:
-    """The MJCF string of the scene for `cfg` (objects parked; `env.reset` places them)."""
-    objects = "".join(_object_xml(i, sl, cfg) for i, sl in enumerate(slots(cfg)))
-    gx, gy, gz = GRIPPER_INIT[cfg.task]
+def _vec(values) -> str:
+    """An MJCF vector attribute: the values as Python prints them, space-separated."""
+    return " ".join(map(str, values))
+
+
+def _template_values(cfg: EnvConfig) -> Dict[str, object]:
+    """What the placeholders of the asset templates stand for: this module's constants and `cfg`'s settings."""
     solref, solimp = CONTACT_SOL.get(cfg.task, CONTACT_SOL_DEFAULT)
-    cx, cy = TABLE_POS
-    cam_pos = " ".join(f"{v:.4f}" for v in camera_pos())
-    numeric = (f'<numeric name="max_geom_pairs" data="{cfg.max_geom_pairs}"/>'
-               f'<numeric name="max_contact_points" data="{cfg.max_contact_points}"/>')
-    arm = 'contype="0" conaffinity="0" group="1"'
-    col = 'contype="2" conaffinity="0" group="1"'  # robot colliders: touch objects only
-    return f"""
-  <mujoco model="mjx_declutter_{cfg.task}_{cfg.preset}">
-    <compiler angle="radian" autolimits="true"/>
-    <option timestep="{cfg.timestep}" iterations="{cfg.solver_iterations}"
-            ls_iterations="{cfg.ls_iterations}" integrator="implicitfast" cone="pyramidal">
-      <flag eulerdamp="disable"/>
-    </option>
-    <custom>{numeric}</custom>
-    <visual><global offwidth="1280" offheight="960"/></visual>
-    <default>
-      <joint damping="2" armature="0.05"/>
-      <geom solref="{solref}" solimp="{solimp}"/>
-    </default>
-    <asset>
-      <texture name="grid" type="2d" builtin="checker" rgb1="0.9 0.9 0.9" rgb2="0.8 0.8 0.8"
-               width="64" height="64"/>
-      <material name="floor" texture="grid" texrepeat="8 8"/>
-      <material name="table" rgba="0.55 0.42 0.3 1" specular="0.1"/>
-      <material name="robot" rgba="0.85 0.85 0.85 1" specular="0.4" shininess="0.5"/>
-    </asset>
-    <worldbody>
-      <light pos="1.3 0.75 2.5" dir="0 0 -1" directional="true" diffuse="0.7 0.7 0.7"/>
-      <geom name="floor" type="plane" size="3 3 0.1" material="floor" contype="0" conaffinity="0" group="0"/>
-      <body name="table" pos="{cx} {cy} 0">
-        <geom name="table_top" type="plane" pos="0 0 {TABLE_TOP}" size="{TABLE_HALF[0]} {TABLE_HALF[1]} 0.05"
-              material="table" contype="1" conaffinity="0" condim="3" group="0"/>
-        <geom name="table_body" type="box" pos="0 0 {TABLE_TOP / 2 - 0.001}"
-              size="{TABLE_HALF[0]} {TABLE_HALF[1]} {TABLE_TOP / 2}" material="table"
-              contype="0" conaffinity="0" group="0"/>
-      </body>
-      <camera name="scene_cam" pos="{cam_pos}" xyaxes="0 1 0 -0.70710678 0 0.70710678" fovy="{CAMERA_FOVY}"/>
-      <body name="robot_base" pos="{BASE_POS[0]} {BASE_POS[1]} 0">
-        <geom name="pedestal" type="box" pos="0 0 {SHOULDER_Z / 2}" size="0.08 0.08 {SHOULDER_Z / 2}"
-              material="robot" {arm}/>
-        <body name="shoulder_pan_link" pos="0 0 {SHOULDER_Z}" gravcomp="1">
-          <joint name="shoulder_pan" type="hinge" axis="0 0 1"/>
-          <geom type="capsule" fromto="0 0 -0.03 0 0 0.03" size="0.06" material="robot" {arm}/>
-          <body name="shoulder_lift_link" pos="0.05 0 0" gravcomp="1">
-            <joint name="shoulder_lift" type="hinge" axis="0 1 0"/>
-            <inertial pos="0 0 0" mass="0.3" diaginertia="1e-3 1e-3 1e-3"/>
-            <body name="upperarm_roll_link" gravcomp="1">
-              <joint name="upperarm_roll" type="hinge" axis="1 0 0"/>
-              <geom type="capsule" fromto="0 0 0 {UPPER_ARM} 0 0" size="0.045" material="robot" {arm}/>
-              <body name="elbow_flex_link" pos="{UPPER_ARM} 0 0" gravcomp="1">
-                <joint name="elbow_flex" type="hinge" axis="0 1 0"/>
-                <inertial pos="0 0 0" mass="0.3" diaginertia="1e-3 1e-3 1e-3"/>
-                <body name="forearm_roll_link" gravcomp="1">
-                  <joint name="forearm_roll" type="hinge" axis="1 0 0"/>
-                  <geom name="forearm" type="capsule" fromto="0.04 0 0 {FOREARM} 0 0" size="0.035"
-                        material="robot" {col}/>
-                  <body name="wrist_flex_link" pos="{FOREARM} 0 0" gravcomp="1">
-                    <joint name="wrist_flex" type="hinge" axis="0 1 0"/>
-                    <inertial pos="0 0 0" mass="0.3" diaginertia="1e-3 1e-3 1e-3"/>
-                    <body name="wrist_roll_link" gravcomp="1">
-                      <joint name="wrist_roll" type="hinge" axis="1 0 0"/>
-                      <geom type="capsule" fromto="0 0 0 {WRIST_TO_GRIP - 0.085} 0 0" size="0.03"
-                            material="robot" {arm}/>
-                      <body name="gripper" pos="{WRIST_TO_GRIP} 0 0" gravcomp="1">
-                        <site name="grip" size="0.005" rgba="1 0 0 1" group="3"/>
-                        <geom name="palm" type="box" pos="-0.055 0 0" size="0.02 0.06 0.02"
-                              material="robot" {col}/>
-                        <body name="left_finger" pos="-0.005 0 0" gravcomp="1">
-                          <joint name="left_finger" type="slide" axis="0 1 0"
-                                 range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}"
-                                 damping="5" armature="0.01"/>
-                          <geom name="left_finger_geom" type="box" pos="0 0.006 0" size="0.03 0.006 0.012"
-                                mass="0.1" material="robot" {col}/>
-                        </body>
-                        <body name="right_finger" pos="-0.005 0 0" gravcomp="1">
-                          <joint name="right_finger" type="slide" axis="0 -1 0"
-                                 range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}"
-                                 damping="5" armature="0.01"/>
-                          <geom name="right_finger_geom" type="box" pos="0 -0.006 0" size="0.03 0.006 0.012"
-                                mass="0.1" material="robot" {col}/>
-                        </body>
-                      </body>
-                    </body>
-                  </body>
-                </body>
-              </body>
-            </body>
-          </body>
-        </body>
-      </body>
-      <body name="mocap" mocap="true" pos="{gx} {gy} {gz}" quat="{' '.join(map(str, GRIP_DOWN_QUAT))}">
-        <geom type="box" size="0.005 0.005 0.005" rgba="0 0.5 1 0.3" contype="0" conaffinity="0" group="3"/>
-      </body>
-      {objects}
-    </worldbody>
-    <equality>
-      <weld name="grip_weld" body1="mocap" body2="gripper" relpose="0 0 0 1 0 0 0" solref="0.02 1"/>
-    </equality>
-    <actuator>
-      <position name="left_finger" joint="left_finger" kp="300" ctrlrange="{FINGER_RANGE[0]} {FINGER_RANGE[1]}"/>
-      <position name="right_finger" joint="right_finger" kp="300" ctrlrange="{FINGER_RANGE[0]} {FINGER_RANGE[1]}"/>
-    </actuator>
-  </mujoco>
-  """
+    return dict(
+        task=cfg.task, preset=cfg.preset, timestep=cfg.timestep, iterations=cfg.solver_iterations,
+        ls_iterations=cfg.ls_iterations, max_geom_pairs=cfg.max_geom_pairs,
+        max_contact_points=cfg.max_contact_points, solref=solref, solimp=solimp,
+        camera_pos=" ".join(f"{v:.4f}" for v in camera_pos()), camera_fovy=CAMERA_FOVY,
+        table_xy=_vec(TABLE_POS), table_top=TABLE_TOP, table_half=_vec(TABLE_HALF),
+        # The table's visual box stops 1 mm under the collision plane of its top.
+        table_body_z=TABLE_TOP / 2 - 0.001, table_body_half_height=TABLE_TOP / 2,
+        base_xy=_vec(BASE_POS), shoulder_z=SHOULDER_Z, pedestal_half_height=SHOULDER_Z / 2,
+        upper_arm=UPPER_ARM, forearm=FOREARM, wrist_to_grip=WRIST_TO_GRIP,
+        wrist_capsule=WRIST_TO_GRIP - 0.085,  # the wrist link's capsule ends 85 mm short of the grip point
+        finger_range=_vec(FINGER_RANGE), grip_down_quat=_vec(GRIP_DOWN_QUAT),
+        gripper_init=_vec(GRIPPER_INIT[cfg.task]))
+
+
+def _load_part(name: str, values: Dict[str, object], assets: Path = ASSETS) -> ET.Element:
+    """The asset file `name` with its ${...} placeholders filled from `values` (a missing one raises KeyError)."""
+    return ET.fromstring(string.Template((assets / name).read_text()).substitute(values))
+
+
+def build_mjcf(cfg: EnvConfig, assets: Path = ASSETS) -> str:
+    """The MJCF string of the scene for `cfg` (objects parked; `env.reset` places them).
+
+    The fixed parts are the files PARTS in `assets` (the package's assets/ unless a test passes an edited
+    copy), filled from this module's constants; the object bodies follow them.
+    """
+    values = _template_values(cfg)
+    root, *parts = (_load_part(name, values, assets) for name in PARTS)
+    for part in parts:
+        root.extend(part)  # MuJoCo merges repeated top-level sections (asset, worldbody, ...) in document order
+    objects = ET.SubElement(root, "worldbody")
+    objects.extend(ET.fromstring(_object_xml(i, sl, cfg)) for i, sl in enumerate(slots(cfg)))
+    ET.indent(root)
+    return ET.tostring(root, encoding="unicode")

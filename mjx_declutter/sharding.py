@@ -67,9 +67,9 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
-def along(mesh: Mesh) -> NamedSharding:
-    """Axis 0 split over the data axis."""
-    return NamedSharding(mesh, P(AXIS))
+def along(mesh: Mesh, axis: int = 0) -> NamedSharding:
+    """Axis ``axis`` (0: envs, episodes, rows; 1 behind a leading run axis) split over the data axis."""
+    return NamedSharding(mesh, P(*(None,) * axis, AXIS))
 
 
 def constrain(tree: Any, mesh: Mesh) -> Any:
@@ -77,14 +77,15 @@ def constrain(tree: Any, mesh: Mesh) -> Any:
     return jax.lax.with_sharding_constraint(tree, jax.tree.map(lambda _: along(mesh), tree))
 
 
-def state_shardings(state: Any, mesh: Mesh, split: Any) -> Any:
-    """Shardings for a pytree: ``along`` for the leaves of the subtree ``split(state)``, ``replicated`` else.
+def state_shardings(state: Any, mesh: Mesh, split: Any, axis: int = 0) -> Any:
+    """Shardings for a pytree: ``along(mesh, axis)`` for the leaves of the subtree ``split(state)``, ``replicated``
+    else (``axis`` 1 for the states of many runs, whose axis 0 is the run).
 
     ``split`` picks the subtree, e.g. ``lambda ts: ts.replay.episodes``; leaves are matched by identity, so
     ``state`` may hold arrays or ShapeDtypeStructs.
     """
     sharded = {id(x) for x in jax.tree.leaves(split(state))}
-    return jax.tree.map(lambda x: along(mesh) if id(x) in sharded else replicated(mesh), state)
+    return jax.tree.map(lambda x: along(mesh, axis) if id(x) in sharded else replicated(mesh), state)
 
 
 def abstract(tree: Any) -> Any:

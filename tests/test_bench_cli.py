@@ -1,14 +1,14 @@
-"""The learner benchmarks (push_to_success, train_throughput, scaling) share train.bench_configs: every flag of
+"""The learner benchmarks (push_to_success, train_throughput, scaling) share job.bench_configs: every flag of
 the train command plus their own, and a bad flag is one line on stderr and exit 2, before anything compiles."""
 import pytest
 
 from conftest import load_bench
-from mjx_declutter import train
+from mjx_declutter import job, rollout
 
 @pytest.mark.parametrize("name, argv, message", [
-    ("push_to_success", ["--num-envs", "0"], "push_to_success: error: num_envs must be > 0, got 0"),
+    ("push_to_success", ["--num-envs", "0"], "push_to_success: error: --num-envs must be > 0, got 0"),
     ("train_throughput", ["--task", "lift"], "train_throughput: error: argument --task: invalid choice: 'lift'"),
-    ("train_throughput", ["--preset", "single"], "train_throughput: error: task 'push' needs n_objects == 1"),
+    ("train_throughput", ["--preset", "single"], "train_throughput: error: --task 'push' needs --n-objects == 1"),
     ("scaling", ["--devices-list", "9999"], "scaling: error: --devices-list 9999:"),
     ("clone_gap", ["--checkpoint", "/nonexistent/run"], "clone_gap: error: --checkpoint /nonexistent/run: no such"),
     ("clone_gap", ["--checkpoint", "/tmp", "--scenes", "0"], "clone_gap: error: --scenes must be >= 1, got 0"),
@@ -23,11 +23,11 @@ def test_bad_flag_is_one_line(name, argv, message, capsys):
 
 def test_bench_configs_takes_train_flags():
     bench_cls = load_bench("push_to_success").Bench
-    env_cfg, cfg, bench = train.bench_configs("b", "d", bench_cls, ["--num-envs", "3", "--replay-k", "2",
+    env_cfg, cfg, bench = job.bench_configs("b", "d", bench_cls, ["--num-envs", "3", "--replay-k", "2",
                                                                     "--target", "0.5", "--episode-length", "7"])
     assert env_cfg.task == "push" and env_cfg.preset == "push" and env_cfg.episode_length == 7
     assert cfg.num_envs == 3 and cfg.replay_k == 2 and bench.target == 0.5
-    env_cfg, _, _ = train.bench_configs("b", "d", bench_cls, ["--task", "reach"])
+    env_cfg, _, _ = job.bench_configs("b", "d", bench_cls, ["--task", "reach"])
     assert env_cfg.task == "reach" and env_cfg.n_objects == 0
 
 
@@ -57,10 +57,11 @@ def test_clone_gap_measures_against_the_sweep():
     gripper stays where it started while the sweep's moves."""
     import jax
     import numpy as np
-    from mjx_declutter import config, play
+    from mjx_declutter import config
     from mjx_declutter.env import DeclutterEnv
     env = DeclutterEnv(config.preset("single", episode_length=4))
-    res = load_bench("clone_gap").measure(env, play.noop_policy(env), play.sweep_policy(env), 2, jax.random.PRNGKey(0))
+    res = load_bench("clone_gap").measure(env, rollout.noop_policy(env), rollout.sweep_policy(env), 2,
+                                          jax.random.PRNGKey(0))
     np.testing.assert_allclose(res["sweep"]["gap"], res["sweep"]["sweep"], atol=1e-6)
     np.testing.assert_array_equal(res["sweep"]["policy"], 0.0)
     z = res["policy"]["grip_z"]

@@ -380,3 +380,55 @@ def test_bc_loss_clones_only_the_demo_actions_the_critic_prefers():
     assert float(aux["bc_loss"]) == pytest.approx(2.5) and float(aux["bc_share"]) == pytest.approx(2.0 / 3.0)
     assert float(loss) == pytest.approx(1.75 + 2.0 * 2.5)
     assert float(grad["a"]) == pytest.approx(-5.0 / 3.0 - 6.0)
+
+
+def test_make_train_refuses_an_env_built_for_another_batch():
+    """The env owns its batch size (Warp sizes its buffers by it): a learner of another --num-envs is refused in one
+    line, before anything is traced; an env of the same batch, or one that does not say, is taken."""
+    class Built(PointReach):
+        num_envs = 3
+
+    with pytest.raises(ValueError, match=r"^the env was built for num_envs 3 but the learner steps --num-envs 8: "
+                                         r"build it with make_env\(cfg, num_envs=8\)$"):
+        make_train(Built(), TINY)
+    Built.num_envs = TINY.num_envs
+    assert make_train(Built(), TINY).capacity > 0
+
+
+# ------------------------------------------------------------------ many runs in one program
+def test_run_i_of_a_many_run_program_equals_a_one_run_program():
+    """Three learners vmapped in one program (seeds 5, 6, 7): run 2 equals a one-run learner of seed 7 after two
+    epochs, on every metric and parameter; the runs differ from each other (their keys do)."""
+    cfg = dataclasses.replace(TINY, n_cycles=4)
+    many = make_train(PointReach(), cfg, runs=3)
+    one = make_train(PointReach(), cfg)
+    ts_k, ts_1 = many.init(ddpg_her.init_keys(5, 3)), one.init(ddpg_her.init_keys(7))
+    for _ in range(2):
+        ts_k, m_k = many.epoch(ts_k)
+        ts_1, m_1 = one.epoch(ts_1)
+    m_k, m_1 = jax.device_get((m_k, m_1))
+    assert set(m_k) == set(m_1) and all(np.shape(v) == (3,) for v in m_k.values())
+    for k in m_1:
+        np.testing.assert_allclose(m_k[k][2], m_1[k], rtol=1e-5, atol=1e-5, err_msg=k)
+    run2 = ddpg_her.run_state(ts_k, 2)
+    for a, b in zip(jax.tree.leaves((run2.actor_params, run2.critic_params, run2.obs_norm)),
+                    jax.tree.leaves((ts_1.actor_params, ts_1.critic_params, ts_1.obs_norm))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(run2.replay.valid, ts_1.replay.valid)
+    assert int(run2.env_steps) == int(ts_1.env_steps) and int(run2.epoch) == 2
+    assert not np.allclose(m_k["critic_loss"][0], m_k["critic_loss"][1])  # independent runs, not copies
+    # chunks of the epoch over the run axis give the epoch too
+    back = ddpg_her.stack_runs([ddpg_her.run_state(ts_k, i) for i in range(3)])
+    outs = []
+    for start in range(0, many.cycles, 1):
+        back, out = many.chunk(back, start, 1)
+        outs.append(out)
+    _, m_c = many.finish(back, outs)
+    ts_1, m_1 = one.epoch(ts_1)
+    np.testing.assert_allclose(jax.device_get(m_c["success_rate"])[2], m_1["success_rate"], atol=1e-5)
+    np.testing.assert_allclose(jax.device_get(m_c["critic_loss"])[2], m_1["critic_loss"], rtol=1e-4)
+
+
+def test_runs_must_be_a_positive_int():
+    with pytest.raises(ValueError, match="runs must be an int >= 1, got 0"):
+        make_train(PointReach(), TINY, runs=0)

@@ -12,7 +12,7 @@ import pytest
 from mujoco.mjx._src import collision_driver
 
 from mjx_declutter import config, scene
-from mjx_declutter.env import AutoReset, DeclutterEnv
+from mjx_declutter.env import AutoReset, DeclutterEnv, make_env
 
 B, T = 2, 200
 CASES = ("multi", "dense", "reach", "push")
@@ -37,7 +37,7 @@ def _rollout(env):
 
 @pytest.fixture(scope="module", params=CASES)
 def case(request):
-    env = AutoReset(DeclutterEnv(config.preset(request.param)))
+    env = AutoReset(make_env(config.preset(request.param), num_envs=B))
     keys = jax.random.split(jax.random.PRNGKey(7), B)
     actions = jax.random.uniform(jax.random.PRNGKey(8), (B, T, 4), minval=-1, maxval=1)
     s0, sT, traj = _rollout(env)(keys, actions)
@@ -104,7 +104,7 @@ def test_registered_objects(case):
     if env.cfg.task != "declutter":
         pytest.skip("declutter only")
     cfg, r = env.cfg, env.n_registered
-    pos = np.asarray(s0.data.xpos[:, env._obj_body])
+    pos = np.asarray(s0.data.xpos[:, env.ids.obj_body])
     for b in range(B):
         for i, slot in enumerate(env.slots[:cfg.n_registered_occluded]):
             assert slot.role == "lower"
@@ -151,7 +151,7 @@ def test_collision_filtering():
     m = env.mj_model
     name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
     robot = {g for g in range(m.ngeom) if m.geom_group[g] == 1}
-    objects = set(env._obj_geom.tolist())
+    objects = set(env.ids.obj_geom.tolist())
     table = {m.geom("table_top").id}
     pairs = {tuple(sorted((g1, g2))) for g1, g2, _ in collision_driver.geom_pairs(m)}
     for g1, g2 in pairs:
@@ -218,7 +218,7 @@ def single():
 
 def _moved(env, state, i, x=None, vx=None):
     """The state with object i's centre at x (m) and its linear velocity along x at vx (m/s)."""
-    q, v = int(env._obj_qpos[i]), int(env._obj_qvel[i])
+    q, v = int(env.ids.obj_qpos[i]), int(env.ids.obj_qvel[i])
     d = state.data
     qpos = d.qpos if x is None else d.qpos.at[q].set(x)
     qvel = d.qvel if vx is None else d.qvel.at[v].set(vx)
@@ -227,7 +227,7 @@ def _moved(env, state, i, x=None, vx=None):
 
 def _park_pose(env, state, i):
     xy = scene.park_xy(env.n_objects)[i]
-    return np.r_[xy, scene.TABLE_TOP + float(env._half_height(state.info["scene"]["size"])[i])]
+    return np.r_[xy, scene.TABLE_TOP + float(env.half_height(state.info["scene"]["size"])[i])]
 
 
 def test_an_object_off_the_table_is_parked_counted_and_penalised(single):
@@ -242,7 +242,7 @@ def test_an_object_off_the_table_is_parked_counted_and_penalised(single):
     assert float(s1.metrics["off_table"]) == float(s1.info["off_table"]) == 1.0
     assert not bool(s1.info["blowup"]) and float(s1.done) == 0.0 and float(s1.metrics["blowup"]) == 0.0
     np.testing.assert_array_equal(s1.info["parked"], np.arange(env.n_objects) == i)
-    q, v, park = int(env._obj_qpos[i]), int(env._obj_qvel[i]), _park_pose(env, s0, i)
+    q, v, park = int(env.ids.obj_qpos[i]), int(env.ids.obj_qvel[i]), _park_pose(env, s0, i)
     np.testing.assert_allclose(s1.data.qpos[q:q + 3], park, atol=1e-6)
     np.testing.assert_array_equal(s1.data.qvel[v:v + 6], np.zeros(6))
     np.testing.assert_allclose(s1.obs["observation"][10 + 3 * i:13 + 3 * i], park, atol=1e-6)  # kinematics refreshed
@@ -280,8 +280,8 @@ def test_an_object_pushed_off_is_parked_once(single):
         counts.append(float(s.metrics["off_table"]))
         assert not bool(s.info["blowup"])
     assert sum(counts) == 1.0 and counts[0] == 0.0  # one control step still on the table, then over the edge
-    np.testing.assert_allclose(s.data.qpos[int(env._obj_qpos[i]):int(env._obj_qpos[i]) + 3], _park_pose(env, s0, i),
-                               atol=1e-6)
+    q = int(env.ids.obj_qpos[i])
+    np.testing.assert_allclose(s.data.qpos[q:q + 3], _park_pose(env, s0, i), atol=1e-6)
 
 
 def test_a_non_finite_state_is_a_blowup_and_not_off_table(single):
@@ -299,18 +299,18 @@ def test_a_non_finite_state_is_a_blowup_and_not_off_table(single):
 def test_push_object_off_the_table_stays_a_blowup():
     """push keeps its old semantics: the object past the edge ends the episode as a blowup, counted as off_table
     (a parked box's position would become HER goals that no push reaches)."""
-    env = DeclutterEnv(config.preset("push"))
+    env = make_env(config.preset("push"))
     s0 = jax.jit(env.reset)(jax.random.PRNGKey(5))
     s1 = jax.jit(env.step)(_moved(env, s0, 0, x=scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1), jnp.zeros(4))
     assert bool(s1.info["blowup"]) and float(s1.done) == 1.0 and float(s1.metrics["blowup"]) == 1.0
     assert float(s1.metrics["off_table"]) == 1.0 and not bool(s1.info["parked"].any())
-    assert float(s1.data.qpos[int(env._obj_qpos[0])]) > scene.TABLE_POS[0] + scene.TABLE_HALF[0]  # not moved
+    assert float(s1.data.qpos[int(env.ids.obj_qpos[0])]) > scene.TABLE_POS[0] + scene.TABLE_HALF[0]  # not moved
     assert env.reward_info_keys == ()
 
 
 def test_obs_time_appends_the_elapsed_fraction():
     # The same reach episode with and without obs_time: one extra last entry, t / episode_length, and the rest equal.
-    envs = [DeclutterEnv(config.preset("reach", obs_time=on, episode_length=4)) for on in (False, True)]
+    envs = [make_env(config.preset("reach", obs_time=on, episode_length=4)) for on in (False, True)]
     assert envs[1].obs_size == envs[0].obs_size + 1
     actions = jax.random.uniform(jax.random.PRNGKey(3), (3, 4), minval=-1, maxval=1)
     obs = []

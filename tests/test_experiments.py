@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_declutter import train
+from mjx_declutter import checkpoint, rollout, train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "experiments"))
@@ -147,7 +147,7 @@ def _sigterm_after_a_checkpoint(parent, out):
     logdirs."""
     started = [os.path.join(out, "runs", f"exp5-seed{seed}") for seed in (0, 1)]
     deadline = time.monotonic() + 600
-    while not all(train.latest_epoch(d) for d in started):
+    while not all(checkpoint.latest_epoch(d) for d in started):
         assert parent.poll() is None and time.monotonic() < deadline, parent.stderr.read() if parent.poll() else ""
         time.sleep(0.2)
     parent.send_signal(signal.SIGTERM)
@@ -324,21 +324,21 @@ def test_a_cut_run_keeps_its_policies_and_parts_merge(tmp_path, monkeypatch, cap
 def test_baselines_play_the_same_episodes_without_ray_counts():
     """objects_revealed plays the baselines in an env without the per-step ray count, which they never read, and
     measures each batch's start once for all policies: the per-scene results are those of the env with it."""
-    from mjx_declutter import config, play
+    from mjx_declutter import config
     from mjx_declutter.env import DeclutterEnv
     from mjx_declutter.perception import Perception, PerceptionConfig
-    rays, blind = (DeclutterEnv(config.preset("single", episode_length=4, ray_count=r)) for r in (6, 0))
-    start, end = play.run_episode(rays, play.sweep_policy(rays), jax.random.PRNGKey(3), 2)
-    start0, end0 = play.run_episode(blind, play.sweep_policy(blind), jax.random.PRNGKey(3), 2)
+    rays, blind = (DeclutterEnv(config.preset("single", episode_length=4, ray_count=r), num_envs=2) for r in (6, 0))
+    start, end = rollout.run_episode(rays, rollout.sweep_policy(rays), jax.random.PRNGKey(3), 2)
+    start0, end0 = rollout.run_episode(blind, rollout.sweep_policy(blind), jax.random.PRNGKey(3), 2)
     np.testing.assert_array_equal(np.asarray(end.data.qpos), np.asarray(end0.data.qpos))
     assert not np.allclose(np.asarray(start.data.qpos), np.asarray(end.data.qpos))  # the sweep moved
     assert not np.array_equal(np.asarray(end.obs["observation"]), np.asarray(end0.obs["observation"]))  # counted
     perception = Perception(rays, PerceptionConfig(render_height=60, render_width=80))
     try:
         starts = {}
-        want = objects_revealed.evaluate(rays, play.sweep_policy(rays), perception, 3, 2, 7)
+        want = objects_revealed.evaluate(rays, rollout.sweep_policy(rays), perception, 3, 2, 7)
         for _ in range(2):  # the first call fills `starts`, the second reads it
-            got = objects_revealed.evaluate(blind, play.sweep_policy(blind), perception, 3, 2, 7, starts)
+            got = objects_revealed.evaluate(blind, rollout.sweep_policy(blind), perception, 3, 2, 7, starts)
             for k in objects_revealed.COLUMNS:
                 np.testing.assert_array_equal(got[k], want[k], err_msg=k)
         assert sorted(starts) == [0, 1]

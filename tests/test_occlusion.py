@@ -31,7 +31,7 @@ def _alone(env, states, b):
     for i in range(n):
         for j in range(n):
             if j != i:
-                qpos[i, env._obj_qpos[j]:env._obj_qpos[j] + 3] = (3.0 + 0.2 * j, 0.0, -5.0)
+                qpos[i, env.ids.obj_qpos[j]:env.ids.obj_qpos[j] + 3] = (3.0 + 0.2 * j, 0.0, -5.0)
     return one.replace(data=one.data.replace(qpos=qpos))
 
 
@@ -76,7 +76,7 @@ def test_removing_the_top_reveals_the_registered_object(multi):
     stack = env.slots[0].stack
     top = [j for j, s in enumerate(env.slots) if s.stack == stack and s.role == "top"][0]
     qpos = np.array(states.data.qpos)
-    qpos[:, env._obj_qpos[top]:env._obj_qpos[top] + 3] = (3.0, 0.0, -5.0)
+    qpos[:, env.ids.obj_qpos[top]:env.ids.obj_qpos[top] + 3] = (3.0, 0.0, -5.0)
     with BatchRenderer(env, RenderConfig()) as r:
         after = r.visible_pixels(r.render(states.replace(data=states.data.replace(qpos=qpos)))[1])
     assert (after[:, 0] > 0.5 * alone[:, 0]).all() and (after[:, 0] > shown[:, 0]).all()
@@ -86,7 +86,7 @@ def test_behind_objects_sit_in_the_stack_shadow(multi):
     env, states, shown, alone = multi
     behind = [(i, s.anchor) for i, s in enumerate(env.slots) if s.role == "behind"]
     assert len(behind) == env.cfg.n_behind >= 1
-    pos = np.asarray(states.data.xpos[:, env._obj_body])
+    pos = np.asarray(states.data.xpos[:, env.ids.obj_body])
     cam = scene.camera_pos()[:2]
     for i, k in behind:
         stack = [j for j, s in enumerate(env.slots) if s.stack == k]
@@ -103,18 +103,18 @@ def test_behind_objects_sit_in_the_stack_shadow(multi):
 def test_layout_starts_apart_and_rests(name):
     """No two objects interpenetrate at reset, and 2 s of zero action move none more than 1 mm (MuJoCo C)."""
     env, states = _scenes(name, n=3, seed=1)
-    objects = set(env._obj_geom.tolist())
+    objects = set(env.ids.obj_geom.tolist())
     for b in range(3):
         m = mujoco.MjModel.from_xml_string(env.mjcf)
         d = mujoco.MjData(m)
         env.write_mujoco(jax.tree_util.tree_map(lambda x: x[b], states), m, d)
         pen = [c.dist for c in d.contact[:d.ncon] if c.geom1 in objects and c.geom2 in objects]
         assert min(pen + [0.0]) > -1e-4, f"{name} scene {b}: objects start {-min(pen) * 1e3:.2f} mm inside each other"
-        p0 = d.xpos[env._obj_body].copy()
+        p0 = d.xpos[env.ids.obj_body].copy()
         moved = 0.0
         for _ in range(int(round(2.0 / env.cfg.control_dt))):
             env.step_mujoco(m, d, np.zeros(4))
-            moved = max(moved, np.abs(d.xpos[env._obj_body] - p0).max())
+            moved = max(moved, np.abs(d.xpos[env.ids.obj_body] - p0).max())
         assert moved < 1e-3, f"{name} scene {b}: objects moved {moved * 1e3:.3f} mm over 2 s of zero action"
         half = np.asarray(scene.TABLE_HALF)
         assert (np.abs(p0[:, :2] - np.asarray(scene.TABLE_POS)) < half).all()

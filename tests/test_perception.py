@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_declutter import config, contours, hed_flax, play, replay, train
+from mjx_declutter import checkpoint, config, contours, ddpg_her, hed_flax, replay, rollout, train
 from mjx_declutter.ddpg_her import TrainConfig, make_train
 from mjx_declutter.env import DeclutterEnv
 from mjx_declutter.perception import Perception, PerceptionConfig, PerceptionLoop
@@ -28,7 +28,7 @@ TCFG = TrainConfig(num_envs=N, layers=1, hidden=16, batch_size=8, buffer_size=N 
 
 @pytest.fixture(scope="module")
 def env():
-    return DeclutterEnv(config.preset("single", episode_length=T))
+    return DeclutterEnv(config.preset("single", episode_length=T), num_envs=N)
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +94,7 @@ def test_counts_follow_the_scene(states, env, params):
     objects (at 60x80 they are a few pixels); "tree" counts the outlines inside the table's, "external" only
     the table's and the floor's (docs/perception.md), so it may stay put but must not rise."""
     qpos = states.data.qpos
-    for adr in env._obj_qpos:
+    for adr in env.ids.obj_qpos:
         qpos = qpos.at[:, adr:adr + 3].set(jnp.array([0.0, 0.0, -5.0]))
     gone = states.replace(data=states.data.replace(qpos=qpos))
     p = Perception(env, PerceptionConfig(render_height=120, render_width=160, contour_mode="tree"), params)
@@ -167,7 +167,7 @@ def test_unmeasured_steps_scan_like_the_step_loop(env, trainer_state, perception
     k_reset, k_noise, k_steps, _ = jax.random.split(key, 4)
     states = loop._reset(jax.random.split(k_reset, N))
     states = loop._set(states, jnp.asarray(perception.measure(states).counts))
-    noise = loop._noise(ts, k_noise, N)
+    noise = loop._noise(k_noise, N)
     us, ags = [], [states.obs["achieved_goal"]]
     for k in jax.random.split(k_steps, T)[:-1]:
         states, u, _ = loop._step(ts, states, noise, k, jnp.asarray(True))
@@ -189,7 +189,7 @@ def test_her_relabelling_leaves_the_contour_terms(env, trainer_state, perception
     ep = _stored(ts, 0)
     ag2, g = ep.ag[:, 1:], ep.g
     relabelled = np.repeat(ep.ag[:, -1:], T, 1)  # HER "final"
-    a, b = env._reward_terms(ag2, g, ep.info), env._reward_terms(ag2, relabelled, ep.info)
+    a, b = env.compute_terms(ag2, g, ep.info), env.compute_terms(ag2, relabelled, ep.info)
     for k in ("contours_vs_prev", "contours_vs_start", "increase"):
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
     # relabelling to the final achieved goal puts the registered objects at "the gripper": all near at T-1
@@ -228,7 +228,6 @@ def test_demo_episodes_store_the_sweep(env, trainer_state, perception):
     """--demo-episodes: after the learner's measured episodes, the loop plays the scripted sweep in every slot,
     measures it the same way and stores it: its actions are the sweep's response to the stored observations."""
     from types import SimpleNamespace
-    from mjx_declutter import play
     trainer, ts = trainer_state
     loop = PerceptionLoop(env, TCFG, PerceptionConfig(render_height=H, render_width=W, demo_episodes=1),
                           perception=perception)
@@ -239,7 +238,7 @@ def test_demo_episodes_store_the_sweep(env, trainer_state, perception):
     assert len(perception.log) == 4  # reset and end renders of the learner's episode, then of the demo
     assert int(ts.replay.insert_at) == at + 2 * N and int(ts.env_steps) == steps + 2 * N * T
     demo = _stored(ts, at + N)
-    sweep = play.sweep_policy(env)
+    sweep = rollout.sweep_policy(env)
     for t in range(T):
         seen = SimpleNamespace(obs={"observation": jnp.asarray(demo.obs[:, t])}, info={"t": jnp.full(N, t)})
         np.testing.assert_allclose(demo.u[:, t], np.asarray(sweep(seen, None)) * TCFG.max_u, atol=1e-6)
@@ -284,17 +283,17 @@ def test_count_source_is_saved_and_restored(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv,message", [
-    ("--render-height 4", "render size"),
-    ("--perceived-episodes 0", "perceived_episodes"),
-    ("--demo-episodes -1", "demo_episodes must be >= 0"),
+    ("--render-height 4", "--render-height must be >= 8, got 4"),
+    ("--perceived-episodes 0", "--perceived-episodes"),
+    ("--demo-episodes -1", "--demo-episodes must be >= 0"),
     ("--contour-threshold 1.5", "threshold"),
     ("--measure sometimes", "invalid choice"),
     ("--count-source oracle", "invalid choice"),
     ("--bc-weight 1", "--bc-weight 1.0 reads demonstrations: it needs --demo-envs >= 1, or --demo-episodes >= 1"),
     ("--demo-fraction 0.25", "--demo-fraction 0.25 reads demonstrations: it needs --demo-envs"),
     ("--task push --demo-envs 1", "--demo-envs 1 plays the declutter sweep: it needs --task declutter"),
-    ("--demo-envs 64", "demo_envs must be in [0, num_envs=64)"),
-    ("--demo-fraction 1 --demo-episodes 1", "demo_fraction must be in [0, 1)"),
+    ("--demo-envs 64", "--demo-envs must be in [0, --num-envs=64)"),
+    ("--demo-fraction 1 --demo-episodes 1", "--demo-fraction must be in [0, 1)"),
 ])
 def test_bad_perception_flags_are_one_line(capsys, argv, message):
     with pytest.raises(SystemExit) as e:
@@ -323,7 +322,7 @@ def test_train_runs_the_loop_by_default(tmp_path):
     assert last["perception/contours_max"] >= last["perception/contours"] >= 1
     # env steps: one training and one test rollout are compiled; the training one and the measured one count
     assert last["env_steps"] == 2 * (N * T + N * T)
-    env_cfg, _ = train.saved_configs(logdir)
+    env_cfg, _ = checkpoint.saved_configs(logdir)
     assert env_cfg.task == "declutter" and env_cfg.preset == "single"
 
 
@@ -354,15 +353,81 @@ def test_dagger_labels_the_measured_episodes_with_the_sweep(env, perception):
     sweep's action at that state (the sweep recomputed from the stored observation and step), and the demo
     episode's labels are the actions it took."""
     tcfg = dataclasses.replace(TCFG, bc_weight=1.0, dagger=True)
-    ts = make_train(env, tcfg, demo_policy=play.sweep_policy(env)).init(jax.random.PRNGKey(0))
+    ts = make_train(env, tcfg, demo_policy=rollout.sweep_policy(env)).init(jax.random.PRNGKey(0))
     loop = PerceptionLoop(env, tcfg, PerceptionConfig(render_height=H, render_width=W, demo_episodes=1),
                           perception=perception)
     ts, _ = loop(env, ts)
     learner, demo = _stored(ts, 0), _stored(ts, N)
-    sweep = play.sweep_policy(env)
+    sweep = rollout.sweep_policy(env)
     for t in range(T):
         states = types.SimpleNamespace(info={"t": jnp.full(N, t)}, obs={"observation": jnp.asarray(learner.obs[:, t])})
         want = tcfg.max_u * np.asarray(sweep(states, jax.random.PRNGKey(0)))
         np.testing.assert_allclose(learner.info["label"][:, t], want, atol=1e-6)
     np.testing.assert_allclose(demo.info["label"], demo.u, atol=1e-6)
     assert not np.allclose(learner.info["label"], learner.u, atol=1e-2)
+
+
+def test_a_program_of_two_runs_perceives_each_run_as_alone(env, trainer_state, perception):
+    """runner._epoch_end over a 2-run state (train --seeds 2) runs the loop on each run's own state: each run's
+    stored episodes and metrics equal the loop's on that run alone."""
+    from mjx_declutter import runner
+    trainer, ts = trainer_state
+    other = trainer.init(jax.random.PRNGKey(1))
+    loop = PerceptionLoop(env, TCFG, PCFG, perception=perception)
+    alone = [loop(env, jax.tree.map(jnp.copy, s)) for s in (ts, other)]
+    both, extras = runner._epoch_end(loop, env, ddpg_her.stack_runs([ts, other]), 1.0, runs=2)
+    for i, (ts_i, m_i) in enumerate(alone):
+        got = ddpg_her.run_state(both, i)
+        np.testing.assert_array_equal(got.replay.valid, ts_i.replay.valid)
+        np.testing.assert_allclose(got.replay.episodes.obs, ts_i.replay.episodes.obs, atol=1e-6)
+        assert int(got.env_steps) == int(ts_i.env_steps) > 0
+        for k, v in m_i.items():
+            if not k.endswith("_s"):  # timings
+                np.testing.assert_allclose(extras[i][k], v, rtol=1e-5, atol=1e-5, err_msg=k)
+        assert 0 < extras[i]["epoch_end_share"] < 1
+    assert not np.allclose(extras[0]["perception/return"], extras[1]["perception/return"]) or \
+        not np.array_equal(np.asarray(ddpg_her.run_state(both, 0).replay.episodes.obs),
+                           np.asarray(ddpg_her.run_state(both, 1).replay.episodes.obs))
+
+
+# ------------------------------------------------------------------ perception inside the compiled epoch
+@pytest.fixture(scope="module")
+def device_measure(env, perception):
+    from mjx_declutter.perception import make_device_measure
+    return make_device_measure(env, PCFG, perception=perception)
+
+
+def test_device_measure_equals_the_host_pipeline(device_measure, perception, states):
+    """The in-program measurement (EGL through one callback, HED in the program, OpenCV through one callback)
+    gives the host pipeline's counts and visible objects on the same states, also for two runs at once."""
+    ref = perception.measure(states)
+    count, stats = jax.jit(device_measure.measure)(states)
+    np.testing.assert_array_equal(stats["contours"], ref.counts)
+    np.testing.assert_array_equal(stats["visible"], ref.visible)
+    np.testing.assert_array_equal(count, ref.counts)  # count_source contours
+    two = jax.tree.map(lambda a: jnp.stack([a, a]), states)
+    _, both = jax.jit(jax.vmap(device_measure.measure))(two)
+    np.testing.assert_array_equal(np.asarray(both["contours"]), np.stack([ref.counts, ref.counts]))
+
+
+def test_every_stored_episode_carries_its_measured_counts(env, device_measure, perception):
+    """make_train(measure=...): each episode is measured after its reset and after its last step, inside the
+    compiled epoch. The stored counts are those of the host pipeline on the same reset states, the steps in
+    between carry the starting count, and the epoch reports revealed objects and the contour gain."""
+    trainer = make_train(env, TCFG, measure=device_measure.measure)
+    ts0 = trainer.init(jax.random.PRNGKey(3))
+    # the first cycle's reset states, as its rollout draws them (ddpg_her._make_cycles, _make_rollout)
+    k_roll = jax.random.split(ts0.key, 3)[1]
+    resets = jax.vmap(env.reset)(jax.random.split(jax.random.split(k_roll)[0], N))
+    start = perception.measure(resets).counts
+    ts, metrics = trainer.epoch(ts0)
+    info = jax.tree.map(np.asarray, _stored(ts, 0).info)
+    np.testing.assert_array_equal(info["contours_start"], np.repeat(start[:, None], T, 1).astype(np.float32))
+    np.testing.assert_array_equal(info["contours"][:, :-1], info["contours_start"][:, :-1])  # not measured
+    assert (info["contours"][:, -1] >= 0).all()
+    m = jax.device_get(metrics)
+    for k in ("train/revealed", "train/contour_gain", "train/measured_return", "revealed", "visible_start"):
+        assert np.isfinite(m[k]), k
+    np.testing.assert_allclose(m["train/contours_start"], start.mean(), rtol=1e-6)
+    np.testing.assert_allclose(m["train/revealed"], m["train/visible_end"] - m["train/visible_start"], atol=1e-6)
+    assert 1 <= m["visible_start"] <= 3

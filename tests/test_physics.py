@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mjx_declutter import config, scene
-from mjx_declutter.env import DeclutterEnv
+from mjx_declutter.env import DeclutterEnv, make_env
 
 B, T = 2, 50
 
@@ -22,11 +22,11 @@ def sim():
     def rollout(state, plan):
         """Scripted closed-loop control: action = clip(gain * (target - grip) / 0.05 + ff, -1, 1)."""
         def body(s, p):
-            grip = s.data.xpos[env._gripper]
+            grip = s.data.xpos[env.ids.gripper]
             fb = p["gain"] * (p["target"] - grip) / env.cfg.action_scale
             a = jnp.clip(jnp.concatenate([fb, jnp.zeros(1)]) + p["ff"], -1.0, 1.0)
             s = env.step(s, a)
-            out = {"qpos": s.data.qpos, "obj": s.data.xpos[env._obj_body], "grip": s.data.xpos[env._gripper],
+            out = {"qpos": s.data.qpos, "obj": s.data.xpos[env.ids.obj_body], "grip": s.data.xpos[env.ids.gripper],
                    "mocap": s.data.mocap_pos[0], "obs": s.obs["observation"], "reward": s.reward, "action": a}
             return s, out
         return jax.lax.scan(body, state, plan)
@@ -73,11 +73,11 @@ def _stack_plans(plans):
 
 def _push_plan(env, state_i, obj, away_from, speed=0.3):
     """Above a pre-push point behind `obj`, down to the lowest gripper height, then straight through."""
-    p = np.asarray(state_i.data.xpos[env._obj_body[obj]])
+    p = np.asarray(state_i.data.xpos[env.ids.obj_body[obj]])
     u = p[:2] - np.asarray(away_from)[:2]
     u /= np.linalg.norm(u)
     pre = p[:2] - u * 0.08
-    low = float(env._grip_lo[2])
+    low = float(env.grip_lo[2])
     one, hold_z = np.ones(3), np.array([0.0, 0.0, 1.0])
     return _waypoints([(np.r_[pre, 0.62], 14, one, np.zeros(4)), (np.r_[pre, low], 10, one, np.zeros(4)),
                        (np.r_[pre, low], T - 24, hold_z, np.r_[u * speed, 0.0, 0.0])])
@@ -88,7 +88,7 @@ def push_run(sim):
     """Both envs push the free object of `single` away from the stack; shared by two tests."""
     env, run, state0 = sim
     free, base = _slot(env, "free"), _slot(env, "lower")
-    plans = [_push_plan(env, _index(state0, i), free, state0.data.xpos[i, env._obj_body[base]])
+    plans = [_push_plan(env, _index(state0, i), free, state0.data.xpos[i, env.ids.obj_body[base]])
              for i in range(B)]
     final, traj = run(state0, _stack_plans(plans))
     return final, jax.tree_util.tree_map(np.asarray, traj)
@@ -97,7 +97,7 @@ def push_run(sim):
 def test_stacks_rest(sim):
     env, run, state0 = sim
     final, traj = run(state0, _open_loop(np.zeros((B, T, 4))))
-    obj0 = np.asarray(state0.data.xpos[:, env._obj_body])
+    obj0 = np.asarray(state0.data.xpos[:, env.ids.obj_body])
     moved = np.abs(traj["obj"] - obj0[:, None]).max()
     assert moved < 1e-3, f"objects moved {moved * 1e3:.3f} mm over 2 s of zero action"
     assert np.isfinite(traj["qpos"]).all()
@@ -121,7 +121,7 @@ def test_gripper_tracks_mocap(sim):
     acts = np.zeros((T, 4), np.float32)
     acts[:8, 0], acts[8:16, 1], acts[16:24, 2] = 0.6, -0.6, -0.3  # 3, 3, 1.5 cm per step: x, -y, -z
     final, traj = run(state0, _open_loop(np.stack([acts] * B)))
-    grip0 = np.asarray(state0.data.xpos[:, env._gripper])
+    grip0 = np.asarray(state0.data.xpos[:, env.ids.gripper])
     travelled = (traj["grip"][:, 23] - grip0) / np.array([0.24, -0.24, -0.12])
     # Fetch's weld (solref 0.02) re-anchored on the gripper each step covers ~64% of each command in 40 ms.
     assert ((travelled > 0.55) & (travelled < 1.0)).all(), travelled
@@ -134,7 +134,7 @@ def test_scripted_push_moves_object(sim, push_run):
     env = sim[0]
     final, traj = push_run
     free = _slot(env, "free")
-    obj0 = np.asarray(sim[2].data.xpos[:, env._obj_body[free]])
+    obj0 = np.asarray(sim[2].data.xpos[:, env.ids.obj_body[free]])
     moved = np.linalg.norm(traj["obj"][:, -1, free, :2] - obj0[:, :2], axis=-1)
     assert (moved > 0.05).all(), moved
     assert np.isfinite(traj["qpos"]).all()
@@ -146,8 +146,8 @@ def test_scripted_sweep_topples_stack(sim):
     plans = []
     for i in range(B):
         s = _index(state0, i)
-        p_top = np.asarray(s.data.xpos[env._obj_body[top]])
-        p_free = np.asarray(s.data.xpos[env._obj_body[free]])
+        p_top = np.asarray(s.data.xpos[env.ids.obj_body[top]])
+        p_free = np.asarray(s.data.xpos[env.ids.obj_body[free]])
         # Sweep perpendicular to the line to the free object, just above the top object's centre.
         d = p_top[:2] - p_free[:2]
         u = np.array([-d[1], d[0]]) / np.linalg.norm(d)
@@ -156,7 +156,7 @@ def test_scripted_sweep_topples_stack(sim):
         plans.append(_waypoints([(np.r_[pre, 0.66], 14, one, np.zeros(4)), (np.r_[pre, z], 10, one, np.zeros(4)),
                                  (np.r_[pre, z], 16, hold_z, np.r_[u * 0.4, 0.0, 0.0])]))
     final, traj = run(state0, _stack_plans(plans))
-    z0 = np.asarray(state0.data.xpos[:, env._obj_body[top], 2])
+    z0 = np.asarray(state0.data.xpos[:, env.ids.obj_body[top], 2])
     z1 = traj["obj"][:, -1, top, 2]
     assert (z1 < z0 - 0.02).all(), f"top object heights {z0} -> {z1}"
 
@@ -183,8 +183,8 @@ def test_mjx_matches_mujoco_c(sim, push_run):
         env.write_mujoco(_index(state0, i), m, d)
         for t in range(C_STEPS):
             env.step_mujoco(m, d, traj["action"][i, t])
-            worst_obj = max(worst_obj, np.abs(d.xpos[env._obj_body] - traj["obj"][i, t]).max())
-            worst_grip = max(worst_grip, np.abs(d.xpos[env._gripper] - traj["grip"][i, t]).max())
+            worst_obj = max(worst_obj, np.abs(d.xpos[env.ids.obj_body] - traj["obj"][i, t]).max())
+            worst_grip = max(worst_grip, np.abs(d.xpos[env.ids.gripper] - traj["grip"][i, t]).max())
     moved = np.abs(traj["obj"][:, C_STEPS - 1] - traj["obj"][:, 0]).max()
     assert moved > 0.02, "the compared window must include a real push"
     assert worst_grip < GRIP_TOL, f"gripper MJX vs C {worst_grip * 1e3:.2f} mm"
@@ -230,6 +230,6 @@ def test_push_scene_is_pushable_like_fetchpush():
     0.04 of pushes tilting the box past 30°; this scene gave 1.00 and 0.09. The scene before commit 71d1cb4 (stiff
     contacts, FetchReach's start height) gave 0.91 and 0.56 here: the box tumbled, and push did not learn."""
     from conftest import load_bench
-    ok, err, tilt = load_bench("scripted_push").run(DeclutterEnv(config.preset("push")), 32)
+    ok, err, tilt = load_bench("scripted_push").run(make_env(config.preset("push"), num_envs=32), 32)
     assert ok.mean() >= 0.95, (ok.mean(), err)
     assert (tilt > 30).mean() <= 0.25, tilt

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_declutter import config, play, scene, train
+from mjx_declutter import config, play, rollout, scene, train
 from mjx_declutter.env import DeclutterEnv
 
 H, W, T, N = 60, 80, 4, 2
@@ -54,7 +54,7 @@ def test_side_by_side_gif_and_mp4(checkpoint, tmp_path):
 def test_sweep_targets_cross_the_table():
     """The scripted sweep heads for its waypoints: first to the arm's side, down, then across in +y."""
     env = DeclutterEnv(config.preset("single"))
-    act = play.sweep_policy(env)
+    act = rollout.sweep_policy(env)
 
     class S:  # the fields the policy reads, at a gripper position and step
         def __init__(self, grip, t):
@@ -64,7 +64,7 @@ def test_sweep_targets_cross_the_table():
     u0 = np.asarray(act(S(scene.GRIPPER_INIT["declutter"], 0), None))[0]
     assert u0[0] < 0 and u0[1] < 0 and u0[2] < 0 and u0[3] == -1  # towards (x1, y0, z_up), fingers closed
     cx, cy = scene.TABLE_POS
-    z_top = play.sweep_height(env.cfg)
+    z_top = rollout.sweep_height(env.cfg)
     assert scene.TABLE_TOP + scene.FINGER_HALF_LENGTH + 0.01 < z_top < scene.TABLE_TOP + 0.15
     mid = np.asarray(act(S((cx - 0.1, cy - 0.3, z_top - 0.02), int(0.3 * env.episode_length)), None))[0]
     assert mid[1] == 1.0 and abs(mid[0]) < 1 and 0 < mid[2] < 1  # sweeping across at full speed, at z_top
@@ -73,17 +73,17 @@ def test_sweep_targets_cross_the_table():
 def test_compiled_rollout_plays_the_host_loops_episodes():
     """rollout (one jitted scan, what objects_revealed plays) and run_episode's host loop with on_step play the
     same scenes and steps: equal starts, the same end states, and the trace is on_step's view after each step."""
-    env = DeclutterEnv(config.preset("single", episode_length=T))
-    act, key = play.sweep_policy(env), jax.random.PRNGKey(4)
+    env = DeclutterEnv(config.preset("single", episode_length=T), num_envs=N)
+    act, key = rollout.sweep_policy(env), jax.random.PRNGKey(4)
     seen = []
-    start, end = play.run_episode(env, act, key, N, lambda t, s: seen.append(np.asarray(s.data.qpos)))
-    start2, end2, trace = play.rollout(env, act, key, N, record=lambda s: s.data.qpos)
+    start, end = rollout.run_episode(env, act, key, N, lambda t, s: seen.append(np.asarray(s.data.qpos)))
+    start2, end2, trace = rollout.rollout(env, act, key, N, record=lambda s: s.data.qpos)
     np.testing.assert_array_equal(np.asarray(start2.data.qpos), seen[0])
     assert np.asarray(trace).shape == (T, N, env.mj_model.nq)
     np.testing.assert_allclose(np.asarray(trace), np.stack(seen[1:]), atol=1e-5)
     np.testing.assert_allclose(np.asarray(end2.data.qpos), np.asarray(end.data.qpos), atol=1e-5)
     assert np.abs(seen[-1] - seen[0]).max() > 1e-3, "the sweep must move the arm"
-    assert play.run_episode(env, act, key, N)[1].data.qpos.shape == end.data.qpos.shape  # no on_step: rollout
+    assert rollout.run_episode(env, act, key, N)[1].data.qpos.shape == end.data.qpos.shape  # no on_step: rollout
 
 
 @pytest.mark.parametrize("argv,message", [

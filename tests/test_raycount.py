@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mjx_declutter import config, raycount
-from mjx_declutter.env import DeclutterEnv
+from mjx_declutter.env import DeclutterEnv, make_env
 from mjx_declutter.render import BatchRenderer, RenderConfig
 
 ROWS = 60  # 60 x 80 rays
@@ -32,17 +32,17 @@ def rollout(env):
 
 
 def _per_state(env, fn, states):
-    return np.asarray(jax.jit(jax.vmap(lambda s: fn(env._model(s.info["scene"]), s.data)))(states))
+    return np.asarray(jax.jit(jax.vmap(lambda s: fn(env.episode_model(s.info["scene"]), s.data)))(states))
 
 
 def test_rays_see_what_the_render_shows_pixel_by_pixel(env, rollout):
     _, states, _ = rollout
-    counter = env._rays
+    counter = env.ray_counter
     with BatchRenderer(env, RenderConfig(height=counter.rows, width=counter.cols)) as r:
         _, seg = r.render(states)
     ids = _per_state(env, counter.hits, states).reshape(seg.shape)
     lookup = np.full(env.mj_model.ngeom + 1, -1)
-    lookup[env._obj_geom] = np.arange(env.n_objects)
+    lookup[env.ids.obj_geom] = np.arange(env.n_objects)
     ray_seg = lookup[ids]  # object index per ray, -1 for table, floor and sky
     agree = (ray_seg == seg).mean()
     on_objects = (seg >= 0).mean()
@@ -57,7 +57,7 @@ def test_ray_count_matches_the_full_size_render(env, rollout):
     first, states, _ = rollout
     with BatchRenderer(env) as r:  # 240 x 320, the perception loop's reference
         vis = np.concatenate([r.visible_objects(r.render(s)[1]) for s in (first, states)])
-    counts = np.concatenate([_per_state(env, env._rays, s) for s in (first, states)])
+    counts = np.concatenate([_per_state(env, env.ray_counter, s) for s in (first, states)])
     assert np.abs(counts - vis).max() <= 1
     assert np.abs(counts - vis).mean() <= 0.25, (counts, vis)
     assert vis.min() < env.n_objects  # stacks hide objects: a count of every object would pass otherwise
@@ -65,13 +65,13 @@ def test_ray_count_matches_the_full_size_render(env, rollout):
 
 def test_env_writes_its_ray_count_every_step(env, rollout):
     first, states, prev = rollout
-    np.testing.assert_array_equal(np.asarray(first.info["contours"]), _per_state(env, env._rays, first))
+    np.testing.assert_array_equal(np.asarray(first.info["contours"]), _per_state(env, env.ray_counter, first))
     np.testing.assert_array_equal(np.asarray(first.info["contours_start"]), np.asarray(first.info["contours"]))
     assert np.asarray(states.info["contours_measured"]).all()
     np.testing.assert_array_equal(np.asarray(states.info["contours_prev"]), np.asarray(prev))
     np.testing.assert_array_equal(np.asarray(states.info["contours_start"]), np.asarray(first.info["contours"]))
     # exp6 rewards the count against the start, so the step's reward carries it without any perception loop
-    terms = env._reward_terms(states.obs["achieved_goal"], states.obs["desired_goal"], states.info)
+    terms = env.compute_terms(states.obs["achieved_goal"], states.obs["desired_goal"], states.info)
     np.testing.assert_allclose(np.asarray(terms["contours_vs_start"]),
                                np.asarray(states.info["contours"] - first.info["contours"]))
 
@@ -80,16 +80,16 @@ def test_lifting_a_stack_cover_reveals_the_object_under_it(env, rollout):
     from mujoco import mjx
     first, _, _ = rollout
     one = jax.tree.map(lambda x: x[0], first)  # a fresh scene: its stacks are intact
-    model = env._model(one.info["scene"])
+    model = env.episode_model(one.info["scene"])
     top = next(i for i, sl in enumerate(env.slots) if sl.role == "top")
     lower = next(i for i, sl in enumerate(env.slots) if sl.role == "lower" and sl.stack == env.slots[top].stack)
     away = lambda idx: mjx.kinematics(model, one.data.replace(
-        qpos=one.data.qpos.at[env._obj_qpos[np.array(idx)][:, None] + np.arange(3)].set(np.array([3.0, 0.0, 0.5]))))
-    rays = np.asarray(env._rays.rays_per_object(model, one.data))
-    lifted = np.asarray(env._rays.rays_per_object(model, away([top])))
-    assert rays[lower] < env._rays.min_rays <= lifted[lower]  # hidden under the cover, then seen
+        qpos=one.data.qpos.at[env.ids.obj_qpos[np.array(idx)][:, None] + np.arange(3)].set(np.array([3.0, 0.0, 0.5]))))
+    rays = np.asarray(env.ray_counter.rays_per_object(model, one.data))
+    lifted = np.asarray(env.ray_counter.rays_per_object(model, away([top])))
+    assert rays[lower] < env.ray_counter.min_rays <= lifted[lower]  # hidden under the cover, then seen
     assert lifted[top] == 0  # parked behind the camera
-    assert float(env._rays(model, away(range(env.n_objects)))) == 0
+    assert float(env.ray_counter(model, away(range(env.n_objects)))) == 0
 
 
 def test_bad_ray_count_is_one_line():
@@ -98,7 +98,7 @@ def test_bad_ray_count_is_one_line():
     with pytest.raises(ValueError, match="ray_count"):
         dataclasses.replace(config.preset("push"), ray_count=30).validate()
     with pytest.raises(ValueError, match="fixed to the world body|no camera"):
-        raycount.camera_rays(DeclutterEnv(config.preset("reach")).mj_model, 4, 4, camera="nope")
+        raycount.camera_rays(make_env(config.preset("reach")).mj_model, 4, 4, camera="nope")
 
 
 def test_ray_count_and_the_visible_oracle_are_exclusive(env):

@@ -21,9 +21,9 @@ import orbax.checkpoint as ocp
 import pytest
 
 from conftest import load_bench
-from mjx_declutter import config, hed_flax, train
+from mjx_declutter import checkpoint, config, hed_flax, job, runner, train
 from mjx_declutter.ddpg_her import TrainConfig
-from mjx_declutter.env import DeclutterEnv
+from mjx_declutter.env import ReachEnv, make_env
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 kill_resume = load_bench("kill_resume")
@@ -54,8 +54,8 @@ def exit_2(capsys, argv) -> str:
 
 # ------------------------------------------------------------------ bad inputs: one line, exit 2, nothing touched
 @pytest.mark.parametrize("argv,message", [
-    ("--num-envs 0", "num_envs must be > 0, got 0"),
-    ("--num-envs -4", "num_envs must be > 0, got -4"),
+    ("--num-envs 0", "--num-envs must be > 0, got 0"),
+    ("--num-envs -4", "--num-envs must be > 0, got -4"),
     ("--num-envs 1.5", "argument --num-envs: invalid int value: '1.5'"),
     ("--task fly", "argument --task: invalid choice: 'fly'"),
     ("--preset huge", "argument --preset: invalid choice: 'huge'"),
@@ -63,11 +63,19 @@ def exit_2(capsys, argv) -> str:
     ("--her past", "argument --her: invalid choice: 'past'"),
     ("--obs-goal 0", "argument --obs-goal: invalid choice: 0"),
     ("--obs-goal 4", "argument --obs-goal: invalid choice: 4"),
-    ("--replay-k -1", "replay_k must be >= 0, got -1"),
-    ("--epochs 0", "epochs must be > 0, got 0"),
-    ("--batch-size 512 --buffer-size 256", "batch_size 512 exceeds buffer_size 256"),
-    ("--gamma 1.0", "gamma must be in (0, 1), got 1.0"),
-    ("--keep-checkpoints 0", "keep_checkpoints must be >= 1"),
+    ("--replay-k -1", "--replay-k must be >= 0, got -1"),
+    ("--epochs 0", "--epochs must be > 0, got 0"),
+    ("--batch-size 512 --buffer-size 256", "--batch-size 512 exceeds --buffer-size 256"),
+    ("--gamma 1.0", "--gamma must be in (0, 1), got 1.0"),
+    ("--keep-checkpoints 0", "--keep-checkpoints must be >= 1"),
+    ("--action-l2 nan", "--action-l2 must be finite, got nan"),
+    ("--lr-actor inf", "--lr-actor must be finite, got inf"),
+    ("--timestep inf", "--timestep must be finite, got inf"),
+    ("--free-size 0.02 nan", "--free-size must be finite, got (0.02, nan)"),
+    ("--max-minutes nan", "--max-minutes must be finite, got nan"),
+    ("--contour-min-area inf", "--contour-min-area must be finite, got inf"),
+    ("--density -1", "--density must be > 0, got -1.0"),
+    ("--render-height 4", "--render-height must be >= 8, got 4"),
 ])
 def test_bad_flags_one_line_exit_2_nothing_written(capsys, tmp_path, monkeypatch, argv, message):
     run = tmp_path / "run"  # an earlier run's logdir, given explicitly, and the default one under cwd
@@ -98,7 +106,7 @@ def test_a_logdir_held_only_as_its_logs_is_not_overwritten(capsys, tmp_path):
     before = snapshot(tmp_path)
     err = exit_2(capsys, ["--task", "reach", "--logdir", str(log.parent)])
     assert f"{log} holds 2 epochs but no checkpoint" in err and snapshot(tmp_path) == before
-    assert train.logged_epoch(str(log.parent)) == 2 and train.logged_epoch(str(tmp_path)) == 0
+    assert checkpoint.logged_epoch(str(log.parent)) == 2 and checkpoint.logged_epoch(str(tmp_path)) == 0
 
 
 def test_logdir_not_writable(capsys, tmp_path):
@@ -169,10 +177,10 @@ def test_checkpoint_without_a_newer_field_keeps_its_behaviour(tmp_path, field, t
     saved before off_table_penalty had no such reward term: loading it must not switch it to today's default."""
     old = {k: v for k, v in json.loads(json.dumps(config.preset("single").__dict__)).items() if k != field}
     _config_only_checkpoint(str(tmp_path / "old"), old, {"epochs": 2})
-    assert getattr(train.saved_configs(str(tmp_path / "old"))[0], field) == then
+    assert getattr(checkpoint.saved_configs(str(tmp_path / "old"))[0], field) == then
     new = json.loads(json.dumps(config.preset("single").__dict__))
     _config_only_checkpoint(str(tmp_path / "new"), new, {"epochs": 2})
-    assert getattr(train.saved_configs(str(tmp_path / "new"))[0], field) == now
+    assert getattr(checkpoint.saved_configs(str(tmp_path / "new"))[0], field) == now
 
 
 # ------------------------------------------------------------------ weights
@@ -221,7 +229,7 @@ def test_no_network_when_weights_are_needed(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------ library API inputs
 def test_non_finite_actions_through_the_api():
-    env = DeclutterEnv(config.preset("reach"))
+    env = make_env(config.preset("reach"))
     state = None  # the check comes before the state is read
     for action, message in [([np.nan, 0, 0, 0], r"action must be finite, got \[nan, 0.0, 0.0, 0.0\]"),
                             (jnp.array([0, np.inf, 0, 0]), r"action must be finite, got \[0.0, inf, 0.0, 0.0\]"),
@@ -249,19 +257,35 @@ def test_hed_images_of_wrong_dtype_or_shape():
 
 
 # ------------------------------------------------------------------ kill -9 and --resume; determinism
-def test_trim_log_keeps_the_restored_epochs_only(tmp_path):
-    log = tmp_path / "metrics.jsonl"
-    lines = [json.dumps({"epoch": e, "return": -e}) + "\n" for e in (1, 2, 3)]
-    for keep, text, expected in [(2, "".join(lines), lines[:2]),               # a line past the checkpoint
-                                 (5, "".join(lines) + '{"epoch": 4, "ret', lines),  # a torn last line
-                                 (5, "".join(lines) + '{"epoch": 4}', lines),       # a line without its newline
-                                 (0, "".join(lines), [])]:                          # a fresh start
+def test_trim_log_keeps_the_restored_epochs_and_moves_every_other_line_aside(tmp_path):
+    """trim_log deletes no line: what it takes out of metrics.jsonl is appended to metrics.jsonl.dropped, in order,
+    and a valid line after a damaged one stays. Trim reports what moved and the epochs the log lacks."""
+    log, side = tmp_path / "metrics.jsonl", tmp_path / ("metrics.jsonl" + checkpoint.DROPPED)
+    l1, l2, l3 = (json.dumps({"epoch": e, "return": -e}) + "\n" for e in (1, 2, 3))
+    garbage, torn = "garbage \x00 not json\n", '{"epoch": 4, "ret'
+    for keep, text, kept, moved, counts, missing in [
+            (2, l1 + l2 + l3, l1 + l2, l3, (0, 1), []),                          # a line past the checkpoint
+            (5, l1 + l2 + l3 + torn, l1 + l2 + l3, torn + "\n", (1, 0), [4, 5]),  # a torn last line
+            (3, l1 + l2 + l3[:-1], l1 + l2, l3, (1, 0), [3]),                    # a line without its newline
+            (3, garbage + l2 + l3, l2 + l3, garbage, (1, 0), [1]),               # a garbage first line
+            (3, l1 + l2 + l1 + l3, l1 + l2 + l3, l1, (1, 0), []),                # out of order (a duplicate)
+            (3, garbage, "", garbage, (1, 0), [1, 2, 3]),                        # nothing readable
+            (3, '[1]\n{"epoch": true}\n{"epoch": "2"}\n' + l3, l3, '[1]\n{"epoch": true}\n{"epoch": "2"}\n',
+             (3, 0), [1, 2]),                                                   # JSON, but no record
+            (0, l1, "", l1, (0, 1), [])]:                                        # a fresh start
+        side.write_text("earlier\n")
         log.write_text(text)
-        train.trim_log(str(log), keep)
-        assert log.read_text() == "".join(expected)
-    assert sorted(os.listdir(tmp_path)) == ["metrics.jsonl"]
-    train.trim_log(str(tmp_path / "absent.jsonl"), 3)  # no log yet: nothing to do, nothing created
-    assert sorted(os.listdir(tmp_path)) == ["metrics.jsonl"]
+        trim = checkpoint.trim_log(str(log), keep)
+        assert log.read_text() == kept and side.read_text() == "earlier\n" + moved, text
+        assert (trim.damaged, trim.past, trim.missing) == (*counts, missing), text
+        assert len(trim.messages()) == bool(moved) + bool(missing) and all("\n" not in m for m in trim.messages())
+    assert "moved 1 line(s) of" in trim.messages()[0] and "after the start (no checkpoint)" in trim.messages()[0]
+    log.write_text(l1 + l2)
+    before = snapshot(tmp_path)
+    assert checkpoint.trim_log(str(log), 2).messages() == [] and snapshot(tmp_path) == before  # whole: untouched
+    assert checkpoint.trim_log(str(log), 2, first=3).missing == []  # a fine-tuning stage logs from its source on
+    checkpoint.trim_log(str(tmp_path / "absent.jsonl"), 3)  # no log yet: nothing to do, nothing created
+    assert sorted(os.listdir(tmp_path)) == ["metrics.jsonl", "metrics.jsonl.dropped"]
 
 
 def _start(logdir, kill_at=None, resume=False):
@@ -291,7 +315,7 @@ def runs(tmp_path_factory):
         rc = _wait(_start(c, kill_at, resume=bool(before)))
         chain.append({"kill_at": kill_at, "rc": rc, "steps_before": before,
                       "steps": kill_resume.steps_on_disk(str(c)), "lines": kill_resume.jsonl(str(c)),
-                      "entries": sorted(os.listdir(c / "checkpoints")),
+                      "entries": sorted(os.listdir(c / "checkpoints")), "dropped": kill_resume.dropped(str(c)),
                       "problems": kill_resume.check_checkpoints(str(c))})
     for p in plain:
         assert _wait(p) == 0
@@ -310,7 +334,7 @@ def test_kill_9_then_resume_loses_and_doubles_nothing(runs):
     assert chain[1]["steps"] == [1, 2] and epochs(chain[1]) == [1, 2, 3]
     # resumed from 2; save 3 retired step 1 into checkpoints/deleted; killed with half of it removed
     assert chain[2]["steps"] == [2, 3] and epochs(chain[2]) == [1, 2, 3]
-    assert chain[2]["entries"] == ["2", "3", train.TRASH]
+    assert chain[2]["entries"] == ["2", "3", checkpoint.TRASH]
     for r in chain:
         assert r["problems"] == [] or r["problems"] == [f"leftover {e} in checkpoints/" for e in r["entries"]
                                                         if not e.isdigit()], r["problems"]
@@ -319,6 +343,12 @@ def test_kill_9_then_resume_loses_and_doubles_nothing(runs):
     assert epochs(final) == list(range(1, EPOCHS + 1)) and final["entries"] == ["3", "4"]
     assert final["problems"] == []
     assert [kill_resume.strip(x) for x in final["lines"]] == [kill_resume.strip(x) for x in reference]
+    # the lines past the checkpoint each resume took out went to metrics.jsonl.dropped, not into nothing: the
+    # first attempts at epochs 2 and 3, equal to the uninterrupted run's lines of those epochs
+    assert [[x["epoch"] for x in r["dropped"][0]] for r in chain] == [[], [2], [2, 3], [2, 3]]
+    assert all(r["dropped"][1] == 0 for r in chain)
+    assert [kill_resume.strip(x) for x in final["dropped"][0]] == [kill_resume.strip(x) for x in reference[1:3]]
+    assert kill_resume.check_log(str(runs["c"]), reference, EPOCHS) == []
 
 
 @pytest.mark.slow
@@ -328,7 +358,7 @@ def test_same_seed_same_metrics_and_state(runs):
     assert [kill_resume.strip(x) for x in a] == [kill_resume.strip(x) for x in b]
     assert len({json.dumps(kill_resume.strip(x)) for x in a}) == EPOCHS  # the epochs differ: a real comparison
     def restore(logdir):
-        with train._manager(str(logdir), 1, read_only=True) as mngr:
+        with checkpoint.manager(str(logdir), 1, read_only=True) as mngr:
             return mngr.restore(EPOCHS, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
 
     sa, sb, sc = restore(runs["a"]), restore(runs["b"]), restore(runs["c"])
@@ -360,17 +390,17 @@ def test_checkpoint_of_an_incompatible_state(capsys, runs, tmp_path):
 @pytest.mark.slow
 def test_the_policy_alone_loads_like_the_full_checkpoint(runs, tmp_path):
     """logdir/policy holds the last epoch's actor and normalisers: a copy of it alone, a fraction of the full
-    checkpoint's size, gives play.load_checkpoint the same policy as the full checkpoint does."""
-    from mjx_declutter import play
+    checkpoint's size, gives checkpoint.load_checkpoint the same policy as the full checkpoint does."""
     a = runs["a"]
     small, full = tmp_path / "small", tmp_path / "full"
-    shutil.copytree(a / train.POLICY, small / train.POLICY)
+    shutil.copytree(a / checkpoint.POLICY, small / checkpoint.POLICY)
     shutil.copytree(a / "checkpoints", full / "checkpoints")
-    assert train.latest_epoch(str(small), train.POLICY) == EPOCHS and train.latest_epoch(str(small)) is None
+    assert checkpoint.latest_epoch(str(small), checkpoint.POLICY) == EPOCHS
+    assert checkpoint.latest_epoch(str(small)) is None
     size = lambda d: sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(d) for f in fs)
     step = lambda d: d / str(EPOCHS)  # one epoch's step: the policy folder keeps every epoch, the full one 3
-    assert size(step(small / train.POLICY)) < size(step(full / "checkpoints")) / 3
-    (_, cfg_s, ps, es), (_, cfg_f, pf, ef) = play.load_checkpoint(str(small)), play.load_checkpoint(str(full))
+    assert size(step(small / checkpoint.POLICY)) < size(step(full / "checkpoints")) / 3
+    (_, cfg_s, ps, es), (_, cfg_f, pf, ef) = (checkpoint.load_checkpoint(str(d)) for d in (small, full))
     assert cfg_s == cfg_f and es == ef == EPOCHS
     ls, lf = jax.tree_util.tree_leaves_with_path(ps), jax.tree.leaves(pf)
     assert len(ls) == len(lf) > 3
@@ -383,21 +413,21 @@ def test_the_policy_alone_loads_like_the_full_checkpoint(runs, tmp_path):
 def test_every_epochs_policy_is_kept_and_loads(runs, tmp_path):
     """logdir/policy keeps every epoch (--keep-policies 0) while the full checkpoints rotate: an older epoch's
     policy loads like that epoch's full checkpoint, and an epoch neither holds is one ValueError naming both."""
-    from mjx_declutter import play
     a, full = runs["a"], tmp_path / "full"
     shutil.copytree(a / "checkpoints", full / "checkpoints")
-    kept = train.saved_epochs(str(a))
-    assert train.saved_epochs(str(a), train.POLICY) == list(range(1, EPOCHS + 1)) and kept[0] > 1 and len(kept) > 1
+    kept = checkpoint.saved_epochs(str(a))
+    assert checkpoint.saved_epochs(str(a), checkpoint.POLICY) == list(range(1, EPOCHS + 1))
+    assert kept[0] > 1 and len(kept) > 1
     old = kept[0]
-    (_, _, ps, es), (_, _, pf, ef) = play.load_checkpoint(str(a), old), play.load_checkpoint(str(full), old)
-    newest = play.load_checkpoint(str(a))
+    (_, _, ps, es), (_, _, pf, ef) = checkpoint.load_checkpoint(str(a), old), checkpoint.load_checkpoint(str(full), old)
+    newest = checkpoint.load_checkpoint(str(a))
     assert es == ef == old and newest.epoch == EPOCHS
     newest = newest.policy
     same = lambda x, y: all(np.array_equal(np.asarray(u), np.asarray(v))
                             for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
     assert same(ps, pf) and not same(ps, newest)  # epoch `old` itself, not the newest one
     with pytest.raises(ValueError) as e:
-        play.load_checkpoint(str(full), 1)
+        checkpoint.load_checkpoint(str(full), 1)
     assert str(e.value) == (f"{full} holds no epoch 1 (policies: epochs none; full checkpoints: epochs "
                             f"{kept[0]}-{kept[-1]})")
 
@@ -409,13 +439,13 @@ def test_export_policy_takes_a_full_checkpoints_policy_out(runs, tmp_path, capsy
     from mjx_declutter import play
     a, full = runs["a"], tmp_path / "full"
     shutil.copytree(a / "checkpoints", full / "checkpoints")
-    old = train.saved_epochs(str(a))[0]
+    old = checkpoint.saved_epochs(str(a))[0]
     for src in (full, a):  # out of the full checkpoint, then the run's own policy step copied
         out = tmp_path / f"out-{src.name}"
         assert play.command(["--checkpoint", str(src), "--epoch", str(old), "--export-policy", str(out)]) \
-            == str(out / train.POLICY / str(old))
-        assert train.saved_epochs(str(out), train.POLICY) == [old] and not (out / "checkpoints").exists()
-        got, want = play.load_checkpoint(str(out)), play.load_checkpoint(str(a), old)
+            == str(out / checkpoint.POLICY / str(old))
+        assert checkpoint.saved_epochs(str(out), checkpoint.POLICY) == [old] and not (out / "checkpoints").exists()
+        got, want = checkpoint.load_checkpoint(str(out)), checkpoint.load_checkpoint(str(a), old)
         assert got.epoch == old and got.train_cfg == want.train_cfg and got.env.cfg == want.env.cfg
         for x, y in zip(jax.tree.leaves(got.policy), jax.tree.leaves(want.policy), strict=True):
             assert np.array_equal(np.asarray(x), np.asarray(y))
@@ -436,7 +466,7 @@ def test_init_from_refusals(capsys, tmp_path):
             (["--init-from", str(tmp_path / "none")], f"--init-from {tmp_path / 'none'}: no checkpoint in"),
             (["--init-from", src, "--logdir", src], f"--init-from {src} is --logdir itself: pass --resume"),
             (["--init-from", src, "--resume"], "pass one of them"),
-            (["--init-from", src, "--epochs", "2"], f"which ended at epoch 2: pass --epochs above 2"),
+            (["--init-from", src, "--epochs", "2"], "which ended at epoch 2: pass --epochs above 2"),
             (["--init-from", src, "--epochs", "4", "--hidden", "32"],
              "--hidden 32 differs from the checkpointed run's 256; only --epochs"),
             (["--init-from", src, "--epochs", "4", "--bc-weight", "1"],
@@ -469,13 +499,13 @@ def test_init_from_continues_the_run_and_takes_new_loss_flags(runs, tmp_path):
     assert [x["epoch"] for x in changed] == [3, 4] and changed[0]["env_steps"] == reference[2]["env_steps"]
     assert changed[0]["actor_loss"] != reference[2]["actor_loss"]
     assert snapshot(src) == before
-    with train._manager(str(l2), 1, read_only=True) as mngr:
+    with checkpoint.manager(str(l2), 1, read_only=True) as mngr:
         saved = mngr.restore(EPOCHS, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
     assert saved["init_from"] == [{"logdir": str(src), "epoch": 2}] and saved["train"]["action_l2"] == 3.0
 
 
 # ------------------------------------------------------------------ physics blow-ups
-class Diverging(DeclutterEnv):
+class Diverging(ReachEnv):
     """reach, where a third of the episodes start with the shoulder turning at 1e20 rad/s: the first MJX step
     overflows float32 (velocity-product terms ~ 1e40) and the state turns non-finite.
 
@@ -514,8 +544,8 @@ def test_blowups_are_counted_and_kept_out(tmp_path):
                      "goal_count": float(ts.goal_norm.count)})
         return ts
 
-    records = train.run(env_cfg, cfg, train.RunConfig(logdir=str(tmp_path), progress=False), on_epoch_end=check,
-                        env=Diverging(env_cfg))
+    records = runner.run(env_cfg, cfg, job.RunConfig(logdir=str(tmp_path), progress=False), on_epoch_end=check,
+                        env=Diverging(env_cfg, num_envs=cfg.num_envs))
     assert [r["epoch"] for r in records] == [1, 2, 3] and len(seen) == 3  # training went on to the end
     per_epoch = cfg.n_cycles * cfg.num_envs
     assert [s["stored"] for s in seen] == [per_epoch, 2 * per_epoch, 3 * per_epoch]

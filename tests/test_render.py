@@ -61,7 +61,7 @@ def test_object_moved_out_of_view_disappears(renderer, states, env):
     before = renderer.visible_pixels(seg)[0]
     # The free object: moving a stack top away would reveal the object it hides (test_occlusion.py).
     i = [k for k, s in enumerate(env.slots) if s.role == "free"][0]
-    adr = int(env.mj_model.jnt_qposadr[env.mj_model.body_jntadr[env._obj_body[i]]])
+    adr = int(env.mj_model.jnt_qposadr[env.mj_model.body_jntadr[env.ids.obj_body[i]]])
     qpos = one.data.qpos.at[0, adr : adr + 3].set(np.array([0.0, 0.0, -5.0]))  # under the floor
     moved = one.replace(data=one.data.replace(qpos=qpos))
     _, seg2 = renderer.render(moved)

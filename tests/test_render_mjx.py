@@ -72,7 +72,8 @@ def test_train_refuses_mjx_renderer_without_warp(capsys, tmp_path):
         train.main(["--renderer", "mjx", "--impl", "jax", "--logdir", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert e.value.code == 2 and err.count("\n") == 1, err
-    assert err.startswith("mjx_declutter.train: error: renderer 'mjx' needs the Warp backend"), err
+    assert err.startswith("mjx_declutter.train: error: --renderer 'mjx' needs the Warp backend "
+                          "(--impl warp), got --impl 'jax'"), err
 
 
 # ------------------------------------------------------------------ warp-lang: agreement with EGL

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mjx_declutter import config
-from mjx_declutter.env import REWARD_SCALES, DeclutterEnv
+from mjx_declutter.env import REWARD_SCALES, DeclutterEnv, make_env
 
 GRIP = np.array([1.3, 0.75, 0.5])
 # Three registered objects at 0.05 (near), 0.2 (far) and 0.099 (near) m from the gripper: 2 are near.
@@ -89,7 +89,7 @@ def test_is_success_declutter(envs):
 
 def test_off_table_penalty_is_configurable_and_zero_stores_no_more_info():
     """The penalty scales with the field; at 0 the term, its info key and its metric are gone, so such runs (and
-    runs from before the field, train.LEGACY_ENV_DEFAULTS) store the per-transition info they always did."""
+    runs from before the field, checkpoint.LEGACY_ENV_DEFAULTS) store the per-transition info they always did."""
     ag, dg = _goals(12.0, 12.0)
     info = {"contours": 12.0, "contours_prev": 10.0, "contours_start": 7.0}
     three = DeclutterEnv(config.preset("single", off_table_penalty=3.0))
@@ -105,7 +105,7 @@ def test_off_table_penalty_is_configurable_and_zero_stores_no_more_info():
 
 @pytest.mark.parametrize("task", ["reach", "push"])
 def test_fetch_reward_and_success(task):
-    env = DeclutterEnv(config.preset(task))
+    env = make_env(config.preset(task))
     goal = np.array([1.3, 0.75, 0.45], np.float32)
     ag = goal + np.array([[0.049, 0, 0], [0.051, 0, 0], [0.03, 0.03, 0.03], [0, 0, 0]], np.float32)
     dg = np.tile(goal, (4, 1))

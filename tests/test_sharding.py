@@ -39,7 +39,7 @@ TIMING = ("env_steps_per_s", "updates_per_s", "epoch_s", "compile_s")
 
 
 def _record_key(rec: dict, k: str) -> str:
-    """The name train.epoch_record logs an epoch metric under."""
+    """The name runner.epoch_record logs an epoch metric under."""
     return k if k in rec or k.startswith("train/") else f"test/{k}"
 
 
@@ -236,12 +236,12 @@ def _process_worker(logdir: str, epochs: int, resume: bool) -> None:
     import jax
     from test_ddpg import PointReach
 
-    from mjx_declutter import config, train
+    from mjx_declutter import config, job, runner
     from mjx_declutter.ddpg_her import TrainConfig
 
     cfg = TrainConfig(**{**TOY, "epochs": epochs})
-    run_cfg = train.RunConfig(logdir=logdir, progress=False, keep_checkpoints=2, resume=resume)
-    records = train.run(config.preset("reach"), cfg, run_cfg, env=PointReach())
+    run_cfg = job.RunConfig(logdir=logdir, progress=False, keep_checkpoints=2, resume=resume)
+    records = runner.run(config.preset("reach"), cfg, run_cfg, env=PointReach())
     print(json.dumps({"process": jax.process_index(), "devices": jax.device_count(),
                       "local_devices": jax.local_device_count(), "records": records}))
 
@@ -260,9 +260,9 @@ def _worker(out: str) -> None:
     import orbax.checkpoint as ocp
     from test_ddpg import PointReach
 
-    from mjx_declutter import cli, sharding, train
+    from mjx_declutter import checkpoint, cli, job, runner, sharding, train
     from mjx_declutter.ddpg_her import TrainConfig, make_train
-    from mjx_declutter.env import DeclutterEnv
+    from mjx_declutter.env import make_env
 
     t0 = time.perf_counter()
     say = lambda what: print(f"[{time.perf_counter() - t0:6.1f}s] {what}", file=sys.stderr, flush=True)
@@ -296,8 +296,9 @@ def _worker(out: str) -> None:
             say(f"{case}: {cfg.epochs} epochs on {d} device(s)")
         return trainer, ts
 
-    env_cfg, cfg, _ = train.configs(cli.given(train.parser(), REACH))
-    trainer, ts = train_both("reach", DeclutterEnv(env_cfg), cfg)
+    configs = job.configs(cli.given(job.parser(), REACH))
+    env_cfg, cfg = configs.env, configs.train
+    trainer, ts = train_both("reach", make_env(env_cfg, num_envs=cfg.num_envs), cfg)
     obs = ts.replay.episodes.obs
     order = meshes["4"].devices.tolist()
     for shard in obs.addressable_shards:
@@ -311,12 +312,12 @@ def _worker(out: str) -> None:
     train_both("toy", toy, toy_cfg)
     for written, resumed in (("4", "1"), ("1", "4")):  # write on one device count, resume on the other
         logdir = os.path.join(out, f"run{written}to{resumed}")
-        run_cfg = train.RunConfig(logdir=logdir, progress=False, keep_checkpoints=2)
-        first = train.run(env_cfg, dataclasses.replace(toy_cfg, epochs=1), run_cfg, env=toy, mesh=meshes[written])
-        with train._manager(logdir, 1, read_only=True) as mngr:
+        run_cfg = job.RunConfig(logdir=logdir, progress=False, keep_checkpoints=2)
+        first = runner.run(env_cfg, dataclasses.replace(toy_cfg, epochs=1), run_cfg, env=toy, mesh=meshes[written])
+        with checkpoint.manager(logdir, 1, read_only=True) as mngr:
             saved = mngr.restore(1, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
         res["saved_shards"][f"{written}to{resumed}"] = saved["replay_shards"]
-        rest = train.run(env_cfg, toy_cfg, dataclasses.replace(run_cfg, resume=True), env=toy, mesh=meshes[resumed])
+        rest = runner.run(env_cfg, toy_cfg, dataclasses.replace(run_cfg, resume=True), env=toy, mesh=meshes[resumed])
         res["runs"][f"{written}to{resumed}"] = [first, rest]
         say(f"checkpoint written on {written} device(s), resumed on {resumed}")
 

@@ -14,9 +14,10 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 import pytest
 
-from mjx_declutter import cli, train
+from mjx_declutter import checkpoint, cli, job, train
 from mjx_declutter.config import EnvConfig
 from mjx_declutter.ddpg_her import TrainConfig
+from mjx_declutter.perception import PerceptionConfig
 
 # Small enough for two CPU cores: one env (batched MJX steps are slow on CPU), 25-step episodes, 20 training
 # and 10 test episodes per epoch. Measured on CPU: test success 0.9-1.0 from about 1000 training env steps.
@@ -40,15 +41,15 @@ def _exit_2(capsys, argv):
 
 # ------------------------------------------------------------------ CLI (no env is built)
 def test_every_field_is_a_flag_once():
-    text = train.parser().format_help()
-    for cls in (EnvConfig, TrainConfig, train.RunConfig):
+    text = job.parser().format_help()
+    for cls in (EnvConfig, TrainConfig, PerceptionConfig, job.RunConfig):
         for f in dataclasses.fields(cls):
             flag = "--" + f.name.replace("_", "-")
             assert f" {flag} " in text.replace("\n", " ") or f"{flag}," in text or f"[{flag}" in text, flag
     for flag in ("--task", "--preset", "--epochs", "--seed", "--reward", "--obs-goal", "--her", "--replay-k",
                  "--noise", "--num-envs", "--logdir", "--resume"):
         assert flag in text
-    assert "target ← polyak·target" in text           # the field comment is the help text
+    assert "target ← polyak·target" in text           # the field's help metadata is the help text
     assert "preset to start from" in text              # the command's own help for --preset
     assert "{future,episode,random,final}" in text     # Literal fields become choices
 
@@ -61,34 +62,23 @@ def test_duplicate_field_names_are_refused():
         cli.build_parser("p", "", [("a", TrainConfig), ("b", Other)])
 
 
-def test_field_comments():
-    comments = cli.field_comments(TrainConfig)
-    assert comments["replay_k"].startswith("relabelled : original goals")
-    assert comments["gamma"] == "discount; none: 1 − 1/T"
-    assert len(comments) == len(dataclasses.fields(TrainConfig))
-    # a comment continued on the lines below its field is read whole; the blank line after it ends it
-    assert comments["demo_fraction"].endswith("here a second draw from the one buffer); 0: demos are drawn like "
-                                              "any episode")
-    assert comments["demo_envs"].startswith("> 0: this many envs") and comments["demo_envs"].endswith(
-        "kept out of train/ stats")
-
-
 def test_configs_from_flags():
-    env_cfg, train_cfg, run_cfg = train.configs(cli.given(train.parser(), []))
-    assert (env_cfg.task, env_cfg.preset) == ("declutter", train.DEFAULT_PRESET) and train_cfg == TrainConfig()
+    configs = job.configs(cli.given(job.parser(), []))
+    env_cfg, train_cfg, run_cfg = configs.env, configs.train, configs.run
+    assert (env_cfg.task, env_cfg.preset) == ("declutter", job.DEFAULT_PRESET) and train_cfg == TrainConfig()
     assert run_cfg.logdir == "runs/declutter-seed0"
-    flags = cli.given(train.parser(), "--task reach --seed 3 --gamma none --noise noisy-factorised "
-                                      "--noisy-critic --her final --replay-k 2".split())
-    env_cfg, train_cfg, run_cfg = train.configs(flags)
+    flags = cli.given(job.parser(), "--task reach --seed 3 --gamma none --noise noisy-factorised "
+                                    "--noisy-critic --her final --replay-k 2".split())
+    configs = job.configs(flags)
+    env_cfg, train_cfg, run_cfg = configs.env, configs.train, configs.run
     assert env_cfg.task == "reach" and env_cfg.n_objects == 0 and run_cfg.logdir == "runs/reach-seed3"
     assert train_cfg.gamma is None and train_cfg.noisy_critic and train_cfg.her == "final"
     assert train_cfg.replay_k == 2
-    flags = cli.given(train.parser(), "--preset single --reward exp3 --obs-goal 2 --shapes box sphere".split())
-    env_cfg, _, _ = train.configs(flags)
+    flags = cli.given(job.parser(), "--preset single --reward exp3 --obs-goal 2 --shapes box sphere".split())
+    env_cfg = job.configs(flags).env
     assert (env_cfg.task, env_cfg.reward, env_cfg.obs_goal, env_cfg.shapes) == ("declutter", "exp3", 2,
                                                                                 ("box", "sphere"))
-    env_cfg, _, _ = train.configs(cli.given(train.parser(), ["--task", "declutter"]))
-    assert env_cfg.preset == "single"
+    assert job.configs(cli.given(job.parser(), ["--task", "declutter"])).env.preset == "single"
 
 
 @pytest.mark.parametrize("argv,message", [
@@ -98,12 +88,12 @@ def test_configs_from_flags():
     ("--her past", "invalid choice"),
     ("--reward exp9", "invalid choice"),
     ("--obs-goal 4", "invalid choice"),
-    ("--num-envs 0", "num_envs must be > 0"),
-    ("--polyak 1.5", "polyak"),
-    ("--task reach --n-objects 2", "n_objects == 0"),
-    ("--noisy-critic", "noisy_critic"),
-    ("--keep-checkpoints 0", "keep_checkpoints"),
-    ("--max-minutes 0", "max_minutes must be > 0"),
+    ("--num-envs 0", "--num-envs must be > 0"),
+    ("--polyak 1.5", "--polyak"),
+    ("--task reach --n-objects 2", "--n-objects == 0"),
+    ("--noisy-critic", "--noisy-critic needs --noise noisy-independent"),
+    ("--keep-checkpoints 0", "--keep-checkpoints"),
+    ("--max-minutes 0", "--max-minutes must be > 0"),
 ])
 def test_user_errors_are_one_line_exit_2(capsys, argv, message):
     assert message in _exit_2(capsys, argv.split())
@@ -156,10 +146,10 @@ def test_logs_and_checkpoints(reach_run):
     assert all(r["test/env/is_success"] <= 1.0 and r["train/blowup_rate"] == 0.0 for r in lines)
     assert lines[-1]["env_steps"] == REACH_EPOCHS * REACH_CYCLES * 1 * REACH_T
     assert any(name.startswith("events.out.tfevents") for name in os.listdir(os.path.join(logdir, "tb")))
-    assert train.latest_epoch(logdir) == REACH_EPOCHS
+    assert checkpoint.latest_epoch(logdir) == REACH_EPOCHS
     steps = sorted(int(d) for d in os.listdir(os.path.join(logdir, "checkpoints")) if d.isdigit())
     assert steps == [REACH_EPOCHS - 1, REACH_EPOCHS]  # --keep-checkpoints 2: older ones are deleted
-    env_cfg, train_cfg = train.saved_configs(logdir)
+    env_cfg, train_cfg = checkpoint.saved_configs(logdir)
     assert env_cfg.task == "reach" and env_cfg.episode_length == REACH_T and train_cfg.n_test == 10
 
 
@@ -169,10 +159,23 @@ def test_resume_reproduces_the_next_epoch(reach_run, tmp_path, capsys):
     logdir = str(tmp_path / "resumed")
     # --max-minutes stops after the first epoch of two (any epoch outlasts a microsecond); --resume goes on
     first = train.command([*REACH, "--epochs", "2", "--max-minutes", "1e-8", "--logdir", logdir])
-    assert len(first) == 1 and train.latest_epoch(logdir) == 1
+    assert len(first) == 1 and checkpoint.latest_epoch(logdir) == 1
     # a flag that would change the run is refused on --resume
     assert "differs from the checkpointed run" in _exit_2(capsys, ["--logdir", logdir, "--resume", "--seed", "5"])
     second = train.command(["--logdir", logdir, "--resume", "--epochs", "2", "--no-progress"])
     strip = lambda r: {k: v for k, v in r.items() if k not in TIMING}
     assert strip(first[0]) == strip(reference[0])
     assert len(second) == 1 and strip(second[0]) == strip(reference[1])
+
+
+def test_warp_iteration_limits_are_one_line_for_the_run(capsys):
+    """The env counts Warp's solver and line-search limits per step; the run reports their share once, at its end,
+    and says nothing where none was hit (the JAX backend's are always 0)."""
+    from mjx_declutter import runner
+    runner._iteration_limits([{"epoch": 1, "train/env/solver_limit": 0.0, "train/env/ls_limit": 0.0}])
+    assert capsys.readouterr().err == ""
+    runner._iteration_limits([{"epoch": 2, "train/env/solver_limit": 0.1, "train/env/ls_limit": 0.0},
+                              {"epoch": 3, "train/env/solver_limit": 0.3, "train/env/ls_limit": 0.02}])
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "20.00% of training env steps" in err and "line search in 1.00%" in err
+    assert "(epochs 2-3;" in err

@@ -15,7 +15,7 @@ import pytest
 
 from mjx_declutter import config
 from mjx_declutter import env as env_lib
-from mjx_declutter.env import AutoReset, DeclutterEnv
+from mjx_declutter.env import AutoReset, DeclutterEnv, make_env
 
 needs_warp = pytest.mark.skipif(not config.warp_installed(),
                                 reason="warp-lang not installed (pip install -e '.[warp]')")
@@ -33,7 +33,7 @@ AGREE_TOL = 3.5e-3  # m, Warp vs JAX
 
 
 def test_auto_picks_by_device():
-    env = DeclutterEnv(config.preset("reach", impl="auto"))
+    env = make_env(config.preset("reach", impl="auto"))
     if jax.devices()[0].platform == "cpu":  # the suite's default (conftest): jax even when warp-lang is installed
         assert env.impl == "jax" and env_lib.resolve_impl("auto") == "jax"
     else:  # JAX_PLATFORMS=cuda on a GPU machine
@@ -60,17 +60,17 @@ def test_budget_fields():
 
 
 def test_jax_backend_never_overflows():
-    env = DeclutterEnv(config.preset("reach"))
+    env = make_env(config.preset("reach"))
     s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))  # the same pytree under both backends
     assert "overflow" in s.metrics and "overflow" in s.info
-    assert not bool(env._overflow(None))  # JAX contacts are fixed-shape: nothing to overflow
+    assert not any(bool(v) for v in env.warp_flags(None).values())  # JAX contacts are fixed-shape: nothing to overflow
 
 
 def _rollout(env, key):
     """Reset with `key`, then ACTIONS: per control step the gripper and object positions."""
     def step(s, a):
         s = env.step(s, a)
-        return s, (s.data.xpos[env._gripper], s.data.xpos[env._obj_body], s.metrics["overflow"], s.done)
+        return s, (s.data.xpos[env.ids.gripper], s.data.xpos[env.ids.obj_body], s.metrics["overflow"], s.done)
     return jax.jit(lambda k: jax.lax.scan(step, env.reset(k), jnp.asarray(ACTIONS))[1])(key)
 
 
@@ -89,8 +89,8 @@ def test_warp_agrees_with_jax_and_mujoco_c():
     grip_c, obj_c = [], []
     for a in ACTIONS:
         env.step_mujoco(m, d, a)
-        grip_c.append(d.xpos[env._gripper].copy())
-        obj_c.append(d.xpos[env._obj_body].copy())
+        grip_c.append(d.xpos[env.ids.gripper].copy())
+        obj_c.append(d.xpos[env.ids.obj_body].copy())
     assert np.abs(grip_c[-1] - grip_c[0]).max() > 0.1, "the gripper must really move"
     gap = lambda x, y: float(np.abs(np.asarray(x) - np.asarray(y)).max())
     vs_c = gap(grip_w, grip_c), gap(obj_w, obj_c)
@@ -128,3 +128,32 @@ def test_undersized_budget_is_detected_and_reset():
         assert blow, "info['blowup'] set: the learner keeps the episode out of the replay buffer"
         assert t == 0, "AutoReset started a fresh episode"
         assert fin
+
+
+@needs_warp
+def test_iteration_limits_are_counted_not_printed(capfd):
+    """One solver iteration and one line-search step cannot converge a stack on the table: MuJoCo Warp sets its
+    ITERATIONS / LS_ITERATIONS bits, which the env reports as step metrics, while its kernels print nothing
+    (docs/design.md, "Iteration limits"). The bits count one step each: a converging step after them reads 0."""
+    cfg = config.preset("single", impl="warp", solver_iterations=1, ls_iterations=1)
+    env = DeclutterEnv(cfg, num_envs=2)
+    converging = DeclutterEnv(dataclasses.replace(cfg, solver_iterations=100, ls_iterations=50), num_envs=2)
+    warn = env.mx.opt._impl.warn_overflow  # pylint: disable=protected-access
+    assert warn & env_lib.WARP_LIMIT_BITS == 0 and warn & env_lib.WARP_BUDGET_BITS == env_lib.WARP_BUDGET_BITS
+
+    @jax.jit
+    def run(keys):
+        s = jax.vmap(env.reset)(keys)
+        s, states = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a),) * 2, s, jnp.asarray(ACTIONS[:3, None]
+                                                                                            .repeat(2, 1)))
+        return states, jax.vmap(converging.step)(s, jnp.zeros((2, 4)))
+
+    states, after = run(jax.random.split(jax.random.PRNGKey(0), 2))
+    m = jax.device_get(states.metrics)
+    assert m["solver_limit"].min() == 1.0 and m["overflow"].max() == 0.0 and m["blowup"].max() == 0.0
+    bits = np.asarray(jax.device_get(states.data._impl.overflow))  # pylint: disable=protected-access
+    np.testing.assert_array_equal(m["solver_limit"], (bits & env_lib.WARP_SOLVER_LIMIT) != 0)
+    np.testing.assert_array_equal(m["ls_limit"], (bits & env_lib.WARP_LS_LIMIT) != 0)
+    assert float(after.metrics["solver_limit"].max()) == 0.0 and float(after.metrics["ls_limit"].max()) == 0.0
+    out = capfd.readouterr()
+    assert "iterations limit reached" not in out.out + out.err

@@ -78,7 +78,7 @@ def layout_row(path, tag):
 def alone_pixels(r, env, states):
     """Pixels each object shows with every other object parked under the floor: (N, n_objects)."""
     n, k = env.n_objects, states.done.shape[0]
-    adr = env._obj_qpos
+    adr = env.ids.obj_qpos
     out = np.zeros((k, n), np.int64)
     for b in range(k):
         one = jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x)[b:b + 1], n, 0), states)
@@ -93,7 +93,7 @@ def alone_pixels(r, env, states):
 
 
 def occlusion(name, n, cam=NEW_CAM):
-    env = DeclutterEnv(config.preset(name))
+    env = DeclutterEnv(config.preset(name), num_envs=n)
     states = _states(env, n)
     with BatchRenderer(env, RenderConfig()) as r:
         r.model.cam_pos[r.camera], r.model.cam_fovy[r.camera] = cam

@@ -1,0 +1,253 @@
+"""One training job's configuration: the train command's four config dataclasses, the rules between them, and the
+named recipes of flags.
+
+    job = configs(cli.given(parser(), argv))  # a Job: env, train, perception and run configs, checked together
+
+Each config checks its own fields (``validate()``); `Job.validate` runs those and adds the rules that span
+configs (and the device count), so that every entry point that builds configs from flags (the train command,
+the learner benchmarks' `bench_configs`, bench/long_run.py, the experiment scripts, which run the train
+command, and play's baselines) refuses the same inputs with the same one line. On that path a message names the
+flags the user typed (``--num-envs``), not the fields (``num_envs``): `named_flags`. The checks that read the
+filesystem or a checkpoint (--logdir, --resume, --init-from) stay in train.command.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import re
+import textwrap
+from typing import NamedTuple, Optional
+
+import jax
+
+from mjx_declutter import cli, config, env as env_lib, render, sharding
+from mjx_declutter.config import EnvConfig, option
+from mjx_declutter.ddpg_her import TrainConfig
+from mjx_declutter.perception import PerceptionConfig, check_count_source
+
+PROG = "mjx_declutter.train"
+DESCRIPTION = "The ``train`` command: DDPG + HER (+ NoisyNet) on a DeclutterEnv task (thesis Algorithm 3, §7.1)."
+DEFAULT_PRESET = "single"  # the preset (task declutter) trained when neither --preset nor --task is given
+ENV_CHOICES = {"task": config.TASKS, "preset": config.PRESETS, "reward": config.REWARDS,
+               "obs_goal": (1, 2, 3), "impl": config.IMPLS,
+               "goal_side": config.GOAL_SIDES, "shapes": config.SHAPES}
+
+
+class Recipe(NamedTuple):
+    """Tuned flags under one name: field values that ``--recipe`` applies under the explicit flags."""
+    note: str  # what it is for and where its numbers come from
+    values: dict
+
+
+_CLONE = dict(preset="multi", ray_count=60, reward="exp1", obs_time=True, perceive=False, demo_envs=8,
+              bc_weight=10.0, action_l2=0.0, bc_q_filter=False, demo_fraction=0.25, dagger=True)
+RECIPES = {
+    # README "Using it"; bench/RESULTS.md "Push to 0.9 on the H100" (the reference's epoch in GPU units,
+    # docs/design.md "The learner's cadence")
+    "push": Recipe("FetchPush semantics: 0.93 success in 1.25M env steps on one H100, bench/RESULTS.md",
+                   dict(task="push", num_envs=192, n_cycles=10, n_batches=200, target_every=40, batch_size=4096)),
+    # README "Using it": clone the scripted sweep with DAgger labels on ray-cast counts (docs/perception.md)
+    "clone": Recipe("clone the scripted sweep with DAgger labels, on ray-cast counts: docs/perception.md", _CLONE),
+    # README "Using it": the fine-tuning stage of a clone run, with --init-from it
+    "finetune": Recipe("with --init-from a clone run: its fine-tuning stage, Q-filter back on, weight 1",
+                       {**_CLONE, "bc_weight": 1.0, "bc_q_filter": True, "epochs": 100}),
+    # bench/gpu/declutter_gpu.sh, bench/RESULTS.md "GPU run": 512 envs x 10 cycles = 256k env steps and 400
+    # updates an epoch, then the perception loop's 2 measured episodes per env slot
+    "declutter-gpu": Recipe("bench/gpu/declutter_gpu.sh's epoch on one GPU: 256k env steps, 400 updates",
+                            dict(preset="multi", impl="jax", num_envs=512, n_cycles=10, perceived_episodes=2)),
+}
+
+
+def recipes_help() -> str:
+    """The recipes as --help lists them, below the flags: each one's flags, then what it is for."""
+    lines = ["recipes (--recipe NAME: these flags, under the explicit ones; job.RECIPES):"]
+    for name, r in RECIPES.items():
+        each = [cli.as_flags({k: v}).replace(" ", "\0") for k, v in r.values.items()]  # a flag and its value
+        flags = [line.replace("\0", " ") for line in textwrap.wrap(" ".join(each), 96, break_on_hyphens=False)]
+        lines += [f"  {name:<15} {flags[0]}", *(" " * 18 + f for f in flags[1:]), " " * 18 + f"({r.note})"]
+    return "\n".join(lines)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Where a run writes and how it reports."""
+    recipe: Optional[str] = option(None, "a named set of flags (the recipes below), applied under the "
+                                         "explicit flags, which win")
+    logdir: str = option("runs/{task}-seed{seed}", "output directory ({task} and {seed} are filled in)")
+    resume: bool = option(False, "continue from the latest checkpoint in logdir, with identical behaviour")
+    keep_checkpoints: int = option(3, "checkpoints kept in logdir/checkpoints (one per epoch)")
+    keep_policies: int = option(0, "policies kept in logdir/policy, one per epoch (0: all; 0.6 "
+                                "MB each on multi), so any epoch's policy can be evaluated "
+                                "later (--epoch of play, objects_revealed.py and clone_gap.py)")
+    progress: bool = option(True, "show a progress bar over epochs")
+    max_minutes: Optional[float] = option(None, "stop after the epoch ending past this wall-clock (compile excluded)")
+    cycles_per_call: int = option(1, "cycles per compiled call, rounded down to a divisor of --n-cycles + "
+                                     "--n-test; Ctrl-C and SIGTERM are honoured between calls (more: fewer "
+                                     "dispatches, a later stop)")
+    seeds: int = option(1, "independent learners trained in one compiled program, of seeds --seed .. --seed + "
+                           "K − 1, each in LOGDIR/seed<N> with its own metrics.jsonl, TensorBoard and "
+                           "checkpoints (a one-run logdir each); the perception loop runs for each in turn")
+    init_from: Optional[str] = option(None, "a fine-tuning stage: start this new logdir from the latest "
+                                      "checkpoint of that run (networks, optimisers, normaliser, "
+                                      "replay, counters); of the learner flags only --bc-*, --demo-*, "
+                                      "--action-l2, --noise-eps and --random-eps may differ")
+
+    def validate(self) -> "RunConfig":
+        """Raise ValueError with a one-line message for values the run cannot use. Returns self."""
+        config.check_finite(self)
+        if self.keep_checkpoints < 1:
+            raise ValueError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
+        if self.seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        if self.seeds > 1 and self.init_from:
+            raise ValueError(f"--seeds {self.seeds} starts new runs: --init-from takes one run's checkpoint")
+        if self.cycles_per_call < 1:
+            raise ValueError(f"cycles_per_call must be >= 1, got {self.cycles_per_call}")
+        if self.keep_policies < 0:
+            raise ValueError(f"keep_policies must be >= 0 (0 keeps all), got {self.keep_policies}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"max_minutes must be > 0 (or none), got {self.max_minutes}")
+        return self
+
+
+CONFIGS = (EnvConfig, TrainConfig, PerceptionConfig, RunConfig)
+_FIELDS = sorted({f.name for cls in CONFIGS for f in dataclasses.fields(cls)}, key=len, reverse=True)
+# a field name as a whole word (not part of a flag or a name), or a quoted value, which is left alone
+_NAMES = re.compile(r"'[^'\s]*'|(?<![\w-])(" + "|".join(_FIELDS) + r")(?![\w-])")
+
+
+def flag_names(message: str) -> str:
+    """``message`` with every config field's name written as the flag that sets it: num_envs -> --num-envs."""
+    return _NAMES.sub(lambda m: cli.flag(m[1]) if m[1] else m[0], message)
+
+
+@contextlib.contextmanager
+def named_flags():
+    """Re-raise a ValueError from the configs' checks with `flag_names` applied to its message."""
+    try:
+        yield
+    except ValueError as e:
+        raise ValueError(flag_names(str(e))) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """The configs of one training job. ``perception`` None: no perception loop runs (the learner benchmarks);
+    ``run`` None: nothing is written (bench_configs)."""
+    env: EnvConfig
+    train: TrainConfig
+    perception: Optional[PerceptionConfig] = None
+    run: Optional[RunConfig] = None
+
+    @property
+    def perceives(self) -> bool:
+        """Whether the perception loop runs at every epoch end."""
+        return self.env.task == "declutter" and self.perception is not None and self.perception.perceive
+
+    def validate(self, devices: Optional[int] = None) -> "Job":
+        """Each config's own checks, then the rules between them; with ``devices``, also that num_envs and
+        batch_size split over that many devices. Raises ValueError with one line that names flags. Returns self."""
+        env, train, perception = self.env, self.train, self.perception
+        with named_flags():
+            for cfg in (env, train, perception, self.run):
+                if cfg is not None:
+                    cfg.validate()
+            if devices is not None:
+                sharding.check_divisible(train.num_envs, train.batch_size, devices)
+                if self.perceives and perception.count_every == "episode" and devices > 1:
+                    raise ValueError(f"--count-every episode measures on one device for now, not {devices}")
+            if env.task == "declutter" and perception is not None:
+                check_count_source(env, perception)
+            if train.plays_demo and env.task != "declutter":
+                flag = "--dagger" if train.dagger else f"--demo-envs {train.demo_envs}"
+                raise ValueError(f"{flag} plays the declutter sweep: it needs --task declutter")
+            loop_demos = self.perceives and perception.demo_episodes > 0
+            clones = train.bc_weight > 0 and not train.dagger  # DAgger labels every transition: no demos needed
+            if (train.demo_fraction > 0 or clones) and not (loop_demos or train.demo_envs):
+                flag = f"--bc-weight {train.bc_weight}" if clones else f"--demo-fraction {train.demo_fraction}"
+                raise ValueError(f"{flag} reads demonstrations: it needs --demo-envs >= 1, or --demo-episodes >= 1 "
+                                 "(task declutter, perception on)")
+            if self.perceives and perception.renderer == "mjx":
+                render.check_mjx_renderer(env_lib.resolve_impl(env.impl))
+        return self
+
+
+def parser() -> cli.ArgumentParser:
+    """The train command's CLI, generated from EnvConfig, TrainConfig, PerceptionConfig and RunConfig; the
+    recipes close its --help."""
+    p = cli.build_parser(PROG, DESCRIPTION, [
+        ("environment (EnvConfig; --preset first, the other flags override it)", EnvConfig, ENV_CHOICES,
+         {"task": f"the preset's ({DEFAULT_PRESET})",
+          "preset": f"--task if it names a preset, 'single' for declutter, else {DEFAULT_PRESET}"},
+         {"preset": "EnvConfig preset to start from (config.py); the other environment flags override it"}),
+        ("learner (TrainConfig)", TrainConfig),
+        ("perception (PerceptionConfig; declutter task, docs/perception.md)", PerceptionConfig),
+        ("run", RunConfig, {"recipe": tuple(RECIPES)}),
+    ])
+    p.epilog, p.formatter_class = recipes_help(), argparse.RawDescriptionHelpFormatter  # the recipes' lines as written
+    return p
+
+
+def with_recipe(flags: dict) -> dict:
+    """Explicit flags over the values of the recipe they name (--recipe), if any; ValueError for an unknown one."""
+    name = flags.get("recipe")
+    if name is None:
+        return dict(flags)
+    if name not in RECIPES:
+        raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {name!r}")
+    return {**RECIPES[name].values, **flags}
+
+
+def env_config(flags: dict) -> EnvConfig:
+    """The preset named by --preset (or by --task, or DEFAULT_PRESET) with the other env flags applied."""
+    overrides = cli.split(flags, EnvConfig)
+    name = overrides.pop("preset", None)
+    task = overrides.get("task")
+    if name is None:
+        name = task if task in config.PRESETS else ("single" if task == "declutter" else DEFAULT_PRESET)
+    return config.preset(name, **overrides)
+
+
+def build(flags: dict) -> Job:
+    """The configs that explicit flags (over their --recipe) give, each checked alone, the logdir filled in.
+    `Job.validate` checks them together; train.command runs it once --resume or --init-from has replaced them."""
+    flags = with_recipe(flags)
+    with named_flags():
+        env_cfg = env_config(flags)
+        train_cfg = TrainConfig(**cli.split(flags, TrainConfig)).validate()
+        perception_cfg = PerceptionConfig(**cli.split(flags, PerceptionConfig)).validate()
+        run_cfg = RunConfig(**cli.split(flags, RunConfig)).validate()
+    template = run_cfg.logdir
+    if run_cfg.seeds > 1 and template == RunConfig.logdir:  # the default names the seeds it holds
+        template = f"runs/{{task}}-seeds{{seed}}-{train_cfg.seed + run_cfg.seeds - 1}"
+    logdir = template.format(task=env_cfg.task, seed=train_cfg.seed)
+    return Job(env_cfg, train_cfg, perception_cfg, dataclasses.replace(run_cfg, logdir=logdir))
+
+
+def configs(flags: dict, devices: Optional[int] = None) -> Job:
+    """The checked Job of a new run from explicit flags; raises ValueError with a one-line message."""
+    return build(flags).validate(devices)
+
+
+def bench_configs(prog: str, description: str, bench_cls: type, argv=None, title: str = "benchmark", check=None,
+                  sharded: bool = True):
+    """Parse a learner benchmark's flags: every EnvConfig / TrainConfig flag of the train command (task push
+    unless given) and ``bench_cls``'s fields. Returns (env_cfg, train_cfg, bench), or exits 2 with one line.
+
+    The configs pass `Job.validate` with no perception loop and, with ``sharded``, num_envs and batch_size split
+    over every device (make_train's default mesh). ``check(env_cfg, train_cfg, bench)`` may raise ValueError for
+    the benchmark's own constraints."""
+    p = cli.build_parser(prog, description, [
+        ("environment", EnvConfig, ENV_CHOICES, {"task": "push"}), ("learner", TrainConfig), (title, bench_cls)])
+    flags = cli.given(p, argv)
+    flags.setdefault("task", "push")
+    try:
+        job = dataclasses.replace(build(flags), perception=None, run=None)
+        job.validate(jax.device_count() if sharded else None)
+        bench = bench_cls(**cli.split(flags, bench_cls))
+        if check is not None:
+            check(job.env, job.train, bench)
+    except ValueError as e:
+        cli.fail(p.prog, e)
+    return job.env, job.train, bench

@@ -1,0 +1,128 @@
+"""`train --seeds K`: K learners in one compiled program, each with its own logdir (runner.run_dirs), checked against
+one-run programs of the same seeds through the command line: logs, checkpoints, resume, and the refusals.
+
+Every run here shares one tiny reach configuration, so that after the first compile the others load JAX's
+persistent compilation cache (tests/conftest.py).
+"""
+import json
+import os
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from mjx_declutter import checkpoint, train
+
+TINY = ("--task reach --num-envs 2 --episode-length 5 --n-cycles 2 --n-batches 2 --n-test 1 --hidden 16 "
+        "--layers 1 --batch-size 8 --buffer-size 1000 --keep-checkpoints 3 --no-progress").split()
+TIMING = ("env_steps_per_s", "updates_per_s", "epoch_s", "compile_s", "seed", "runs")
+
+
+def _lines(logdir):
+    with open(os.path.join(logdir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def _same_lines(a, b):
+    """Equal JSONL records but for the timings and the program's own fields, to 1e-5."""
+    assert [r["epoch"] for r in a] == [r["epoch"] for r in b]
+    for ra, rb in zip(a, b):
+        keys = set(ra) - set(TIMING)
+        assert keys == set(rb) - set(TIMING)
+        for k in keys:
+            np.testing.assert_allclose(ra[k], rb[k], rtol=1e-5, atol=1e-5, err_msg=f"epoch {ra['epoch']} {k}")
+
+
+def _params(logdir, epoch):
+    with checkpoint.manager(str(logdir), 1, read_only=True) as mngr:
+        state = mngr.restore(epoch, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    return jax.tree.leaves((state["actor_params"], state["critic_params"]))
+
+
+@pytest.fixture(scope="module")
+def programs(tmp_path_factory):
+    """A 3-run program of seeds 4..6 for 2 epochs, and one-run programs of seeds 4 and 6 for 3 epochs."""
+    root = tmp_path_factory.mktemp("multi")
+    train.command([*TINY, "--epochs", "2", "--seed", "4", "--seeds", "3", "--logdir", str(root / "many")])
+    for seed in (4, 6):
+        train.command([*TINY, "--epochs", "3", "--seed", str(seed), "--logdir", str(root / f"one{seed}")])
+    return root
+
+
+def test_each_run_of_a_program_equals_a_one_run_program_of_its_seed(programs):
+    many = programs / "many"
+    assert sorted(os.listdir(many)) == ["seed4", "seed5", "seed6"]
+    for seed in (4, 6):
+        run = many / f"seed{seed}"
+        lines = _lines(run)
+        assert [r["seed"] for r in lines] == [seed, seed] and lines[0]["runs"] == 3
+        _same_lines(lines, _lines(programs / f"one{seed}")[:2])
+        for a, b in zip(_params(run, 2), _params(programs / f"one{seed}", 2)):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+        saved = json.loads(open(run / "checkpoints" / "2" / "config" / "metadata").read())
+        assert saved["train"]["seed"] == seed and saved["program"] == {"runs": 3, "run": seed - 4}
+    # the runs are independent learners, not copies
+    assert _lines(many / "seed4")[-1]["critic_loss"] != _lines(many / "seed5")[-1]["critic_loss"]
+
+
+def test_a_program_resumes_each_run_from_its_own_checkpoint(programs):
+    many = str(programs / "many")
+    train.command([*TINY, "--epochs", "3", "--seed", "4", "--seeds", "3", "--logdir", many, "--resume"])
+    for seed in (4, 6):
+        _same_lines(_lines(os.path.join(many, f"seed{seed}")), _lines(programs / f"one{seed}"))
+
+
+def test_runs_a_step_apart_resume_together_from_the_step_all_hold(programs, tmp_path, capsys):
+    """A kill between two runs' saves leaves one a step ahead: its later steps are set aside, all runs resume from
+    the step they share, and their logs end up equal to one-run programs' (the log line past it moved aside)."""
+    import shutil
+    many = tmp_path / "many"
+    shutil.copytree(programs / "many", many)
+    checkpoint.set_aside(str(many / "seed6"), 1)  # seed6 at epoch 1; seeds 4 and 5 at epoch 3 (after the resume)
+    capsys.readouterr()
+    train.command([*TINY, "--epochs", "3", "--seed", "4", "--seeds", "3", "--logdir", str(many), "--resume"])
+    err = capsys.readouterr().err
+    assert "seed4: its steps after epoch 1, the newest all 3 runs checkpointed, are set aside" in err, err
+    for seed in (4, 6):
+        _same_lines(_lines(many / f"seed{seed}"), _lines(programs / f"one{seed}"))
+        assert checkpoint.saved_epochs(str(many / f"seed{seed}")) == [1, 2, 3]
+    assert sorted(os.listdir(many / "seed4" / checkpoint.ASIDE)) == [
+        "checkpoints-2", "checkpoints-3", "policy-2", "policy-3"]
+
+
+def test_a_run_of_a_program_resumes_alone_as_a_one_run_logdir(programs, tmp_path):
+    import shutil
+    run = tmp_path / "seed6"
+    shutil.copytree(programs / "many" / "seed6", run)
+    checkpoint.set_aside(str(run), 2)
+    train.command([*TINY, "--epochs", "3", "--logdir", str(run), "--resume"])  # its seed comes from its checkpoint
+    _same_lines(_lines(run), _lines(programs / "one6"))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "0"], "--seeds must be >= 1, got 0"),
+    (["--seeds", "2", "--init-from", "runs/x"], "--seeds 2 starts new runs: --init-from takes one run's checkpoint"),
+    (["--count-every", "episode", "--measure", "step"], "--measure step is the epoch-end loop's: it needs "
+                                                        "--count-every epoch"),
+    (["--count-every", "episode", "--demo-episodes", "2"], "--demo-episodes 2 is the epoch-end loop's: it needs "
+                                                           "--count-every epoch"),
+])
+def test_bad_seeds_flags_are_refused_in_one_line(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main([*TINY, *argv, "--logdir", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and message in err, err
+
+
+def test_resume_with_more_seeds_than_the_program_ran_names_the_missing_run(programs, capsys):
+    many = str(programs / "many")
+    with pytest.raises(SystemExit) as e:
+        train.main([*TINY, "--epochs", "5", "--seed", "4", "--seeds", "4", "--logdir", many, "--resume"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"no checkpoint in {many}/seed7/checkpoints" in err, err
+    with pytest.raises(SystemExit):
+        train.main([*TINY, "--epochs", "5", "--seeds", "3", "--logdir", many, "--resume"])  # seeds 0..2
+    err = capsys.readouterr().err
+    assert f"no checkpoint in {many}/seed0/checkpoints ({many} holds seed4, seed5, seed6: --seed names the first)" \
+        in err, err
