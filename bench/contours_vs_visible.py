@@ -17,6 +17,7 @@ and one panel (camera | HED map | HED contours | segmentation) of the most occlu
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import sys
 import time
@@ -45,6 +46,8 @@ def _args(argv=None):
     p.add_argument("--width", type=cli.at_least(8), default=320)
     p.add_argument("--canny", nargs=2, type=cli.at_least(0), default=[50, 150], help="Canny low/high thresholds")
     p.add_argument("--seed", type=cli.at_least(0), default=0)
+    p.add_argument("--randomize", nargs="+", choices=config.RANDOMIZE, default=["none"],
+                   help="appearance levels (appearance.py), each on the same scenes: a paired comparison")
     p.add_argument("--cache-dir", default=None, help="HED weight cache (see hed_flax)")
     p.add_argument("--out", default="docs/results/contours_vs_visible", help="output prefix (.csv, .png, ...)")
     args = p.parse_args(argv)
@@ -129,6 +132,27 @@ def scatter(rows, rho_hed, rho_canny, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _per_look(rows, args, out: Path, device: str) -> dict:
+    """Per appearance level: Spearman of HED and Canny counts against visible objects (a scatter PNG each), the
+    mean HED count, and for the levels after the first the mean |change| of each scene's HED count from it."""
+    looks = {}
+    for look in args.randomize:
+        mine = [r for r in rows if r["randomize"] == look]
+        vis = [r["visible"] for r in mine]
+        rho_hed, rho_canny = spearman(vis, [r["hed_contours"] for r in mine]), spearman(
+            vis, [r["canny_contours"] for r in mine])
+        path = out.with_suffix(".png") if len(args.randomize) == 1 else out.with_name(f"{out.name}_{look}.png")
+        scatter(mine, rho_hed, rho_canny, path, f"{len(mine)} scenes, {args.height}×{args.width}, look {look}, "
+                                                f"HED float32 on {device}")
+        looks[look] = {"spearman_hed_vs_visible": rho_hed, "spearman_canny_vs_visible": rho_canny,
+                       "hed_mean": float(np.mean([r["hed_contours"] for r in mine]))}
+        if look != args.randomize[0]:  # the same scenes, the first look's counts: how far the look moves each
+            first = [r["hed_contours"] for r in rows if r["randomize"] == args.randomize[0]]
+            looks[look]["hed_mean_abs_change"] = float(np.mean(np.abs(np.subtract([r["hed_contours"] for r in mine],
+                                                                                   first))))
+    return looks
+
+
 def main(argv=None):
     args = _args(argv)
     try:
@@ -140,9 +164,10 @@ def main(argv=None):
     rcfg = RenderConfig(height=args.height, width=args.width)
     rows, worst, render_s, hed_s, n_frames = [], None, 0.0, 0.0, 0
     key = jax.random.PRNGKey(args.seed)
-    for n in args.levels:
-        env = DeclutterEnv(level_config(n), num_envs=args.scenes)
-        key, sub = jax.random.split(key)
+    for n, look in [(n, look) for n in args.levels for look in args.randomize]:
+        env = DeclutterEnv(dataclasses.replace(level_config(n), randomize=look), num_envs=args.scenes)
+        if look == args.randomize[0]:  # every look sees the same scenes (appearance.py)
+            key, sub = jax.random.split(key)
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(sub, args.scenes))
         with BatchRenderer(env, rcfg) as renderer:
             t0 = time.perf_counter()
@@ -157,11 +182,12 @@ def main(argv=None):
         hed_n = contours.count_contours(prob, ccfg, roi)
         canny_n = canny_counts(rgb, *args.canny, ccfg, roi)
         for i in range(args.scenes):
-            rows.append({"objects": n, "scene": i, "visible": int(visible[i]), "hidden": n - int(visible[i]),
-                         "hed_contours": int(hed_n[i]), "canny_contours": int(canny_n[i])})
-            if worst is None or n - visible[i] > worst[0]:
+            rows.append({"objects": n, "scene": i, "randomize": look, "visible": int(visible[i]),
+                         "hidden": n - int(visible[i]), "hed_contours": int(hed_n[i]),
+                         "canny_contours": int(canny_n[i])})
+            if look == args.randomize[0] and (worst is None or n - visible[i] > worst[0]):
                 worst = (n - int(visible[i]), n, rgb[i], prob[i], seg[i], roi)
-        print(f"objects {n:>3}: visible {visible.mean():5.2f}  hidden {n - visible.mean():5.2f}  "
+        print(f"objects {n:>3}, look {look:<5}: visible {visible.mean():5.2f}  hidden {n - visible.mean():5.2f}  "
               f"HED {hed_n.mean():5.2f}  Canny {canny_n.mean():5.2f}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -169,12 +195,10 @@ def main(argv=None):
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    vis = [r["visible"] for r in rows]
-    rho_hed, rho_canny = spearman(vis, [r["hed_contours"] for r in rows]), spearman(vis, [r["canny_contours"]
-                                                                                           for r in rows])
     device = jax.devices()[0].device_kind
-    scatter(rows, rho_hed, rho_canny, out.with_suffix(".png"),
-            f"{len(rows)} scenes, {args.height}×{args.width}, HED float32 on {device}")
+    looks = _per_look(rows, args, out, device)
+    rho_hed, rho_canny = (looks[args.randomize[0]][k] for k in ("spearman_hed_vs_visible",
+                                                                 "spearman_canny_vs_visible"))
     hidden, n, rgb, prob, seg, roi = worst
     overlay = contours.draw_overlay(rgb, contours.find_contours(prob, ccfg, roi))
     panel(rgb, prob, overlay, np.where(seg < 0, np.nan, seg), out.with_name(out.name + "_panel.png"),
@@ -182,10 +206,14 @@ def main(argv=None):
     summary = {"device": device, "scenes": len(rows), "levels": args.levels, "size": [args.height, args.width],
                "spearman_hed_vs_visible": rho_hed, "spearman_canny_vs_visible": rho_canny,
                "render_ms_per_frame": 1e3 * render_s / n_frames, "hed_ms_per_frame": 1e3 * hed_s / n_frames,
-               "contour_config": vars(ccfg) if hasattr(ccfg, "__dict__") else str(ccfg), "canny": args.canny}
+               "contour_config": vars(ccfg) if hasattr(ccfg, "__dict__") else str(ccfg), "canny": args.canny,
+               "looks": looks}
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1, default=str))
-    print(f"Spearman vs visible objects: HED {rho_hed:.3f}, Canny {rho_canny:.3f}; render "
-          f"{summary['render_ms_per_frame']:.1f} ms/frame (RGB + segmentation)")
+    print(f"{'look':<6} {'Spearman HED':>12} {'Canny':>6} {'HED mean':>8} {'|change|':>8}")
+    for look, v in looks.items():
+        print(f"{look:<6} {v['spearman_hed_vs_visible']:>12.3f} {v['spearman_canny_vs_visible']:>6.3f} "
+              f"{v['hed_mean']:>8.2f} {v.get('hed_mean_abs_change', float('nan')):>8.2f}")
+    print(f"render {summary['render_ms_per_frame']:.1f} ms/frame (RGB + segmentation)")
     print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.png')}, {out.name}_panel.png, .json")
 
 

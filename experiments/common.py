@@ -6,22 +6,23 @@ NOT a library module: the scripts import it from this folder. Every script takes
     --quick           toy size on CPU (CI smoke test): 2 epochs, 2 envs, 4-step episodes, 60x80 renders
     --out DIR         where the CSV, PNG, card.json and the runs go (default docs/results/<exp>, or
                       runs/experiments-quick/<exp> with --quick)
-    --seeds N         seeds per variant (default 3; 1 with --quick)
+    --seeds N         seeds per variant (default 3; 1 with --quick), trained as one program (`python -m
+                      mjx_declutter.train --seeds N`: N independent learners vmapped through one compiled epoch;
+                      seed s of it equals a one-run training of seed s), each logging to <out>/runs/<label>/seed<s>
     --only LABEL ...  run only these variants
-    --resume          continue the runs in --out: each that holds a checkpoint goes on from it (`python -m
+    --resume          continue the runs in --out: a variant whose runs hold checkpoints goes on from them (`python -m
                       mjx_declutter.train --resume`, with the same flags and a larger --epochs or a new
-                      --max-minutes), one that reached its --epochs is only read back, one that holds none starts.
-                      A run held only as its metrics.jsonl (logs brought back from another machine, checkpoints
-                      removed) is read back if it reached --epochs, and is an error otherwise: nothing continues
-                      it. Without --resume, a run already in --out is an error and nothing is overwritten
+                      --max-minutes), one whose runs all reached its --epochs is only read back, one that holds none
+                      starts. A run held only as its metrics.jsonl (logs brought back from another machine,
+                      checkpoints removed) is read back if it reached --epochs, and is an error otherwise: nothing
+                      continues it. Without --resume, a run already in --out is an error and nothing is overwritten
     --redraw          train nothing: write the CSV, PNG and card.json again from the metrics.jsonl of the runs in
                       --out, checkpoints or not; card.json keeps the device of the card.json already there
-    --jobs N          trainings at once (default 1: one after another, in this process). N > 1 runs each variant x
-                      seed as a `python -m mjx_declutter.train` subprocess, up to N sharing the device (a small MJX
-                      batch leaves a GPU idle much of the time), each with XLA_PYTHON_CLIENT_MEM_FRACTION
-                      min(0.75, 0.9 / N) unless set, and its output in <out>/runs/<label>-seed<seed>/train.log
-                      A SIGTERM to the script stops every running child (each resumes with --resume), writes the
-                      CSV and PNG of the epochs they logged, and exits with status 143.
+    --jobs N          variants at once (default 1: one after another, in this process). N > 1 runs each variant's
+                      program as a `python -m mjx_declutter.train` subprocess, up to N sharing the device, each with
+                      XLA_PYTHON_CLIENT_MEM_FRACTION min(0.75, 0.9 / N) unless set, and its output in
+                      <out>/runs/<label>/train.log. A SIGTERM to the script stops every running child (each resumes
+                      with --resume), writes the CSV and PNG of the epochs they logged, and exits with status 143.
     -- FLAGS          anything after -- goes to every `python -m mjx_declutter.train` run
 
 The scripts that train nothing (exp6, exp5 --static) take only --quick, --out and --only.
@@ -147,37 +148,50 @@ class Trained(NamedTuple):
 
 
 def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> Trained:
-    """Train each variant x seed. With --jobs 1 a failure ends the program at once, with more the other runs
-    finish first. Every run's rows are read back from its metrics.jsonl, so a resumed run's include the epochs
-    of the earlier invocations."""
+    """Train each variant as one program of its --seeds learners (`train --seeds K`: seed s of it equals a
+    one-run training of seed s), logging to <out>/runs/<label>/seed<s>. With --jobs 1 a failure ends the program
+    at once, with more the other variants finish first. Every run's rows are read back from its metrics.jsonl, so
+    a resumed run's include the epochs of the earlier invocations."""
     from mjx_declutter import job, train
-    size, train_parser = QUICK if args.quick else FULL, job.parser()  # parsed once per run for its --epochs
-    runs, done = [], []  # (label, seed, logdir, argv) to train; (label, seed, logdir) already at their --epochs
-    for label, seed, logdir in _logdirs(args, variants):
-        argv = [*size, *base, *variants[label], "--seed", str(seed), "--logdir", logdir, "--no-progress", *args.extra]
-        latest = checkpoint.latest_epoch(logdir)
-        logged = checkpoint.logged_epoch(logdir) if latest is None else 0  # > 1: a run held only as its logs
-        if (latest is not None or logged > 1) and not args.resume:
-            cli.fail(args.prog, f"{logdir} already holds a run; pass --resume to continue it, remove it or "
+    size, train_parser = QUICK if args.quick else FULL, job.parser()  # parsed once per variant for its --epochs
+    programs, done = [], []  # (label, logdirs, argv) to train; (label, logdirs) already at their --epochs
+    for label in _selected(args, variants):
+        logdirs = seed_dirs(args, label)
+        top = logdirs[0] if args.seeds == 1 else os.path.dirname(logdirs[0])  # train's own layout for K runs
+        argv = [*size, *base, *variants[label], "--seed", "0", "--seeds", str(args.seeds), "--logdir", top,
+                "--no-progress", *args.extra]
+        latest = [checkpoint.latest_epoch(d) for d in logdirs]
+        logged = [checkpoint.logged_epoch(d) if e is None else 0 for d, e in zip(logdirs, latest)]  # > 1: logs only
+        held = [d for d, e, n in zip(logdirs, latest, logged) if e is not None or n > 1]
+        if held and not args.resume:
+            cli.fail(args.prog, f"{held[0]} already holds a run; pass --resume to continue it, remove it or "
                                 "pass another --out")
         # argv is parsed here only for a run already there: a flag train rejects is the child's error
-        reached = latest or logged
-        if args.resume and reached and reached >= job.with_recipe(cli.given(train_parser, argv))["epochs"]:
-            done.append((label, seed, logdir))
-        elif logged > 1:
-            cli.fail(args.prog, f"{logdir} holds the logs of {logged} epochs but no checkpoint to continue "
-                                f"from: pass --epochs {logged} to read them back, or move them away")
-        else:
-            runs.append((label, seed, logdir, argv + ["--resume"] * (latest is not None)))
+        reached = [e or n for e, n in zip(latest, logged)]
+        epochs = job.with_recipe(cli.given(train_parser, argv))["epochs"] if held else None
+        if held and min(reached) >= epochs:
+            done.append((label, logdirs))
+            continue
+        for d, n in zip(logdirs, logged):
+            if n > 1:
+                cli.fail(args.prog, f"{d} holds the logs of {n} epochs but no checkpoint to continue from: pass "
+                                    f"--epochs {n} to read them back, or move them away" if n < epochs else
+                                    f"{d} holds its {n} epochs as logs only while other seeds of {label} must "
+                                    "train: a variant's seeds train as one program; train them in another --out")
+        programs.append((label, logdirs, argv + ["--resume"] * any(e is not None for e in latest)))
     if args.jobs > 1:
-        trained = _train_jobs(args, runs)
+        trained = _train_jobs(args, programs)
     else:
-        for label, seed, logdir, argv in runs:
-            print(f"{args.prog}: {label} seed {seed}: python -m mjx_declutter.train {' '.join(argv)}",
+        for label, _, argv in programs:
+            print(f"{args.prog}: {label}, {_seeds(args)}: python -m mjx_declutter.train {' '.join(argv)}",
                   file=sys.stderr, flush=True)
             train.command(argv)
-        trained = Trained(_logged(runs), [])
+        trained = Trained(_logged(programs), [])
     return trained._replace(rows=in_order(_logged(done) + trained.rows, variants, args.seeds))
+
+
+def _seeds(args: Args) -> str:
+    return "seed 0" if args.seeds == 1 else f"seeds 0-{args.seeds - 1} in one program"
 
 
 def in_order(rows: list[dict], variants: Iterable[str], seeds: int) -> list[dict]:
@@ -187,39 +201,43 @@ def in_order(rows: list[dict], variants: Iterable[str], seeds: int) -> list[dict
     return sorted(rows, key=lambda r: rank[r["variant"], r["seed"]])
 
 
-def _logged(runs: Sequence[tuple]) -> list[dict]:
-    """The epoch records in each (label, seed, logdir, ...)'s metrics.jsonl, tagged with its variant and seed."""
+def _logged(programs: Sequence[tuple]) -> list[dict]:
+    """The epoch records in the metrics.jsonl of each (label, logdirs, ...)'s runs, tagged with its variant and
+    seed (a program's records carry their own ``seed`` and ``runs``; ``seed`` is the same)."""
     rows = []
-    for label, seed, logdir, *_ in runs:
-        metrics = os.path.join(logdir, "metrics.jsonl")
-        if os.path.exists(metrics):
-            with open(metrics) as f:
-                rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
+    for label, logdirs, *_ in programs:
+        for seed, logdir in enumerate(logdirs):
+            metrics = os.path.join(logdir, "metrics.jsonl")
+            if os.path.exists(metrics):
+                with open(metrics) as f:
+                    rows += [{"variant": label, "seed": seed, **json.loads(line)} for line in f]
     return rows
 
 
-def _logdirs(args: Args, variants: Iterable[str]):
-    """(label, seed, logdir) of each variant x seed the flags select, in the variants' order, then the seeds'."""
-    for label in variants:
-        if not args.only or label in args.only:
-            for seed in range(args.seeds):
-                yield label, seed, os.path.join(args.out, "runs", f"{label}-seed{seed}")
+def _selected(args: Args, variants: Iterable[str]) -> list[str]:
+    return [label for label in variants if not args.only or label in args.only]
+
+
+def seed_dirs(args: Args, label: str) -> list[str]:
+    """The logdir of each seed of a variant: <out>/runs/<label>/seed<s>, as `train --seeds` lays them out."""
+    return [os.path.join(args.out, "runs", label, f"seed{seed}") for seed in range(args.seeds)]
 
 
 def redraw(args: Args, variants: Iterable[str]) -> list[dict]:
     """The rows of every variant x seed in args.out/runs that logged an epoch; a one-line exit if none did."""
-    rows = _logged(list(_logdirs(args, variants)))
+    rows = _logged([(label, seed_dirs(args, label)) for label in _selected(args, variants)])
     if not rows:
         cli.fail(args.prog, f"--redraw: no run in {args.out}/runs has a metrics.jsonl")
     return rows
 
 
-def _train_jobs(args: Args, runs: list[tuple]) -> Trained:
-    """Up to args.jobs runs at once, each a `python -m mjx_declutter.train` subprocess writing <logdir>/train.log;
-    the rows are read back from each run's metrics.jsonl, which holds the records train.command returns.
+def _train_jobs(args: Args, programs: list[tuple]) -> Trained:
+    """Up to args.jobs variants at once, each a `python -m mjx_declutter.train --seeds K` subprocess writing
+    <out>/runs/<label>/train.log; the rows are read back from each run's metrics.jsonl, which holds the records
+    train.command returns.
 
-    A SIGTERM to this process (`timeout`, a scheduler) goes on to every running child and starts no more runs;
-    the epochs the stopped runs logged are still read back, and each keeps its last checkpoint for --resume."""
+    A SIGTERM to this process (`timeout`, a scheduler) goes on to every running child and starts no more; the
+    epochs the stopped programs logged are still read back, and each run keeps its last checkpoint for --resume."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (_ROOT, os.environ.get("PYTHONPATH"))))}
     # JAX preallocates 75% of the GPU per process: N processes must share it
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{min(0.75, 0.9 / args.jobs):.3f}")
@@ -227,24 +245,24 @@ def _train_jobs(args: Args, runs: list[tuple]) -> Trained:
     lock = threading.Lock()
     stopped = threading.Event()
 
-    def one(run) -> int | None:
-        label, seed, logdir, argv = run
-        log_path = os.path.join(logdir, "train.log")
+    def one(program) -> int | None:
+        label, logdirs, argv = program
+        log_path = train_log(args, label)
         t0 = time.perf_counter()
         with lock:  # a SIGTERM handled after this block sees the child, and one handled before starts none
             if stopped.is_set():
                 return None
-            os.makedirs(logdir, exist_ok=True)
-            print(f"{args.prog}: {label} seed {seed}: started, log {log_path}: python -m mjx_declutter.train "
+            os.makedirs(os.path.dirname(log_path), exist_ok=True)
+            print(f"{args.prog}: {label}: started, {_seeds(args)}, log {log_path}: python -m mjx_declutter.train "
                   f"{' '.join(argv)}", file=sys.stderr, flush=True)
-            with open(log_path, "a") as log:  # a resumed or restarted run's log goes on after the earlier one
+            with open(log_path, "a") as log:  # a resumed or restarted program's log goes on after the earlier one
                 child = subprocess.Popen([sys.executable, "-m", "mjx_declutter.train", *argv],
                                          stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
             live.add(child)
         code = child.wait()
         with lock:
             live.discard(child)
-        print(f"{args.prog}: {label} seed {seed}: ended after {time.perf_counter() - t0:.0f} s, exit status {code}",
+        print(f"{args.prog}: {label}: ended after {time.perf_counter() - t0:.0f} s, exit status {code}",
               file=sys.stderr, flush=True)
         return code
 
@@ -257,25 +275,29 @@ def _train_jobs(args: Args, runs: list[tuple]) -> Trained:
     previous = signal.signal(signal.SIGTERM, on_term)
     try:
         with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            codes = list(pool.map(one, runs))  # in the runs' order, so the rows come as with --jobs 1
+            codes = list(pool.map(one, programs))  # in the variants' order, so the rows come as with --jobs 1
     finally:
         signal.signal(signal.SIGTERM, previous)
     read, failed = [], []
-    for run, code in zip(runs, codes):
+    for program, code in zip(programs, codes):
         if code is None:
             continue
         if code != 0:
-            label, seed, logdir, _ = run
-            failed.append(f"{label} seed {seed} (exit status {code}, {os.path.join(logdir, 'train.log')})")
+            failed.append(f"{program[0]} (exit status {code}, {train_log(args, program[0])})")
             if not stopped.is_set():
                 continue
-        read.append(run)
+        read.append(program)
     rows = _logged(read)
     if not stopped.is_set():
         return Trained(rows, failed)
     ended = sum(code is not None for code in codes)
-    return Trained(rows, [], f"stopped by SIGTERM: {ended} run(s) ended or stopped, {len(runs) - ended} never "
-                             "started; the same command with --resume continues them")
+    return Trained(rows, [], f"stopped by SIGTERM: {ended} variant(s) ended or stopped, {len(programs) - ended} "
+                             "never started; the same command with --resume continues them")
+
+
+def train_log(args: Args, label: str) -> str:
+    """The output of a variant's program under --jobs: beside its seeds' logdirs."""
+    return os.path.join(args.out, "runs", label, "train.log")
 
 
 def write_csv(path: str, rows: list[dict]) -> None:
@@ -286,8 +308,27 @@ def write_csv(path: str, rows: list[dict]) -> None:
         w.writerows(rows)
 
 
+# Student's t at 0.975 by degrees of freedom; a df between two rows takes the lower row's (a wider interval)
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+         12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042, 60: 2.000, 120: 1.980}
+
+
+def ci95(x, axis: int = 0):
+    """Half-width of the 95% confidence interval of the mean over ``axis`` (Student's t, sample std): nan for
+    fewer than two values, where a spread cannot be told from one seed."""
+    import numpy as np
+    x = np.asarray(x, float)
+    n = x.shape[axis]
+    if n < 2:
+        return np.full(np.delete(x.shape, axis), np.nan)
+    t = _T975[max(d for d in _T975 if d <= n - 1)] if n - 1 <= 120 else 1.960
+    return t * x.std(axis, ddof=1) / np.sqrt(n)
+
+
 def summarise(rows: list[dict], metric: str = REWARD) -> dict[str, dict]:
-    """Per variant: epochs, mean and std over seeds of `metric` per epoch, and of its cumulative sum."""
+    """Per variant, over its seeds: the epochs all of them reached; mean, std and 95% CI half-width (``ci95``) of
+    `metric` per epoch and of its cumulative sum; and ``final``, the mean over seeds of each seed's mean over its
+    last tenth of epochs (at least one), with its CI: what a variant ends at, for ranking them."""
     import numpy as np
     out = {}
     for label in dict.fromkeys(r["variant"] for r in rows):
@@ -298,13 +339,17 @@ def summarise(rows: list[dict], metric: str = REWARD) -> dict[str, dict]:
         n = min(len(v) for v in by_seed.values())
         x = np.array([v[:n] for v in by_seed.values()], float)
         cum = np.cumsum(x, axis=1)
+        last = x[:, n - max(1, n // 10):].mean(1)
         out[label] = {"epochs": list(range(1, n + 1)), "mean": x.mean(0).tolist(), "std": x.std(0).tolist(),
-                      "cum_mean": cum.mean(0).tolist(), "cum_std": cum.std(0).tolist(), "seeds": len(by_seed)}
+                      "ci95": ci95(x).tolist(), "cum_mean": cum.mean(0).tolist(), "cum_std": cum.std(0).tolist(),
+                      "cum_ci95": ci95(cum).tolist(), "final": float(last.mean()), "final_ci95": float(ci95(last)),
+                      "seeds": len(by_seed)}
     return out
 
 
 def plot_rewards(path: str, summary: dict, title: str, metric: str = REWARD) -> None:
-    """Two panels, like the thesis's figures: reward per epoch, and cumulative reward over epochs."""
+    """Two panels, like the thesis's figures: reward per epoch, and cumulative reward over epochs; each line the
+    mean over seeds, its band the 95% CI of that mean (none for one seed)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -312,14 +357,15 @@ def plot_rewards(path: str, summary: dict, title: str, metric: str = REWARD) -> 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for label, s in summary.items():
         e = np.array(s["epochs"])
-        for ax, m, sd in ((axes[0], "mean", "std"), (axes[1], "cum_mean", "cum_std")):
-            mu, sig = np.array(s[m]), np.array(s[sd])
-            ax.plot(e, mu, label=f"{label} (n={s['seeds']})")
-            ax.fill_between(e, mu - sig, mu + sig, alpha=0.2)
+        for ax, m, ci in ((axes[0], "mean", "ci95"), (axes[1], "cum_mean", "cum_ci95")):
+            mu, half = np.array(s[m]), np.array(s[ci], float)
+            line, = ax.plot(e, mu, label=f"{label} (n={s['seeds']})")
+            if np.isfinite(half).all():
+                ax.fill_between(e, mu - half, mu + half, alpha=0.2, color=line.get_color())
     axes[0].set(xlabel="epoch", ylabel=f"{metric} per epoch", title="reward per epoch")
     axes[1].set(xlabel="epoch", ylabel=f"cumulative {metric}", title="cumulative reward")
     axes[0].legend(fontsize=8)
-    fig.suptitle(title)
+    fig.suptitle(f"{title} (mean over seeds, 95% CI)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -346,6 +392,9 @@ def finish(args: Args, name: str, title: str, rows: list[dict], extra_plot: Call
         fields = {**card(), "extra_flags": args.extra}
     with open(path, "w") as f:
         json.dump({**fields, "quick": args.quick, "seeds": args.seeds, "summary": summary}, f, indent=1)
+    for label, s in summary.items():  # the ranking the figures show, in numbers
+        print(f"{args.prog}: {label}: {REWARD} over the last tenth of {len(s['epochs'])} epochs "
+              f"{s['final']:.3f} ± {s['final_ci95']:.3f} (95% CI, {s['seeds']} seed(s))", file=sys.stderr)
     print(f"{args.prog}: wrote {args.out}/{name}.csv, {name}.png, card.json", file=sys.stderr)
 
 
@@ -361,5 +410,5 @@ def sweep(name: str, doc: str, title: str, base: Sequence[str], variants: dict[s
         print(f"{args.prog}: {stopped}", file=sys.stderr, flush=True)
         sys.exit(128 + signal.SIGTERM)
     if failed:
-        cli.fail(args.prog, f"{len(failed)} run(s) failed: {'; '.join(failed)}")
+        cli.fail(args.prog, f"{len(failed)} variant(s) failed: {'; '.join(failed)}")
     return rows

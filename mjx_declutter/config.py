@@ -11,6 +11,7 @@ TASKS = ("reach", "push", "declutter")
 REWARDS = ("exp1", "exp2", "exp3", "exp4", "exp5", "exp6")
 SHAPES = ("box", "sphere", "capsule")
 IMPLS = ("auto", "jax", "warp")
+RANDOMIZE = ("none", "light", "full")  # appearance randomisation levels (appearance.py)
 GOAL_SIDES = ("gripper", "registered")
 
 
@@ -46,6 +47,9 @@ class EnvConfig:
     density: float = option(400.0, "object density (kg/m^3); mass follows the per-episode size")
     randomize_size: bool = option(True, "draw object sizes per episode (else every range's midpoint)")
     randomize_color: bool = option(True, "draw object colours per episode (else a fixed palette)")
+    randomize: str = option("none", "appearance randomisation drawn at reset, the same in both renderers "
+                            "(appearance.py): none | light (light direction, intensity, ambient) | full (and "
+                            "table/floor colours, camera jitter)")
     scene_seed: int = option(0, "seed of the compile-time shape assignment per object slot")
     spawn_half_extent: Tuple[float, float] = option((0.2, 0.28), "xy half extents of "
                                                     "the spawn area around table centre")
@@ -81,8 +85,8 @@ class EnvConfig:
     max_contact_points: int = option(-1, "MJX cap on emitted contacts per condim group (-1: all)")
     episode_length: int = option(50, "control steps per episode (thesis §7.1)")
     action_scale: float = option(0.05, "metres of mocap motion per unit action (Fetch)")
-    impl: str = option("jax", "MJX backend: jax | warp (MuJoCo Warp, the "
-                       "[warp] extra) | auto (warp on a CUDA GPU if there)")
+    impl: str = option("auto", "MJX backend: auto (warp when warp-lang is installed and JAX sees a CUDA GPU, "
+                       "else jax; jax for --seeds > 1) | jax | warp (MuJoCo Warp, the [warp] or [cuda] extra)")
     nconmax: Optional[int] = option(None, "warp: contact slots per env; x num_envs "
                                     "= MJX's naconmax (None: sized from scene)")
     njmax: Optional[int] = option(None, "warp: constraint rows per env (None: sized from the scene, config.budget)")
@@ -99,6 +103,7 @@ class EnvConfig:
         _check(self.obs_goal in (1, 2, 3), f"obs_goal must be 1, 2 or 3, got {self.obs_goal!r}")
         _check(self.goal_side in GOAL_SIDES, f"goal_side must be one of {GOAL_SIDES}, got {self.goal_side!r}")
         _check(self.impl in IMPLS, f"impl must be one of {IMPLS}, got {self.impl!r}")
+        _check(self.randomize in RANDOMIZE, f"randomize must be one of {RANDOMIZE}, got {self.randomize!r}")
         _check(self.off_table_penalty >= 0, f"off_table_penalty must be >= 0, got {self.off_table_penalty}")
         _check(self.ray_count == 0 or (self.ray_count >= 3 and self.task == "declutter"),
                f"ray_count must be 0 or >= 3 ray rows (task declutter), got {self.ray_count} (task {self.task!r})")

@@ -23,7 +23,8 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):  # MJX prints "Failed to import warp" when warp-lang is absent
     from mujoco import mjx
 
-from mjx_declutter import config, raycount, scene
+from mjx_declutter import appearance, config, raycount, scene
+from mjx_declutter.appearance import hsv_to_rgb, quat_mul
 from mjx_declutter.config import EnvConfig
 
 # Reward scales per thesis Table 7.1 over the raw terms of `DeclutterEnv.compute_terms`.
@@ -192,6 +193,8 @@ class FetchEnv(GoalEnv):
         self.grip_hi = np.array([scene.TABLE_POS[0] + scene.TABLE_HALF[0] + 0.1,
                                  scene.TABLE_POS[1] + scene.TABLE_HALF[1] + 0.1, scene.TABLE_TOP + 0.6], np.float32)
         self._qpos0 = self._settled_qpos()
+        # the randomised look of each episode (none: the asset files'); only the renderers read it
+        self.look = None if cfg.randomize == "none" else appearance.Look(self.mj_model, cfg.randomize)
         obs_size, self.goal_size = self._sizes()
         self.obs_size = obs_size + int(cfg.obs_time)
 
@@ -273,7 +276,7 @@ class FetchEnv(GoalEnv):
         mass, inertia = _mass_inertia(self._shape, size, cfg.density)
         if cfg.randomize_color:
             hsv = jax.random.uniform(k_col, (n, 3), minval=jnp.array([0.0, 0.5, 0.5]), maxval=1.0)
-            rgb = _hsv_to_rgb(hsv)
+            rgb = hsv_to_rgb(hsv)
         else:
             rgb = jnp.asarray(_PALETTE)[jnp.arange(n) % len(_PALETTE)]
         rgba = jnp.concatenate([rgb, jnp.ones((n, 1))], -1)
@@ -337,6 +340,8 @@ class FetchEnv(GoalEnv):
             "contours": zero, "contours_prev": zero, "contours_start": zero, "contours_max": zero,
             "contours_measured": no, "parked": jnp.zeros(self.n_objects, bool), "off_table": zero,
         }
+        if self.look is not None:  # its own stream: a key's scene is the same at every level
+            info["look"] = self.look.sample(jax.random.fold_in(key, appearance.SALT))
         info = self._measure(model, data, info)  # the starting count of the episode, where the env counts
         obs = self._obs(data, info)
         metrics = {"blowup": zero, "off_table": zero, "is_success": zero, "reward": zero,
@@ -460,7 +465,7 @@ class FetchEnv(GoalEnv):
 
     # ---------------------------------------------------------------- host helpers
     def write_mujoco(self, state_i: State, mj_model: mujoco.MjModel, mj_data: mujoco.MjData) -> None:
-        """Host: copy ONE env's state (qpos, qvel, mocap, ctrl, object size/rgba/mass/inertia) into MuJoCo C.
+        """Host: copy ONE env's state (qpos, qvel, mocap, ctrl, object size/rgba/mass/inertia, look) into MuJoCo C.
 
         NOT a pure jittable method. Also refreshes geom_rbound/geom_aabb so MuJoCo C's broad phase matches.
         """
@@ -475,6 +480,8 @@ class FetchEnv(GoalEnv):
         mj_data.time = float(d.time)
         if self.n_objects:
             self._write_scene(jax.tree_util.tree_map(np.asarray, state_i.info["scene"]), mj_model)
+        if self.look is not None:
+            self.look.write_mujoco(jax.tree_util.tree_map(np.asarray, state_i.info["look"]), mj_model)
         mujoco.mj_forward(mj_model, mj_data)
 
     def _write_scene(self, sp: Dict[str, np.ndarray], mj_model: mujoco.MjModel) -> None:
@@ -720,7 +727,7 @@ class DeclutterEnv(FetchEnv):
         """World quaternions: yaw about z; capsules additionally lie down (their axis onto body x)."""
         qyaw = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
         lie = jnp.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0])
-        qlie = jax.vmap(_quat_mul, (0, None))(qyaw, lie)
+        qlie = jax.vmap(quat_mul, (0, None))(qyaw, lie)
         return jnp.where((jnp.asarray(self._shape) == 2)[:, None], qlie, qyaw)
 
     def _park(self, model: mjx.Model, data: mjx.Data, parked: jax.Array, size: jax.Array) -> mjx.Data:
@@ -955,19 +962,6 @@ def _half_extents(shape: np.ndarray, size: np.ndarray) -> np.ndarray:
     sph = np.stack([r, r, r], -1)
     cap = np.stack([r, r, r + h], -1)
     return np.where((shape == 0)[:, None], size, np.where((shape == 1)[:, None], sph, cap))
-
-
-def _hsv_to_rgb(hsv: jax.Array) -> jax.Array:
-    h, s, v = hsv[..., 0:1], hsv[..., 1:2], hsv[..., 2:3]
-    k = (jnp.array([5.0, 3.0, 1.0]) + h * 6.0) % 6.0
-    return v - v * s * jnp.clip(jnp.minimum(k, 4.0 - k), 0.0, 1.0)
-
-
-def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jnp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 def _mat2euler(mat: jax.Array) -> jax.Array:

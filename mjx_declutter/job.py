@@ -31,7 +31,7 @@ DESCRIPTION = "The ``train`` command: DDPG + HER (+ NoisyNet) on a DeclutterEnv 
 DEFAULT_PRESET = "single"  # the preset (task declutter) trained when neither --preset nor --task is given
 ENV_CHOICES = {"task": config.TASKS, "preset": config.PRESETS, "reward": config.REWARDS,
                "obs_goal": (1, 2, 3), "impl": config.IMPLS,
-               "goal_side": config.GOAL_SIDES, "shapes": config.SHAPES}
+               "goal_side": config.GOAL_SIDES, "shapes": config.SHAPES, "randomize": config.RANDOMIZE}
 
 
 class Recipe(NamedTuple):
@@ -52,6 +52,10 @@ RECIPES = {
     # README "Using it": the fine-tuning stage of a clone run, with --init-from it
     "finetune": Recipe("with --init-from a clone run: its fine-tuning stage, Q-filter back on, weight 1",
                        {**_CLONE, "bc_weight": 1.0, "bc_q_filter": True, "epochs": 100}),
+    # README "Set-up": the README's job (single, HED perception each epoch) cut to a short first epoch on a 2-core
+    # CPU, where the default epoch (64 envs x 50 cycles) takes about half an hour; docs/usage.md "On a CPU"
+    "cpu-first-look": Recipe("the README's job with 16 envs x 10 cycles an epoch: a first epoch in minutes on 2 "
+                             "CPU cores (docs/usage.md)", dict(num_envs=16, n_cycles=10, epochs=10)),
     # bench/gpu/declutter_gpu.sh, bench/RESULTS.md "GPU run": 512 envs x 10 cycles = 256k env steps and 400
     # updates an epoch, then the perception loop's 2 measured episodes per env slot
     "declutter-gpu": Recipe("bench/gpu/declutter_gpu.sh's epoch on one GPU: 256k env steps, 400 updates",
@@ -168,8 +172,9 @@ class Job:
                 flag = f"--bc-weight {train.bc_weight}" if clones else f"--demo-fraction {train.demo_fraction}"
                 raise ValueError(f"{flag} reads demonstrations: it needs --demo-envs >= 1, or --demo-episodes >= 1 "
                                  "(task declutter, perception on)")
-            if self.perceives and perception.renderer == "mjx":
-                render.check_mjx_renderer(env_lib.resolve_impl(env.impl))
+            impl = env_lib.resolve_impl(env.impl)
+            if self.perceives and render.resolve_renderer(perception.renderer, impl) == "mjx":
+                render.check_mjx_renderer(impl)
         return self
 
 
@@ -218,6 +223,8 @@ def build(flags: dict) -> Job:
         train_cfg = TrainConfig(**cli.split(flags, TrainConfig)).validate()
         perception_cfg = PerceptionConfig(**cli.split(flags, PerceptionConfig)).validate()
         run_cfg = RunConfig(**cli.split(flags, RunConfig)).validate()
+    if run_cfg.seeds > 1 and env_cfg.impl == "auto":  # what runs: several runs in one program step under JAX
+        env_cfg = dataclasses.replace(env_cfg, impl="jax")
     template = run_cfg.logdir
     if run_cfg.seeds > 1 and template == RunConfig.logdir:  # the default names the seeds it holds
         template = f"runs/{{task}}-seeds{{seed}}-{train_cfg.seed + run_cfg.seeds - 1}"

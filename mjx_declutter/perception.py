@@ -32,7 +32,7 @@ from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer
 Measure = Literal["episode", "step"]
 HedDtype = Literal["bfloat16", "float32"]
 ContourMode = Literal["external", "list", "ccomp", "tree"]  # contours.MODES
-Renderer = Literal["egl", "mjx"]  # render.RENDERERS
+Renderer = Literal["auto", "egl", "mjx"]  # render.RENDERERS
 CountSource = Literal["contours", "visible"]
 CountEvery = Literal["epoch", "episode"]
 COUNT_SOURCES = ("contours", "visible")
@@ -44,8 +44,8 @@ class PerceptionConfig:
     perceive: bool = option(True, "run the perception loop at every epoch end (declutter task); off: counts stay 0")
     render_height: int = option(240, "rows of the perception render (Table 7.3 sizes are HxW, e.g. 360x420)")
     render_width: int = option(320, "columns of the perception render")
-    renderer: Renderer = option("egl", "egl: MuJoCo OpenGL, env by env; mjx: "
-                                "Warp ray tracer, whole batch (--impl warp)")
+    renderer: Renderer = option("auto", "auto: mjx when --impl resolves to warp on a GPU, else egl; egl: MuJoCo "
+                                "OpenGL, env by env (the reference); mjx: Warp ray tracer, whole batch (--impl warp)")
     hed_dtype: HedDtype = option("bfloat16", "HED backbone precision (docs/hed.md: same counts as float32)")
     hed_batch: int = option(256, "images per HED call; larger batches are split (device memory)")
     contour_threshold: float = option(0.5, 'HED probability counted as edge (docs/hed.md, "Threshold")')

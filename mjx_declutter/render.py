@@ -219,7 +219,7 @@ class Kinematics(NamedTuple):
 
 
 class Written(NamedTuple):
-    """The part of env states that `write_mujoco` reads (data and the episode's scene): what a host render needs,
+    """The part of env states that `write_mujoco` reads (data, the episode's scene and look): what a host render needs,
     a small share of the whole state (contacts, constraint rows and the Warp buffers stay on the device)."""
     data: Kinematics
     info: dict
@@ -227,8 +227,8 @@ class Written(NamedTuple):
 
 def written(states) -> Written:
     d = states.data
-    scene = {"scene": states.info["scene"]} if "scene" in states.info else {}
-    return Written(Kinematics(*(getattr(d, f) for f in Kinematics._fields)), scene)
+    info = {k: states.info[k] for k in ("scene", "look") if k in states.info}
+    return Written(Kinematics(*(getattr(d, f) for f in Kinematics._fields)), info)
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -240,7 +240,17 @@ def visible_pixels(seg: jax.Array, n_objects: int) -> jax.Array:
 
 
 # ------------------------------------------------------------------------------- GPU batch renderer (Warp)
-RENDERERS = ("egl", "mjx")
+RENDERERS = ("auto", "egl", "mjx")
+
+
+def resolve_renderer(renderer: str, impl: str) -> str:
+    """"egl" or "mjx" for a renderer name and the env's resolved impl: "auto" is mjx when the Warp backend steps
+    the envs on a GPU (the fast path: the batch renders where it lives), egl otherwise (the reference)."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
+    if renderer != "auto":
+        return renderer
+    return "mjx" if impl == "warp" and config.warp_installed() and jax.default_backend() == "gpu" else "egl"
 
 
 def check_mjx_renderer(impl: str) -> None:
@@ -253,9 +263,9 @@ def check_mjx_renderer(impl: str) -> None:
 
 
 def make_renderer(env, cfg: RenderConfig = RenderConfig(), renderer: str = "egl"):
-    """BatchRenderer ('egl', MuJoCo's OpenGL, the reference) or MjxBatchRenderer ('mjx', Warp, all envs at once)."""
-    if renderer not in RENDERERS:
-        raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
+    """BatchRenderer ('egl', MuJoCo's OpenGL, the reference) or MjxBatchRenderer ('mjx', Warp, all envs at once);
+    'auto' picks by the env's backend (resolve_renderer)."""
+    renderer = resolve_renderer(renderer, getattr(env, "impl", "jax"))
     return MjxBatchRenderer(env, cfg) if renderer == "mjx" else BatchRenderer(env, cfg)
 
 
@@ -306,13 +316,19 @@ class MjxBatchRenderer(BatchRenderer):
         lut = jnp.asarray(self.geom_to_object)
         npix, ngeom = cfg.height * cfg.width, self.model.ngeom
 
+        look = getattr(env, "look", None)
+
         def one(state):
             m = env.episode_model(state.info["scene"])  # per-env sizes, colours
+            if look is not None:
+                m = look.mjx_model(m, state.info["look"])  # per-env lights and materials
             d = mjx.kinematics(m, state.data)
             f = d.cam_xpos.dtype
-            d = d.replace(cam_xpos=jnp.asarray(cam_xpos, f), cam_xmat=jnp.asarray(cam_xmat, f))
-            d = d.tree_replace({"_impl.light_xpos": jnp.asarray(light_xpos, f),
-                                "_impl.light_xdir": jnp.asarray(light_xdir, f)})
+            poses = tuple(jnp.asarray(x, f) for x in (cam_xpos, cam_xmat, light_xpos, light_xdir))
+            if look is not None:  # what mj_forward gives MuJoCo C from the look's model
+                poses = look.mjx_camera_light(state.info["look"], *poses)
+            d = d.replace(cam_xpos=poses[0], cam_xmat=poses[1])
+            d = d.tree_replace({"_impl.light_xpos": poses[2], "_impl.light_xdir": poses[3]})
             d = mjx.refit_bvh(m, d, ctx)
             rgb, _, seg, _ = mjx.render_with_segmentation(m, d, ctx)
             packed = rgb[..., :npix]  # one active camera: its pixels start at 0; uint32 0x00RRGGBB

@@ -257,9 +257,7 @@ def _restore(trainer, ts, run_cfg, outs: list[_Outputs], stack):
             stages = stages + [{"logdir": os.path.abspath(source), "epoch": int(step)}]
         if stages:
             out.config["init_from"] = stages
-    restored = states[0] if trainer.runs == 1 else jax.device_put(stack_runs(states),
-                                                                  jax.tree.map(lambda x: x.sharding, ts))
-    return trainer.relayout(restored, shards)
+    return trainer.relayout(_restack(states, ts), shards)
 
 
 def _open_logs(stack, logdir: str, epoch: int, env_steps: int, resume: bool, first: int):
@@ -295,7 +293,8 @@ def _compile(trainer, ts, env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, signals
     compile_s = time.perf_counter() - t0
     _say(f"compiled in {compile_s:.0f} s; logs in {run_cfg.logdir}")
 
-    def epoch(ts):
+    def epoch(ts, ran: Callable[[int], None] = lambda cycles: None):
+        """The epoch's training and test rollouts; ``ran(k)`` after each call's k cycles have run (progress)."""
         outs, epoch = [], _counter(ts.epoch) + 1
         for start in starts:
             if outs:  # a cycle boundary: the chunk before the running one has finished
@@ -303,8 +302,10 @@ def _compile(trainer, ts, env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, signals
             ts, out = chunk(ts, start)
             if outs:
                 _wait_ready(outs[-1])
+                ran(k)
             outs.append(out)
         _wait_ready(outs[-1])
+        ran(k)
         return finish(ts, outs)
 
     return epoch, compile_s
@@ -355,11 +356,22 @@ def _epochs(epoch_fn, ts, env, task: str, cfg: TrainConfig, run_cfg, on_epoch_en
     # each run's newest checkpoint, all finite: the restored one (of --init-from's run for a fine-tuning stage)
     good = [f"epoch {start} in {run_cfg.init_from or out.logdir}/checkpoints" if start else None for out in outs]
     started = time.perf_counter()
-    with tqdm.tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"train {task}",
-                   unit="epoch", disable=not (run_cfg.progress and main), file=sys.stderr) as bar:
-        for _ in bar:
+    # progress in training env steps of every run, a cycle at a time (an epoch on a CPU takes minutes)
+    per_cycle = runs * cfg.num_envs * env.episode_length
+    with tqdm.tqdm(total=(cfg.epochs - start) * cfg.n_cycles * per_cycle, desc=f"train {task}", unit=" env steps",
+                   unit_scale=True, disable=not (run_cfg.progress and main), file=sys.stderr,
+                   postfix=f"epoch {start + 1} of {cfg.epochs}") as bar:
+        def ran(cycles: int) -> None:
+            bar.update(cycles * per_cycle)
+            if not paced and not bar.disable:  # the first call's pace, said once when an epoch takes minutes
+                paced.append(_pace((time.perf_counter() - t0) / cycles, cfg, start))
+                if paced[0]:
+                    tqdm.tqdm.write(paced[0], sys.stderr)
+
+        paced = []
+        for _ in range(start, cfg.epochs):
             t0 = time.perf_counter()
-            ts, metrics = epoch_fn(ts)  # n_cycles of training, then the epoch's test rollouts
+            ts, metrics = epoch_fn(ts, ran)  # n_cycles of training, then the epoch's test rollouts
             metrics = sharding.fetch(metrics)  # blocks until the epoch is done
             seconds = time.perf_counter() - t0
             ts, extras = _epoch_end(on_epoch_end, env, ts, seconds, runs)
@@ -385,7 +397,8 @@ def _epochs(epoch_fn, ts, env, task: str, cfg: TrainConfig, run_cfg, on_epoch_en
             if epoch < cfg.epochs:  # a signal during the epoch's end: it is logged and checkpointed first
                 signals.check(f"after epoch {epoch} of {cfg.epochs}")
             mean = lambda k: np.mean([r[k] for r in recs])
-            bar.set_postfix(success=f"{mean('success_rate'):.2f}", ret=f"{mean('return'):.1f}")
+            bar.set_postfix_str(f"epoch {min(epoch + 1, cfg.epochs)} of {cfg.epochs}, last: success "
+                                f"{mean('success_rate'):.2f}, return {mean('return'):.1f}")
             for rec in recs:
                 _warn_overflow(rec, env, main)
             records += recs
@@ -397,6 +410,19 @@ def _epochs(epoch_fn, ts, env, task: str, cfg: TrainConfig, run_cfg, on_epoch_en
     if main:
         _iteration_limits(records)
     return records
+
+
+def _pace(cycle_s: float, cfg: TrainConfig, start: int) -> str | None:
+    """A note of how long an epoch and the run will take at the first cycle's pace, if an epoch takes more than 5
+    minutes (the README's job on a 2-core CPU: about half an hour), and what shrinks it; else None."""
+    epoch_min = cycle_s * cfg.n_cycles / 60
+    if epoch_min <= 5:
+        return None
+    hours = epoch_min * (cfg.epochs - start) / 60
+    return (f"note: at this pace an epoch ({cfg.n_cycles} cycles) takes about {epoch_min:.0f} min and the run's "
+            f"{cfg.epochs - start} epochs about {hours:.1f} h on this {jax.devices()[0].platform}; fewer --n-cycles "
+            "or --num-envs shrink an epoch, --recipe cpu-first-look is a 5-minute first epoch on 2 cores, and a GPU "
+            "runs the job far faster (docs/usage.md)")
 
 
 def _iteration_limits(records: list[dict]) -> None:
@@ -430,6 +456,13 @@ def _warn_overflow(rec: dict, env, main: bool) -> None:
                         f"{env.nconmax}, njmax {env.njmax} per env): raise --nconmax / --njmax", sys.stderr)
 
 
+def _restack(states: list, like):
+    """The program's state of its runs' one-run ``states``, laid out as ``like`` (the program's state) is."""
+    if len(states) == 1:
+        return states[0]
+    return jax.device_put(stack_runs(states), jax.tree.map(lambda x: x.sharding, like))
+
+
 def _epoch_end(on_epoch_end, env, ts, seconds: float, runs: int = 1):
     """(ts, [metrics of each run]) after the epoch-end hook, which takes one run's state: each run of a program in
     turn. Its time and share of the epoch (all runs' hooks) are among the metrics."""
@@ -442,7 +475,7 @@ def _epoch_end(on_epoch_end, env, ts, seconds: float, runs: int = 1):
         ts_i, extra = out if isinstance(out, tuple) else (out, {})  # (ts, metrics to log)
         states.append(ts_i)
         extras.append(extra)
-    ts = states[0] if runs == 1 else jax.device_put(stack_runs(states), jax.tree.map(lambda x: x.sharding, ts))
+    ts = _restack(states, ts)
     hook_s = time.perf_counter() - t1
     return ts, [{**extra, "epoch_end_s": hook_s, "epoch_end_share": hook_s / (seconds + hook_s)} for extra in extras]
 

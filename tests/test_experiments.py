@@ -47,7 +47,7 @@ def test_exp1_quick_writes_csv_png_card(tmp_path):
     s = card["summary"]["exp6"]
     assert s["cum_mean"][1] == pytest.approx(s["mean"][0] + s["mean"][1])  # cumulative is the running sum
     assert s["mean"] == pytest.approx([r["perception/return"] for r in rows])
-    assert os.path.isdir(os.path.join(out, "runs", "exp6-seed0", "checkpoints"))
+    assert os.path.isdir(os.path.join(out, "runs", "exp6", "seed0", "checkpoints"))
     argv = ["--quick", "--only", "exp6", "--out", out]
     with pytest.raises(SystemExit) as e:  # the run is there: nothing is overwritten without --resume
         common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
@@ -75,9 +75,9 @@ def test_jobs_failed_runs_end_in_one_line(tmp_path, capsys):
         common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
                      argv=["--quick", "--only", "exp5", "exp6", "--jobs", "2", "--out", out, "--", "--no-such-flag"])
     last = capsys.readouterr().err.splitlines()[-1]
-    assert e.value.code == 2 and last.startswith("experiments/exp1_rewards.py: error: 2 run(s) failed"), last
+    assert e.value.code == 2 and last.startswith("experiments/exp1_rewards.py: error: 2 variant(s) failed"), last
     for label in ("exp5", "exp6"):
-        log = os.path.join(out, "runs", f"{label}-seed0", "train.log")
+        log = os.path.join(out, "runs", label, "train.log")
         assert log in last and "--no-such-flag" in open(log).read()
     assert not os.path.exists(os.path.join(out, "exp1_rewards.csv"))  # no run succeeded: nothing to write
 
@@ -98,40 +98,43 @@ def _procs_naming(text):
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
 def test_jobs_sigterm_stops_every_child_and_resume_continues_them(tmp_path, monkeypatch):
-    """A SIGTERM to a --jobs parent (as `timeout` sends) stops its running children, starts no more, and still
-    writes the CSV of the epochs they logged. The same command with --resume then continues each stopped run from
-    its checkpoint in a subprocess of its own, its train.log appended, and the CSV and summary hold every epoch of
-    both invocations once."""
+    """A SIGTERM to a --jobs parent (as `timeout` sends) stops its running children (each a program of both seeds
+    of a variant), starts no more, and still writes the CSV of the epochs they logged. The same command with
+    --resume then continues a stopped variant's runs from their checkpoints in a subprocess of its own, its
+    train.log appended, and the CSV and summary hold every epoch of both invocations once."""
     _cached_children(monkeypatch)
     out = str(tmp_path / "exp1")
     script = [sys.executable, os.path.join(ROOT, "experiments", "exp1_rewards.py"), "--quick", "--seeds", "2",
               "--jobs", "2", "--out", out]
-    parent = subprocess.Popen(script + ["--only", "exp5", "exp6", "--", "--epochs", "1000"],
+    parent = subprocess.Popen(script + ["--only", "exp4", "exp5", "exp6", "--", "--epochs", "1000"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         started = _sigterm_after_a_checkpoint(parent, out)
     finally:  # a failure must not leave trainings behind
         for pid in _procs_naming(out):
             os.kill(pid, signal.SIGKILL)
-    before = {d: _epochs_logged(d) for d in started}
-    logs = {d: open(os.path.join(d, "train.log")).read() for d in started}
+    exp5 = started["exp5"]
+    before = {d: _epochs_logged(d) for d in exp5}
+    log_path = os.path.join(out, "runs", "exp5", "train.log")
+    log = open(log_path).read()
     target = max(e[-1] for e in before.values()) + 1
     done = subprocess.run(script + ["--only", "exp5", "--resume", "--", "--epochs", str(target)],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     rows = _rows(os.path.join(out, "exp1_rewards.csv"))
     assert "perception/return" in rows[0] and list(rows[0])[:3] == ["variant", "seed", "epoch"]
-    for seed, d in enumerate(started):
+    for seed, d in enumerate(exp5):
         assert _epochs_logged(d) == list(range(1, target + 1)), (d, before[d])
         assert [int(r["epoch"]) for r in rows if int(r["seed"]) == seed] == list(range(1, target + 1))
-        log = open(os.path.join(d, "train.log")).read()
-        assert log.startswith(logs[d]) and log.count("compiling the training epoch") == 2  # the first part kept
-        assert f"exp5 seed {seed}: started" in done.stderr and f"exp5 seed {seed}: ended after" in done.stderr
-    assert done.stderr.count("exit status 0") == 2
+    resumed = open(log_path).read()
+    assert resumed.startswith(log) and resumed.count("compiling the training epoch") == 2  # the first part kept
+    assert "exp5: started, seeds 0-1 in one program" in done.stderr and "exp5: ended after" in done.stderr
+    assert done.stderr.count("exit status 0") == 1
     with open(os.path.join(out, "card.json")) as f:  # the summary is the mean over the seeds of the CSV
-        mean = json.load(f)["summary"]["exp5"]["mean"]
+        summary = json.load(f)["summary"]["exp5"]
     by_seed = [[float(r["perception/return"]) for r in rows if int(r["seed"]) == seed] for seed in (0, 1)]
-    assert mean == pytest.approx(np.mean(by_seed, axis=0))
+    assert summary["mean"] == pytest.approx(np.mean(by_seed, axis=0))
+    assert summary["ci95"] == pytest.approx(12.706 * np.std(by_seed, axis=0, ddof=1) / np.sqrt(2))
 
 
 def _epochs_logged(logdir):
@@ -143,27 +146,29 @@ def _epochs_logged(logdir):
 
 
 def _sigterm_after_a_checkpoint(parent, out):
-    """SIGTERM once the first two of four runs each hold a checkpoint; checks what the stop left, and returns their
-    logdirs."""
-    started = [os.path.join(out, "runs", f"exp5-seed{seed}") for seed in (0, 1)]
+    """SIGTERM once both seeds of the first two of three variants each hold a checkpoint; checks what the stop
+    left, and returns those variants' logdirs."""
+    started = {label: [os.path.join(out, "runs", label, f"seed{seed}") for seed in (0, 1)] for label in ("exp4",
+                                                                                                        "exp5")}
     deadline = time.monotonic() + 600
-    while not all(checkpoint.latest_epoch(d) for d in started):
+    while not all(checkpoint.latest_epoch(d) for ds in started.values() for d in ds):
         assert parent.poll() is None and time.monotonic() < deadline, parent.stderr.read() if parent.poll() else ""
         time.sleep(0.2)
     parent.send_signal(signal.SIGTERM)
     err = parent.communicate(timeout=120)[1]
     assert parent.returncode == 128 + signal.SIGTERM, err
-    assert err.splitlines()[-1] == ("experiments/exp1_rewards.py: stopped by SIGTERM: 2 run(s) ended or stopped, 2 "
-                                    "never started; the same command with --resume continues them"), err
+    assert err.splitlines()[-1] == ("experiments/exp1_rewards.py: stopped by SIGTERM: 2 variant(s) ended or "
+                                    "stopped, 1 never started; the same command with --resume continues them"), err
     while _procs_naming(out):  # no training is left running on its own
         assert time.monotonic() < deadline, f"children survive: {_procs_naming(out)}"
         time.sleep(0.2)
     rows = _rows(os.path.join(out, "exp1_rewards.csv"))
-    for seed, logdir in enumerate(started):  # each stopped run's epochs, as far as it got, and none of exp6
-        mine = [int(r["epoch"]) for r in rows if r["variant"] == "exp5" and int(r["seed"]) == seed]
-        assert mine == _epochs_logged(logdir) and mine[0] == 1 and mine[-1] < 1000, (seed, mine)
-    assert {r["variant"] for r in rows} == {"exp5"}
-    assert not any(os.path.exists(os.path.join(out, "runs", f"exp6-seed{seed}")) for seed in (0, 1))
+    for label, logdirs in started.items():  # each stopped run's epochs, as far as it got, and none of exp6
+        for seed, logdir in enumerate(logdirs):
+            mine = [int(r["epoch"]) for r in rows if r["variant"] == label and int(r["seed"]) == seed]
+            assert mine == _epochs_logged(logdir) and mine[0] == 1 and mine[-1] < 1000, (label, seed, mine)
+    assert {r["variant"] for r in rows} == {"exp4", "exp5"}
+    assert not os.path.exists(os.path.join(out, "runs", "exp6"))
     return started
 
 
@@ -361,7 +366,7 @@ def test_a_resumed_grids_rows_keep_the_variants_order():
 
 def _logs_only(out, label, seed, returns):
     """A run held only as its metrics.jsonl, as a device call's archive brings it back."""
-    d = os.path.join(out, "runs", f"{label}-seed{seed}")
+    d = os.path.join(out, "runs", label, f"seed{seed}")
     os.makedirs(d)
     with open(os.path.join(d, "metrics.jsonl"), "w") as f:
         f.writelines(json.dumps({"epoch": e, "perception/return": r}) + "\n" for e, r in enumerate(returns, 1))
@@ -395,7 +400,7 @@ def test_a_run_held_only_as_its_logs_is_read_back_or_refused(tmp_path, capsys):
     (nothing to continue it from); without --resume it is a run already there. Nothing trains in any case."""
     out = str(tmp_path / "exp1")
     _logs_only(out, "exp6", 0, [1.0, 3.0, 5.0])
-    before = open(os.path.join(out, "runs", "exp6-seed0", "metrics.jsonl")).read()
+    before = open(os.path.join(out, "runs", "exp6", "seed0", "metrics.jsonl")).read()
     argv = ["--quick", "--only", "exp6", "--out", out]
     rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", [], exp1_rewards.VARIANTS,
                         argv=argv + ["--resume", "--", "--epochs", "3"])
@@ -407,8 +412,23 @@ def test_a_run_held_only_as_its_logs_is_read_back_or_refused(tmp_path, capsys):
             common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", [], exp1_rewards.VARIANTS, argv=argv + extra)
         err = capsys.readouterr().err
         assert e.value.code == 2 and message in err and err.count("\n") == 1, err
-    assert open(os.path.join(out, "runs", "exp6-seed0", "metrics.jsonl")).read() == before
-    assert sorted(os.listdir(os.path.join(out, "runs"))) == ["exp6-seed0"]
+    assert open(os.path.join(out, "runs", "exp6", "seed0", "metrics.jsonl")).read() == before
+    assert sorted(os.listdir(os.path.join(out, "runs"))) == ["exp6"]
+    assert os.listdir(os.path.join(out, "runs", "exp6")) == ["seed0"]
+
+
+def test_ci95_is_students_t_interval_of_the_mean():
+    from scipy import stats
+    rng = np.random.default_rng(3)
+    for n in (2, 3, 5, 8, 31):
+        x = rng.normal(size=(n, 4))
+        lo, hi = stats.t.interval(0.95, n - 1, loc=x.mean(0), scale=stats.sem(x, axis=0))
+        np.testing.assert_allclose(common.ci95(x), (hi - lo) / 2, rtol=2e-3 if n < 31 else 3e-2)  # 31: the df-30 row
+    assert np.isnan(common.ci95(np.ones((1, 3)))).all()  # one seed: no interval
+    s = common.summarise([{"variant": "a", "seed": seed, "epoch": e, common.REWARD: float(seed + e)}
+                          for seed in range(3) for e in range(1, 21)])["a"]
+    assert s["final"] == pytest.approx(np.mean([seed + 19.5 for seed in range(3)]))  # the last 2 of 20 epochs
+    assert s["final_ci95"] == pytest.approx(stats.t.ppf(0.975, 2) * 1.0 / np.sqrt(3), rel=1e-3)
 
 
 def test_bootstrap_ci():

@@ -107,6 +107,9 @@ def test_recipes_set_values_and_explicit_flags_win():
     assert not clone.perception.perceive and clone.train.demo_envs == 16 and not clone.train.bc_q_filter
     tune = job.configs(cli.given(job.parser(), ["--recipe", "finetune"])).train
     assert (tune.bc_weight, tune.bc_q_filter, tune.epochs, tune.dagger) == (1.0, True, 100, True)
+    first = job.configs(cli.given(job.parser(), ["--recipe", "cpu-first-look"]))
+    assert (first.env.preset, first.train.num_envs, first.train.n_cycles, first.perception.perceive) == (
+        "single", 16, 10, True)  # the README's job, shorter
     gpu = job.configs(cli.given(job.parser(), ["--recipe", "declutter-gpu"]))
     assert (gpu.env.preset, gpu.train.num_envs, gpu.train.n_cycles, gpu.perception.perceived_episodes) == (
         "multi", 512, 10, 2)
@@ -125,7 +128,8 @@ def test_a_recipe_is_the_flags_its_help_lists(name):
 def test_an_unknown_recipe_is_one_line(capsys):
     err = _train_error(capsys, ["--recipe", "fetch"])
     assert "argument --recipe: invalid choice: 'fetch'" in err
-    with pytest.raises(ValueError, match=r"^--recipe must be one of push, clone, finetune, declutter-gpu, got 'x'$"):
+    with pytest.raises(ValueError, match=r"^--recipe must be one of push, clone, finetune, cpu-first-look, "
+                                         r"declutter-gpu, got 'x'$"):
         job.configs({"recipe": "x"})
 
 
@@ -155,3 +159,21 @@ def test_a_recipe_run_resumes_and_fine_tunes_without_its_recipe(tmp_path, monkey
     assert run_cfg.init_from == clone_dir
     err = _train_error(capsys, ["--logdir", clone_dir, "--resume", "--recipe", "push"])
     assert "differs from the checkpointed run's" in err and not calls
+
+
+# ------------------------------------------------------------------ the fast path by default
+def test_auto_picks_what_runs_here(monkeypatch):
+    """--impl auto and --renderer auto (the defaults) are jax and egl on this CPU; several runs in one program step
+    under JAX wherever they are (Warp's buffers hold one run's envs), and an explicit --impl warp is not changed."""
+    from mjx_declutter import config, env as env_lib, render
+    new = job.configs(cli.given(job.parser(), []))
+    assert (new.env.impl, new.perception.renderer) == ("auto", "auto")
+    assert env_lib.resolve_impl(new.env.impl) == "jax" and render.resolve_renderer("auto", "jax") == "egl"
+    assert job.build(cli.given(job.parser(), ["--seeds", "3"])).env.impl == "jax"
+    assert render.resolve_renderer("egl", "warp") == "egl" and render.resolve_renderer("mjx", "jax") == "mjx"
+    monkeypatch.setattr(config, "warp_installed", lambda: True)
+    assert job.build(cli.given(job.parser(), ["--seeds", "3", "--impl", "warp"])).env.impl == "warp"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # a GPU with Warp: the batched ray tracer
+    assert render.resolve_renderer("auto", "warp") == "mjx" and render.resolve_renderer("auto", "jax") == "egl"
+    with pytest.raises(ValueError, match=r"^renderer must be one of \('auto', 'egl', 'mjx'\), got 'gl'$"):
+        render.resolve_renderer("gl", "jax")

@@ -160,3 +160,18 @@ def test_contour_counts_agree(env, states):
         counts[name] = (m.counts, m.visible)
     np.testing.assert_array_equal(counts["mjx"][0], counts["egl"][0])
     np.testing.assert_array_equal(counts["mjx"][1], counts["egl"][1])
+
+
+@needs_warp
+def test_a_randomised_look_renders_alike_in_both():
+    """--randomize full (lights, materials, camera jitter) through both renderers: the same agreement as the asset
+    files' look, and unlike it."""
+    import dataclasses
+    env = DeclutterEnv(dataclasses.replace(config.preset("single", impl="warp"), randomize="full"), num_envs=2)
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 2))
+    egl, mjx_r, out_e, out_m = _both(env, states)
+    _assert_agree(egl, mjx_r, out_e, out_m)
+    plain = DeclutterEnv(config.preset("single", impl="warp"), num_envs=2)
+    rgb_plain, _ = MjxBatchRenderer(plain, RenderConfig(H, W)).render(jax.jit(jax.vmap(plain.reset))(
+        jax.random.split(jax.random.PRNGKey(3), 2)))
+    assert (np.abs(out_m[0].astype(int) - rgb_plain).mean(axis=(1, 2, 3)) > 2).all()
