@@ -356,9 +356,11 @@ def _epochs(epoch_fn, ts, env, task: str, cfg: TrainConfig, run_cfg, on_epoch_en
     # each run's newest checkpoint, all finite: the restored one (of --init-from's run for a fine-tuning stage)
     good = [f"epoch {start} in {run_cfg.init_from or out.logdir}/checkpoints" if start else None for out in outs]
     started = time.perf_counter()
-    # progress in training env steps of every run, a cycle at a time (an epoch on a CPU takes minutes)
+    # progress in env steps of every run (training cycles, then the test rollouts), a cycle at a time: an epoch
+    # on a CPU takes minutes
     per_cycle = runs * cfg.num_envs * env.episode_length
-    with tqdm.tqdm(total=(cfg.epochs - start) * cfg.n_cycles * per_cycle, desc=f"train {task}", unit=" env steps",
+    with tqdm.tqdm(total=(cfg.epochs - start) * (cfg.n_cycles + cfg.n_test) * per_cycle, desc=f"train {task}",
+                   unit=" env steps",
                    unit_scale=True, disable=not (run_cfg.progress and main), file=sys.stderr,
                    postfix=f"epoch {start + 1} of {cfg.epochs}") as bar:
         def ran(cycles: int) -> None:
@@ -415,7 +417,7 @@ def _epochs(epoch_fn, ts, env, task: str, cfg: TrainConfig, run_cfg, on_epoch_en
 def _pace(cycle_s: float, cfg: TrainConfig, start: int) -> str | None:
     """A note of how long an epoch and the run will take at the first cycle's pace, if an epoch takes more than 5
     minutes (the README's job on a 2-core CPU: about half an hour), and what shrinks it; else None."""
-    epoch_min = cycle_s * cfg.n_cycles / 60
+    epoch_min = cycle_s * (cfg.n_cycles + cfg.n_test) / 60
     if epoch_min <= 5:
         return None
     hours = epoch_min * (cfg.epochs - start) / 60

@@ -177,3 +177,14 @@ def test_auto_picks_what_runs_here(monkeypatch):
     assert render.resolve_renderer("auto", "warp") == "mjx" and render.resolve_renderer("auto", "jax") == "egl"
     with pytest.raises(ValueError, match=r"^renderer must be one of \('auto', 'egl', 'mjx'\), got 'gl'$"):
         render.resolve_renderer("gl", "jax")
+
+
+def test_the_pace_note_says_how_long_an_epoch_and_the_run_take():
+    """After an epoch's first cycle: nothing when an epoch takes 5 minutes or less, else its length, the run's,
+    and what shrinks it (the README's job on a 2-core CPU: about 35 s a cycle of 64 envs)."""
+    cfg = job.configs(cli.given(job.parser(), [])).train  # 50 cycles + 1 test rollout an epoch, 50 epochs
+    assert runner._pace(5 * 60 / 51, cfg, start=0) is None
+    note = runner._pace(35.0, cfg, start=10)
+    assert note.startswith("note: at this pace an epoch (50 cycles) takes about 30 min and the run's 40 epochs "
+                           "about 19.8 h on this cpu;"), note
+    assert "--recipe cpu-first-look" in note and "\n" not in note
