@@ -13,6 +13,9 @@ and one panel (camera | HED map | HED contours | segmentation) of the most occlu
 
     python bench/contours_vs_visible.py --out docs/results/contours_vs_visible
     python bench/contours_vs_visible.py --levels 3 6 --scenes 2 --out /tmp/cv     # a smoke run
+    python bench/contours_vs_visible.py --randomize none light full --out /tmp/dr  # each appearance level
+                                      # (appearance.py) on the same scenes: Spearman per level, and how far the
+                                      # look moves each scene's HED count
 """
 from __future__ import annotations
 
