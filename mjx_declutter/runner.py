@@ -423,8 +423,8 @@ def _pace(cycle_s: float, cfg: TrainConfig, start: int) -> str | None:
     hours = epoch_min * (cfg.epochs - start) / 60
     return (f"note: at this pace an epoch ({cfg.n_cycles} cycles) takes about {epoch_min:.0f} min and the run's "
             f"{cfg.epochs - start} epochs about {hours:.1f} h on this {jax.devices()[0].platform}; fewer --n-cycles "
-            "or --num-envs shrink an epoch, --recipe cpu-first-look logs a first epoch within minutes on 2 cores, and a GPU "
-            "runs the job far faster (docs/usage.md)")
+            "or --num-envs shrink an epoch, --recipe cpu-first-look logs a first epoch within minutes on 2 cores, "
+            "and a GPU runs the job far faster (docs/usage.md)")
 
 
 def _iteration_limits(records: list[dict]) -> None:
