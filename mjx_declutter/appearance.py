@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_declutter.camera import CAMERA
+from mjx_declutter.camera import CAMERA, fixed_on_world
 from mjx_declutter.config import RANDOMIZE as LEVELS
 
 SALT = 0x100C  # the look's stream: jax.random.fold_in(reset key, SALT)
@@ -51,10 +51,8 @@ class Look:
         if level not in LEVELS[1:]:
             raise ValueError(f"randomize must be one of {LEVELS}, got {level!r} (none builds no Look)")
         m = mj_model
-        fixed = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
         self.camera = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA)
-        if not ((m.light_bodyid == 0).all() and (m.light_mode == fixed).all() and m.cam_bodyid[self.camera] == 0
-                and m.cam_mode[self.camera] == fixed):
+        if not fixed_on_world(m, self.camera, lights=True):
             raise ValueError("randomize needs the camera and lights fixed on the world body")
         self.level = level
         self.mats = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, n) for n in MATERIALS], np.int32)

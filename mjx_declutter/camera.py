@@ -15,6 +15,14 @@ REF_AREA = 240 * 320  # the image area that pixel thresholds (visible objects, c
 MIN_PIXELS = 10.0  # pixels an object must show at REF_AREA to count as visible (scaled with the image area)
 
 
+def fixed_on_world(model: mujoco.MjModel, camera: int, lights: bool = False) -> bool:
+    """Camera ``camera`` (and, with ``lights``, every light) is fixed to the world body: its pose is a constant of
+    the model, so host code may compute it once (ray origins, the ray tracer's poses, a randomised look)."""
+    fixed = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
+    ok = model.cam_bodyid[camera] == 0 and model.cam_mode[camera] == fixed
+    return bool(ok and (not lights or ((model.light_bodyid == 0).all() and (model.light_mode == fixed).all())))
+
+
 def pinhole(model: mujoco.MjModel, camera: int, height: int):
     """World position (3,), rotation (3, 3; columns: camera x right, y up, z back) and focal length in pixels of
     an image `height` rows tall, for `camera` at the model's reference pose."""

@@ -22,7 +22,7 @@ from mujoco import mjx
 import jax
 import jax.numpy as jnp
 
-from mjx_declutter.camera import CAMERA, MIN_PIXELS, REF_AREA, ROBOT_GROUP, pinhole
+from mjx_declutter.camera import CAMERA, MIN_PIXELS, REF_AREA, ROBOT_GROUP, fixed_on_world, pinhole
 
 
 def camera_rays(mj_model: mujoco.MjModel, rows: int, cols: int, camera: str = CAMERA):
@@ -30,7 +30,7 @@ def camera_rays(mj_model: mujoco.MjModel, rows: int, cols: int, camera: str = CA
     cam = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
     if cam < 0:
         raise ValueError(f"scene has no camera named {camera!r}")
-    if mj_model.cam_bodyid[cam] != 0 or mj_model.cam_mode[cam] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
+    if not fixed_on_world(mj_model, cam):
         raise ValueError(f"camera {camera!r} must be fixed to the world body for constant rays")
     pos, rot, f = pinhole(mj_model, cam, rows)
     v, u = np.meshgrid(np.arange(rows) + 0.5, np.arange(cols) + 0.5, indexing="ij")

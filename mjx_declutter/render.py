@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 
 from mjx_declutter import config, scene
-from mjx_declutter.camera import CAMERA, MIN_PIXELS, REF_AREA, ROBOT_GROUP, pinhole
+from mjx_declutter.camera import CAMERA, MIN_PIXELS, REF_AREA, ROBOT_GROUP, fixed_on_world, pinhole
 
 
 
@@ -285,10 +285,7 @@ class MjxBatchRenderer(BatchRenderer):
         self._setup(env, cfg)
         self._renderer = None
         m = self.model
-        fixed = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
-        cam_static = m.cam_bodyid[self.camera] == 0 and m.cam_mode[self.camera] == fixed
-        light_static = (m.light_bodyid == 0).all() and (m.light_mode == fixed).all()
-        if not (cam_static and light_static):
+        if not fixed_on_world(m, self.camera, lights=True):
             raise ValueError("renderer 'mjx' needs a fixed camera and lights on the world body")
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
