@@ -285,6 +285,7 @@ def _compile(trainer, ts, env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, signals
     _say(f"compiling the training epoch ({env_cfg.task}, num_envs {cfg.num_envs}, "
          f"{jax.device_count()} {jax.devices()[0].platform} device(s))")
     t0 = time.perf_counter()
+    jax.block_until_ready(ts)  # nothing of this process runs on the device while another thread compiles
     lowered = _waiting(lambda: trainer.chunk.lower(ts, 0, k), signals, "while compiling")  # tracing: seconds
     chunk = _waiting(lowered.compile, signals, "while compiling")
     outs = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), lowered.out_info[1],
