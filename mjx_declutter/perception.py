@@ -25,17 +25,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_declutter import contours, ddpg_her, hed_flax, replay, rollout
+from mjx_declutter import contours, ddpg_her, depth_count, hed_flax, replay, rollout
 from mjx_declutter.config import check_finite, option
-from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer
+from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer, resolve_renderer
 
 Measure = Literal["episode", "step"]
 HedDtype = Literal["bfloat16", "float32"]
 ContourMode = Literal["external", "list", "ccomp", "tree"]  # contours.MODES
 Renderer = Literal["auto", "egl", "mjx"]  # render.RENDERERS
-CountSource = Literal["contours", "visible"]
+CountSource = Literal["contours", "visible", "depth_regions", "depth_edges"]
 CountEvery = Literal["epoch", "episode"]
-COUNT_SOURCES = ("contours", "visible")
+DEPTH_SOURCES = {"depth_regions": "regions", "depth_edges": "edges"}  # count_source -> depth_count source
+COUNT_SOURCES = ("contours", "visible", *DEPTH_SOURCES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,8 +55,9 @@ class PerceptionConfig:
     measure: Measure = option("episode", "episode: render after reset and after the last step; step: after every step")
     perceived_episodes: int = option(1, "measured episodes per env slot per epoch, inserted into the HER buffer")
     perceive_explore: bool = option(True, "measured episodes use the training exploration (else the mean policy)")
-    count_source: CountSource = option("contours", "count set_contours writes: HED "
-                                       "contours, or visible (ground-truth oracle)")
+    count_source: CountSource = option("contours", "count set_contours writes: HED contours; visible (the "
+                                       "ground-truth oracle); depth_regions or depth_edges (the depth render's "
+                                       "counts, depth_count.py; --renderer egl, count_every epoch)")
     demo_episodes: int = option(0, "measured episodes per env slot per epoch of "
                                 "the scripted sweep, stored as demonstrations")
     count_every: CountEvery = option("epoch", "epoch: the thesis's loop measures perceived_episodes extra episodes "
@@ -88,8 +90,10 @@ class PerceptionConfig:
             raise ValueError(f"count_source must be one of {COUNT_SOURCES}, got {self.count_source!r}")
         if self.count_every not in ("epoch", "episode"):
             raise ValueError(f"count_every must be 'epoch' or 'episode', got {self.count_every!r}")
-        if self.count_every == "episode" and (self.measure == "step" or self.demo_episodes):
-            flag = "measure step" if self.measure == "step" else f"demo_episodes {self.demo_episodes}"
+        if self.count_every == "episode" and (self.measure == "step" or self.demo_episodes
+                                              or self.count_source in DEPTH_SOURCES):
+            flag = ("measure step" if self.measure == "step" else f"demo_episodes {self.demo_episodes}"
+                    if self.demo_episodes else f"count_source {self.count_source}")
             raise ValueError(f"{flag} is the epoch-end loop's: it needs count_every epoch")
         return self
 
@@ -99,11 +103,15 @@ class PerceptionConfig:
 
 
 def check_count_source(env_cfg, cfg: PerceptionConfig) -> bool:
-    """Whether the env writes its own count (EnvConfig.ray_count); ValueError if the loop would write one too."""
+    """Whether the env writes its own count (EnvConfig.ray_count); ValueError if the loop would write one too, or
+    if a depth count would meet a renderer that draws no depth (the Warp ray tracer's depth is not read yet)."""
     env_counts = getattr(env_cfg, "ray_count", 0) > 0
     if env_counts and cfg.count_source != "contours":
         raise ValueError(f"count_source {cfg.count_source} and ray_count {env_cfg.ray_count} both set the "
                          "rewarded count; pick one")
+    if cfg.count_source in DEPTH_SOURCES and resolve_renderer(cfg.renderer, getattr(env_cfg, "impl", "jax")) != "egl":
+        raise ValueError(f"count_source {cfg.count_source} reads the depth render of the egl renderer; "
+                         "pass renderer egl")
     return env_counts
 
 
@@ -112,9 +120,12 @@ class Measurement(NamedTuple):
     visible: np.ndarray  # (N,) ground-truth visible objects (segmentation render)
     rgb: Optional[np.ndarray] = None   # (N, H, W, 3) uint8, when asked for
     prob: Optional[np.ndarray] = None  # (N, H, W) float32 HED maps, when asked for
+    depth_count: Optional[np.ndarray] = None  # (N,) int32 count of a depth count_source, when it is one
 
     def source(self, count_source: CountSource) -> np.ndarray:
         """The count that PerceptionConfig.count_source writes into the env state."""
+        if count_source in DEPTH_SOURCES:
+            return self.depth_count
         return self.visible if count_source == "visible" else self.counts
 
 
@@ -133,6 +144,7 @@ class Perception:
         self.contour_cfg = cfg.contour_config()
         # Counted inside the table top only: the table's outline would otherwise enclose every object.
         self.roi = self.renderer.table_roi()
+        self._plane = None  # the empty table's depth (depth_count.table_depth), made when a depth count is asked
         self.seconds = collections.Counter()
 
     def close(self):
@@ -152,18 +164,26 @@ class Perception:
             out.append(np.asarray(self.hed(part))[:chunk - pad])
         return np.concatenate(out)
 
-    def measure(self, states, keep_images: bool = False) -> Measurement:
-        """Counts and ground-truth visibility for a batch of env states (leading axis N)."""
+    def measure(self, states, keep_images: bool = False, count_source: CountSource = "contours") -> Measurement:
+        """Counts and ground-truth visibility for a batch of env states (leading axis N); a depth ``count_source``
+        also renders depth and counts it (Measurement.depth_count)."""
+        depth_source = DEPTH_SOURCES.get(count_source)
         t0 = time.perf_counter()
-        rgb, seg = self.renderer.render(states)
+        rgb, seg, depth = (self.renderer.render_rgbd(states) if depth_source else
+                           (*self.renderer.render(states), None))
         t1 = time.perf_counter()
         prob = self.edges(rgb)
         t2 = time.perf_counter()
         counts = contours.count_contours(prob, self.contour_cfg, self.roi)
+        camera = None
+        if depth_source:
+            if self._plane is None:  # the static camera's calibration
+                self._plane = depth_count.table_depth(self.renderer.model, self.renderer.camera, *depth.shape[1:])
+            camera = depth_count.count(depth_source, depth, self._plane, self.roi)
         t3 = time.perf_counter()
         self.seconds.update(render=t1 - t0, hed=t2 - t1, count=t3 - t2)
         visible = self.renderer.visible_objects(seg)
-        return Measurement(counts, visible, rgb if keep_images else None, prob if keep_images else None)
+        return Measurement(counts, visible, rgb if keep_images else None, prob if keep_images else None, camera)
 
 
 # ------------------------------------------------------------------------- inside the compiled epoch
@@ -301,8 +321,8 @@ class PerceptionLoop:
         step = self._demo_step if demo else self._step
         k_reset, k_noise, k_steps, k_her = jax.random.split(key, 4)
         states = self._reset(jax.random.split(k_reset, self.n))
-        start = self.perception.measure(states)
         src = self.cfg.count_source  # what set_contours writes; the logged contour stats stay the HED counts
+        start = self.perception.measure(states, count_source=src)
         if not self.env_counts:
             states = self._set(states, jnp.asarray(start.source(src)))
         noise = self._noise(k_noise, self.n)
@@ -319,7 +339,7 @@ class PerceptionLoop:
         steps = []
         for k in keys[scanned:]:
             states, u, label = step(ts, states, noise, k, jnp.asarray(explore))
-            end = self.perception.measure(states)
+            end = self.perception.measure(states, count_source=src)
             if not self.env_counts:
                 states = self._set(states, jnp.asarray(end.source(src)))
             steps.append((states.obs, u, self._info(states, demo, label)))
@@ -340,6 +360,9 @@ class PerceptionLoop:
                      contours_max=float(end.counts[ok].max()), contour_gain=mean(end.counts - start.counts),
                      visible_start=mean(start.visible), visible_end=mean(end.visible),
                      revealed=mean(end.visible - start.visible))
+        if src in DEPTH_SOURCES:  # the rewarded count, beside the HED and ground-truth ones
+            stats.update({f"{src}_start": mean(start.depth_count), f"{src}_end": mean(end.depth_count),
+                          f"{src}_gain": mean(end.depth_count - start.depth_count)})
         return ts, stats
 
     def _info(self, states, demo, label):

@@ -116,10 +116,19 @@ class BatchRenderer:
         each pixel, or -1 for table, floor and background (None when segmentation=False). An unbatched state
         renders as a batch of one.
         """
+        return self._render_host(self._host(states), segmentation)[:2]
+
+    def render_rgbd(self, states):
+        """(rgb, seg, depth) of a batch of env states: ``render``'s two and the depth image, float32 (N, H, W), in
+        metres along the camera's optical axis (MuJoCo's depth render, linearised), from the same pose."""
+        return self._render_host(self._host(states), True, depth=True)
+
+    @staticmethod
+    def _host(states):
         host = jax.device_get(written(states))  # only what write_mujoco reads comes to the host
         if np.ndim(host.data.time) == 0:
             host = jax.tree.map(lambda x: np.asarray(x)[None], host)
-        return self._render_host(host, segmentation)
+        return host
 
     def render_traced(self, states):
         """``render`` inside a compiled program: (rgb, seg) as arrays, the batch (leading axes) rendered on the
@@ -133,7 +142,7 @@ class BatchRenderer:
             n = int(np.prod(shape))  # not -1: a leaf may be empty (act, for no actuators with state)
             flat = jax.tree.map(lambda x: np.reshape(np.asarray(x), (n, *np.shape(x)[len(shape):])), part)
             pool, own = self._render_worker()
-            rgb, seg = pool.submit(self._render_host, flat, True, *own).result()
+            rgb, seg, _ = pool.submit(self._render_host, flat, True, *own).result()
             return rgb.reshape(*shape, h, w, 3), seg.reshape(*shape, h, w)
 
         return jax.pure_callback(host, shapes, written(states), vmap_method="expand_dims")
@@ -148,14 +157,16 @@ class BatchRenderer:
             self._worker = pool, (pool.submit(make).result(), model, mujoco.MjData(model))
         return self._worker
 
-    def _render_host(self, host, segmentation: bool, r=None, model=None, data=None):
-        """Render a batch of ``Written`` states (NumPy, leading axis N) env by env, with renderer ``r`` on
-        ``model`` and ``data`` (default: this one's own, on the thread that made it)."""
+    def _render_host(self, host, segmentation: bool, r=None, model=None, data=None, depth: bool = False):
+        """(rgb, seg, depth) of a batch of ``Written`` states (NumPy, leading axis N), rendered env by env with
+        renderer ``r`` on ``model`` and ``data`` (default: this one's own, on the thread that made it); seg and
+        depth are None unless asked for."""
         r, model, data = (self._renderer, self.model, self.data) if r is None else (r, model, data)
         n = int(np.shape(host.data.time)[0])
         h, w = self.cfg.height, self.cfg.width
         rgb = np.empty((n, h, w, 3), np.uint8)
         seg = np.empty((n, h, w), np.int32) if segmentation else None
+        dep = np.empty((n, h, w), np.float32) if depth else None
         for i in range(n):
             state_i = jax.tree.map(lambda x: x[i], host)
             self.env.write_mujoco(state_i, model, data)
@@ -169,7 +180,12 @@ class BatchRenderer:
                 r.disable_segmentation_rendering()
                 geom = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
                 seg[i] = self.geom_to_object[geom]
-        return rgb, seg
+            if depth:
+                r.enable_depth_rendering()
+                r.update_scene(data, camera=self.camera, scene_option=self.option)
+                dep[i] = r.render()
+                r.disable_depth_rendering()
+        return rgb, seg, dep
 
     def table_roi(self) -> np.ndarray:
         """bool (H, W): the table top's image, shrunk by `roi_margin`, where contours are counted.
@@ -339,6 +355,9 @@ class MjxBatchRenderer(BatchRenderer):
         fn = jax.jit(jax.vmap(one) if n else one)
         self._compiled[n] = (rc, fn)
         return fn
+
+    def render_rgbd(self, states):
+        raise ValueError("the mjx renderer's depth is not read yet: use renderer egl for a depth count")
 
     def render(self, states, segmentation: bool = True):
         """As BatchRenderer.render, from states on the device (env impl 'warp')."""

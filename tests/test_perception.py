@@ -48,8 +48,8 @@ class Recording(Perception):
         super().__init__(*args, **kw)
         self.log = []
 
-    def measure(self, states, keep_images=False):
-        m = super().measure(states, keep_images)
+    def measure(self, states, keep_images=False, count_source="contours"):
+        m = super().measure(states, keep_images, count_source)
         self.log.append(m)
         return m
 
@@ -198,10 +198,11 @@ def test_her_relabelling_leaves_the_contour_terms(env, trainer_state, perception
 
 def test_count_source_visible_writes_the_ground_truth(env, trainer_state, perception):
     """--count-source visible (the oracle ablation, docs/perception.md): set_contours gets the segmentation's
-    visible objects instead of the HED count; the logged contour stats stay the HED counts."""
+    visible objects instead of the HED count; the logged contour stats stay the HED counts. depth_regions writes
+    the depth render's region count (depth_count.py), and logs it beside them."""
     trainer, ts0 = trainer_state
     written = {}
-    for source in ("contours", "visible"):
+    for source in ("contours", "visible", "depth_regions"):
         loop = PerceptionLoop(env, TCFG, PerceptionConfig(render_height=H, render_width=W, measure="step",
                                                           count_source=source), perception=perception)
         ts = jax.tree.map(jnp.copy, ts0)
@@ -212,7 +213,11 @@ def test_count_source_visible_writes_the_ground_truth(env, trainer_state, percep
         counts = np.stack([m.counts for m in log], 1).astype(np.float32)
         visible = np.stack([m.visible for m in log], 1).astype(np.float32)
         stored = np.concatenate([info["contours_start"][:, :1], info["contours"]], 1)
-        np.testing.assert_array_equal(stored, visible if source == "visible" else counts)
+        want = {"contours": counts, "visible": visible}.get(source)
+        if source == "depth_regions":
+            want = np.stack([m.depth_count for m in log], 1).astype(np.float32)
+            assert stats["depth_regions_gain"] == pytest.approx((want[:, -1] - want[:, 0]).mean())
+        np.testing.assert_array_equal(stored, want)
         np.testing.assert_array_equal(info["contours_prev"], stored[:, :-1])
         assert stats["contours"] == pytest.approx(log[-1].counts.mean())  # the HED count, logged as before
         assert (counts != visible).any(), "the fixture must tell the two sources apart"

@@ -1,0 +1,98 @@
+"""Depth counts (depth_count.py): MuJoCo's depth render against the pinhole's table plane, hand-built depth images
+with known answers, and rendered scenes against the segmentation's visible objects."""
+import jax
+import numpy as np
+import pytest
+
+from mjx_declutter import config, depth_count
+from mjx_declutter.env import DeclutterEnv
+from mjx_declutter.render import BatchRenderer, RenderConfig
+
+H, W = 240, 320
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    env = DeclutterEnv(config.preset("multi"), num_envs=6)
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 6))
+    with BatchRenderer(env, RenderConfig(H, W)) as r:
+        rgb, seg, depth = r.render_rgbd(states)
+        plain_rgb, plain_seg = r.render(states)
+        plane = depth_count.table_depth(r.model, r.camera, H, W)
+        yield dict(rgb=rgb, seg=seg, depth=depth, plain_rgb=plain_rgb, plain_seg=plain_seg, plane=plane,
+                   roi=r.table_roi(), visible=r.visible_objects(seg))
+
+
+def test_depth_render_meets_the_table_plane(rendered):
+    """Where the table top shows (segmentation: no object), MuJoCo's depth is the pinhole's plane depth: both
+    measure metres along the optical axis from the same camera."""
+    table = rendered["roi"] & (rendered["seg"] == -1)
+    assert table.sum() > 0.3 * rendered["roi"].sum() * len(table)
+    err = np.abs(rendered["depth"] - rendered["plane"])[table]
+    assert err.max() < 1e-4, err.max()
+    # objects stand on it: none of their pixels lies behind the plane, and all but the feet of their faces lie
+    # nearer than the rise that depth_count takes for an object's
+    rise = (rendered["plane"] - rendered["depth"])[rendered["roi"] & (rendered["seg"] >= 0)]
+    assert rise.min() > -1e-4 and (rise > depth_count.DepthConfig().rise).mean() > 0.95, np.percentile(rise, 5)
+
+
+def test_rgbd_renders_what_render_does(rendered):
+    np.testing.assert_array_equal(rendered["rgb"], rendered["plain_rgb"])
+    np.testing.assert_array_equal(rendered["seg"], rendered["plain_seg"])
+
+
+def _table(h=60, w=80):
+    plane = np.full((h, w), 1.0, np.float32)
+    return plane, plane.copy(), np.ones((h, w), bool)
+
+
+def test_hand_built_depth_images():
+    """Boxes 5 cm nearer than the table: apart, on top of each other, touching at one depth, and too small."""
+    plane, apart, roi = _table()
+    apart[10:25, 10:25] = apart[10:25, 40:60] = 0.95
+    stacked = plane.copy()
+    stacked[10:40, 10:50] = 0.95
+    stacked[18:30, 20:35] = 0.90  # a box on the box: a 5 cm step inside its outline
+    touching = plane.copy()
+    touching[10:30, 10:30] = touching[10:30, 30:50] = 0.95
+    speck = plane.copy()
+    speck[5:7, 5:7] = 0.9  # 4 px: over min_area's 1.25 px at 60x80 (20 at 240x320), under 5 px
+    images = np.stack([apart, stacked, touching, plane])
+    np.testing.assert_array_equal(depth_count.count_regions(images, plane, roi), [2, 2, 1, 0])
+    # external contours of the edge map: one per object group, as HED's external count (a stack is one outline)
+    np.testing.assert_array_equal(depth_count.count_edges(images, plane, roi), [2, 1, 1, 0])
+    big = depth_count.DepthConfig(min_area=5 * 240 * 320 / (60 * 80))  # 5 px at 60x80
+    assert depth_count.count_regions(speck, plane, roi, big) == 0
+    assert depth_count.count_regions(speck, plane, roi) == 1
+    # outside the region of interest nothing counts
+    assert depth_count.count_regions(apart, plane, np.zeros_like(roi)) == 0
+    labels = depth_count.region_labels(apart, plane, roi)[0]
+    assert sorted(np.unique(labels)) == [0, 1, 2] and (labels[10:25, 10:25] > 0).all()
+
+
+def test_regions_follow_the_visible_objects(rendered):
+    """On rendered multi scenes at 240x320 the region count is near the segmentation's visible objects (objects
+    that touch at one depth merge, so it may fall short; 16 scenes of another key: mean |error| 0.19)."""
+    regions = depth_count.count_regions(rendered["depth"], rendered["plane"], rendered["roi"])
+    err = regions - rendered["visible"]
+    assert np.abs(err).mean() <= 0.5 and np.abs(err).max() <= 2, (regions, rendered["visible"])
+
+
+@pytest.mark.parametrize("field,value", [("rise", -0.01), ("jump", float("nan")), ("min_area", -1.0)])
+def test_bad_config_is_one_line(field, value):
+    plane, depth, roi = _table()
+    with pytest.raises(ValueError, match=f"depth {field} must be finite and >= 0"):
+        depth_count.count_regions(depth, plane, roi, depth_count.DepthConfig(**{field: value}))
+    with pytest.raises(ValueError, match="depth count source must be one of"):
+        depth_count.count("blobs", depth, plane, roi)
+
+
+def test_depth_sources_need_the_loop_and_egl():
+    """A depth count_source runs in the epoch-end loop with the EGL renderer; elsewhere one line says so."""
+    from mjx_declutter.perception import PerceptionConfig, check_count_source
+    with pytest.raises(ValueError, match="count_source depth_regions is the epoch-end loop's"):
+        PerceptionConfig(count_source="depth_regions", count_every="episode").validate()
+    env_cfg = config.preset("multi")
+    assert check_count_source(env_cfg, PerceptionConfig(count_source="depth_edges", renderer="egl")) is False
+    with pytest.raises(ValueError, match="reads the depth render of the egl renderer"):
+        check_count_source(env_cfg, PerceptionConfig(count_source="depth_edges", renderer="mjx"))
