@@ -199,10 +199,12 @@ def main(argv=None):
     out = Path(a.out)
     try:
         cli.check_writable(str(out.with_suffix(".csv")), "--out")
+        for size in (a.size, *hed_sizes):
+            RenderConfig(*size).validate()
+        learned = counter.load(a.counter) if a.counter else None
         length = pick(a.episode_length, 4, None)
         policies, env = _policies(a, {"episode_length": length} if length else {})
         params = hed_flax.load_params()
-        learned = counter.load(a.counter) if a.counter else None
     except (ValueError, hed_flax.WeightsError) as e:
         cli.fail(PROG, e)
     sources = Sources(env, a.size, hed_sizes, params, learned)

@@ -70,6 +70,9 @@ def main(argv=None):
     out = Path(a.out)
     try:
         cli.check_writable(str(out), "--out")
+        RenderConfig(*a.size).validate()
+        if min(size) < 8:  # the network's four stride-2 convolutions
+            raise ValueError(f"--input-size must be at least 8x8, got {size[0]}x{size[1]}")
     except ValueError as e:
         cli.fail(PROG, e)
     length = pick(a.episode_length, 4, None)

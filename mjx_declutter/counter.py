@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from typing import Sequence
 
 import cv2
@@ -113,7 +114,7 @@ def load(path: str):
         with np.load(path, allow_pickle=False) as z:
             card = json.loads(str(z["meta/card"]))
             flat = {tuple(k.split("/")): z[k] for k in z.files if not k.startswith("meta/")}
-    except (OSError, ValueError, KeyError, EOFError) as e:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise ValueError(f"counter {path} could not be read ({type(e).__name__}: {e})") from None
     if card.get("format") != FORMAT:
         raise ValueError(f"counter {path} has format {card.get('format')}, this version reads {FORMAT}")
