@@ -18,7 +18,7 @@ LAYERS = (
     ("env", ("raycount", "env")),
     ("rollout", ("rollout",)),
     ("learner", ("replay", "ddpg_her")),
-    ("perception", ("contours", "hed_flax", "render", "perception")),
+    ("perception", ("contours", "depth_count", "counter", "hed_flax", "render", "perception")),
     ("gym", ("gym",)),
     ("runs", ("job", "checkpoint", "runner")),
     ("commands", ("train", "play", "__main__")),
