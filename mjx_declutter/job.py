@@ -223,8 +223,13 @@ def build(flags: dict) -> Job:
         train_cfg = TrainConfig(**cli.split(flags, TrainConfig)).validate()
         perception_cfg = PerceptionConfig(**cli.split(flags, PerceptionConfig)).validate()
         run_cfg = RunConfig(**cli.split(flags, RunConfig)).validate()
-    if run_cfg.seeds > 1 and env_cfg.impl == "auto":  # what runs: several runs in one program step under JAX
-        env_cfg = dataclasses.replace(env_cfg, impl="jax")
+    # "auto" resolved to what runs here, so that the saved configs say it and a resume elsewhere keeps it; several
+    # runs in one program step under JAX (Warp's buffers hold one run's envs)
+    with named_flags():
+        impl = "jax" if run_cfg.seeds > 1 and env_cfg.impl == "auto" else env_lib.resolve_impl(env_cfg.impl)
+        env_cfg = dataclasses.replace(env_cfg, impl=impl)
+        perception_cfg = dataclasses.replace(perception_cfg,
+                                             renderer=render.resolve_renderer(perception_cfg.renderer, impl))
     template = run_cfg.logdir
     if run_cfg.seeds > 1 and template == RunConfig.logdir:  # the default names the seeds it holds
         template = f"runs/{{task}}-seeds{{seed}}-{train_cfg.seed + run_cfg.seeds - 1}"

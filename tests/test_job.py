@@ -163,12 +163,13 @@ def test_a_recipe_run_resumes_and_fine_tunes_without_its_recipe(tmp_path, monkey
 
 # ------------------------------------------------------------------ the fast path by default
 def test_auto_picks_what_runs_here(monkeypatch):
-    """--impl auto and --renderer auto (the defaults) are jax and egl on this CPU; several runs in one program step
-    under JAX wherever they are (Warp's buffers hold one run's envs), and an explicit --impl warp is not changed."""
+    """--impl auto and --renderer auto (the defaults) resolve to jax and egl on this CPU when the job is built, so
+    that the saved configs name what ran; several runs in one program step under JAX wherever they are (Warp's
+    buffers hold one run's envs), and an explicit --impl warp is not changed."""
     from mjx_declutter import config, env as env_lib, render
     new = job.configs(cli.given(job.parser(), []))
-    assert (new.env.impl, new.perception.renderer) == ("auto", "auto")
-    assert env_lib.resolve_impl(new.env.impl) == "jax" and render.resolve_renderer("auto", "jax") == "egl"
+    assert (new.env.impl, new.perception.renderer) == ("jax", "egl")
+    assert env_lib.resolve_impl("auto") == "jax" and render.resolve_renderer("auto", "jax") == "egl"
     assert job.build(cli.given(job.parser(), ["--seeds", "3"])).env.impl == "jax"
     assert render.resolve_renderer("egl", "warp") == "egl" and render.resolve_renderer("mjx", "jax") == "mjx"
     monkeypatch.setattr(config, "warp_installed", lambda: True)
