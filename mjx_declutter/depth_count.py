@@ -5,7 +5,8 @@ and a surface in front of another ends in a step of depth. Two counts, both from
 camera's calibration alone (its pinhole, camera.pinhole: what a calibrated real camera knows), never from
 segmentation, ray casts or object poses:
 
-- ``regions``: pixels nearer than the empty table top by more than ``rise`` are objects; cutting that mask
+- ``regions``: pixels nearer than the table top by more than ``rise`` are objects (the plane is the calibrated
+  one, refitted to the image's table pixels, ``table_seen``); cutting that mask
   along depth steps larger than ``jump`` leaves one region per visible surface group; regions of at least
   ``min_area`` are counted. Stacked objects part at the step between them; objects that touch at one depth
   merge, as their contours do in HED's map.
@@ -37,6 +38,7 @@ class DepthConfig:
     #                     thin mat: well under any object's 3.5 cm)
     jump: float = 0.015  # metres of depth between neighbouring pixels that separate two surfaces
     min_area: float = 20.0  # px^2 at 240x320 (scaled with H*W): the smallest region or contour counted
+    refit: bool = True  # fit the table plane to each image (table_seen): calibration errors, a jittered camera
 
     def validate(self) -> "DepthConfig":
         for name in ("rise", "jump", "min_area"):
@@ -57,6 +59,26 @@ def table_depth(model, camera: int, height: int, width: int) -> np.ndarray:
     return np.where(t > 0, t, np.inf).astype(np.float32)
 
 
+def table_seen(d: np.ndarray, plane: np.ndarray, roi: np.ndarray, bands=(0.03, 0.01)) -> np.ndarray:
+    """The table plane one depth image shows: the calibrated ``plane`` corrected by an affine fit in inverse depth
+    (a plane's inverse depth is affine in pixel coordinates, so the fit is exact for any camera error) over the
+    ROI pixels within each of ``bands`` metres of the current estimate (objects stand nearer; the first band
+    admits a camera a few centimetres off, the next ones tighten). The calibrated plane where too few pixels fit."""
+    h, w = d.shape
+    v, u = np.mgrid[0:h, 0:w]
+    design = np.stack([np.ones(h * w), u.ravel() / w, v.ravel() / h], 1)
+    inv0 = np.where(np.isfinite(plane), 1.0 / plane, 0.0).ravel()
+    seen = plane.astype(np.float64)
+    for band in bands:
+        fit = (roi & np.isfinite(seen) & (np.abs(d - seen) < band)).ravel()
+        if fit.sum() < 100:
+            break
+        coef, *_ = np.linalg.lstsq(design[fit], 1.0 / d.ravel()[fit] - inv0[fit], rcond=None)
+        with np.errstate(divide="ignore"):
+            seen = np.where(np.isfinite(plane), 1.0 / (inv0 + design @ coef).reshape(h, w), np.inf)
+    return seen.astype(np.float32)
+
+
 def _batch(depth) -> tuple[np.ndarray, bool]:
     depth = np.asarray(depth, np.float32)
     if depth.ndim not in (2, 3) or 0 in depth.shape:
@@ -68,6 +90,8 @@ def _parts(d: np.ndarray, plane: np.ndarray, roi: np.ndarray, cfg: DepthConfig):
     """uint8 (H, W) masks of one image: the object pixels inside the ROI, and those of them at a step between two
     surfaces (the depth range over the object pixels of their 3x3 neighbourhood exceeds ``jump``; an object's
     outline against the table is no step, so a small object keeps its pixels)."""
+    if cfg.refit:
+        plane = table_seen(d, plane, roi)
     objects = ((plane - d) > cfg.rise) & roi
     k = np.ones((3, 3), np.uint8)
     far = cv2.dilate(np.where(objects, d, 0.0).astype(np.float32), k)  # depths are > 0 and < 1 km
