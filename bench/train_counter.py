@@ -46,11 +46,11 @@ def parser():
     return p
 
 
-def frames(env, renderer, key, n: int, every: int):
-    """Inputs and labels of n episodes of the sweep and of the random policy from ``key``'s scenes: the start and
-    every ``every``-th step, as (rgb, depth, visible, episode index)."""
+def frames(env, policies, renderer, key, n: int, every: int):
+    """Inputs and labels of n episodes of each policy from ``key``'s scenes: the start and every ``every``-th step,
+    as (rgb, depth, visible, episode index)."""
     rgb, depth, visible, episode = [], [], [], []
-    for p, act in enumerate((rollout.sweep_policy(env), rollout.random_policy(env))):
+    for p, act in enumerate(policies):
         start, _, trace = rollout.rollout(env, act, key, n, record=written)
         picked = [written(start)] + [jax.tree.map(lambda x, t=t: x[t], trace)
                                      for t in range(every - 1, env.episode_length, every)]
@@ -80,13 +80,14 @@ def main(argv=None):
                        num_envs=min(a.batch, n))
     t0 = time.perf_counter()
     parts = []
+    policies = (rollout.sweep_policy(env), rollout.random_policy(env))  # made once: one compiled rollout each
     with BatchRenderer(env, RenderConfig(*a.size)) as renderer:
         plane, roi = depth_count.table_depth(renderer.model, renderer.camera, *a.size), renderer.table_roi()
         keys = jax.random.split(jax.random.PRNGKey(a.seed), -(-n // a.batch))
         for i, key in enumerate(keys):
             m = min(a.batch, n - i * a.batch)
-            rgb, dep, vis, ep = frames(env, renderer, key, m, a.every)
-            parts.append((counter.inputs(rgb, dep, plane, roi, size), vis, ep + 2 * i * a.batch))
+            rgb, dep, vis, ep = frames(env, policies, renderer, key, m, a.every)
+            parts.append((counter.inputs(rgb, dep, plane, roi, size), vis, ep + len(policies) * i * a.batch))
             print(f"{PROG}: scenes {i + 1} of {len(keys)}: {len(vis)} frames", file=sys.stderr, flush=True)
     x, y, ep = (np.concatenate(v) for v in zip(*parts))
     data_s = time.perf_counter() - t0
