@@ -34,13 +34,13 @@ class Interrupted(Exception):
         self.status = 128 + signum
 
 
-def exit_on_signals(prog: str) -> None:
-    """SIGINT and SIGTERM end the program at once, in one line and status 128 + signal: a command's handling while
-    it has nothing to save (starting, loading); its long work installs handlers of its own and then restores
-    these."""
+def exit_on_signals(prog: str, what: str = "stopped outside the epochs, with the checkpoints on disk as they were"
+                    ) -> None:
+    """SIGINT and SIGTERM end the program at once, in one line (``prog: SIGINT: what``) and status 128 + signal: a
+    command's handling while it has nothing to save (starting, loading, a rollout that writes at its end); long
+    work that has something to save installs handlers of its own and then restores these."""
     def handle(signum, frame):
-        print(f"{prog}: {signal.Signals(signum).name}: stopped outside the epochs, with the checkpoints on disk as "
-              "they were", file=sys.stderr, flush=True)
+        print(f"{prog}: {signal.Signals(signum).name}: {what}", file=sys.stderr, flush=True)
         os._exit(128 + signum)
 
     for s in (signal.SIGINT, signal.SIGTERM):

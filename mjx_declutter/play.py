@@ -13,6 +13,12 @@ The policies and the episode runner are rollout.py's; the checkpoint loading is 
 """
 from __future__ import annotations
 
+from mjx_declutter import cli
+
+PROG = "mjx_declutter.play"
+if __name__ == "__main__":  # a signal while the modules below load (seconds) or during the rollout: one line
+    cli.exit_on_signals(PROG, "stopped; nothing was written")  # the video is written at the end
+
 import os
 import sys
 from typing import Sequence
@@ -22,13 +28,12 @@ import imageio.v2 as imageio
 import jax
 import numpy as np
 
-from mjx_declutter import checkpoint, cli, contours, hed_flax, job, rollout
+from mjx_declutter import checkpoint, contours, hed_flax, job, rollout
 from mjx_declutter.ddpg_her import make_policy
 from mjx_declutter.env import make_env
 from mjx_declutter.perception import Perception, PerceptionConfig
 from mjx_declutter.render import BatchRenderer, RenderConfig
 
-PROG = "mjx_declutter.play"
 POLICIES = ("trained",) + rollout.SCRIPTED
 
 
@@ -155,3 +160,4 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 if __name__ == "__main__":
     main()
+    cli.ignore_signals_at_exit()

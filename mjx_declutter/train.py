@@ -196,6 +196,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         os._exit(e.status)  # not sys.exit: a compile thread may still run, and nothing is left to clean up
 
 
-if __name__ == "__main__":
+def console() -> None:
+    """The ``mjx-declutter-train`` console script: ``main``, then the program's end as ``python -m`` ends it."""
     main()
     cli.ignore_signals_at_exit()
+
+
+if __name__ == "__main__":
+    console()

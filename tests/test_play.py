@@ -100,3 +100,21 @@ def test_user_errors(capsys, argv, message):
 
 def test_empty_logdir_is_a_user_error(capsys, tmp_path):
     assert "no checkpoint" in _exit_2(capsys, ["--checkpoint", str(tmp_path)])
+
+
+def test_ctrl_c_is_one_line_and_writes_nothing(tmp_path):
+    """A SIGINT to `python -m mjx_declutter.play` (here while it loads) ends it in one line, status 130, with no
+    traceback and no partial video."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "x.mp4"
+    proc = subprocess.Popen([sys.executable, "-m", "mjx_declutter.play", "--policy", "sweep", "--height", "60",
+                             "--width", "80", "--out", str(out)], stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 130 and err.strip().splitlines() == ["mjx_declutter.play: SIGINT: stopped; nothing "
+                                                                   "was written"], err
+    assert not out.exists()
