@@ -27,7 +27,7 @@ import numpy as np
 
 from mjx_declutter import contours, ddpg_her, depth_count, hed_flax, replay, rollout
 from mjx_declutter.config import check_finite, option
-from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer, resolve_renderer
+from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer
 
 Measure = Literal["episode", "step"]
 HedDtype = Literal["bfloat16", "float32"]
@@ -57,7 +57,7 @@ class PerceptionConfig:
     perceive_explore: bool = option(True, "measured episodes use the training exploration (else the mean policy)")
     count_source: CountSource = option("contours", "count set_contours writes: HED contours; visible (the "
                                        "ground-truth oracle); depth_regions or depth_edges (the depth render's "
-                                       "counts, depth_count.py; --renderer egl, count_every epoch)")
+                                       "counts, depth_count.py; count_every epoch)")
     demo_episodes: int = option(0, "measured episodes per env slot per epoch of "
                                 "the scripted sweep, stored as demonstrations")
     count_every: CountEvery = option("epoch", "epoch: the thesis's loop measures perceived_episodes extra episodes "
@@ -103,15 +103,11 @@ class PerceptionConfig:
 
 
 def check_count_source(env_cfg, cfg: PerceptionConfig) -> bool:
-    """Whether the env writes its own count (EnvConfig.ray_count); ValueError if the loop would write one too, or
-    if a depth count would meet a renderer that draws no depth (the Warp ray tracer's depth is not read yet)."""
+    """Whether the env writes its own count (EnvConfig.ray_count); ValueError if the loop would write one too."""
     env_counts = getattr(env_cfg, "ray_count", 0) > 0
     if env_counts and cfg.count_source != "contours":
         raise ValueError(f"count_source {cfg.count_source} and ray_count {env_cfg.ray_count} both set the "
                          "rewarded count; pick one")
-    if cfg.count_source in DEPTH_SOURCES and resolve_renderer(cfg.renderer, getattr(env_cfg, "impl", "jax")) != "egl":
-        raise ValueError(f"count_source {cfg.count_source} reads the depth render of the egl renderer; "
-                         "pass renderer egl")
     return env_counts
 
 

@@ -310,18 +310,19 @@ class MjxBatchRenderer(BatchRenderer):
         self._groups = [g for g in range(mujoco.mjNGROUP) if self.option.geomgroup[g]]
         # OpenGL's shadows are hard: a shadowed point gets none of the light (the closest match, perception.md).
         self.options = {"use_shadows": True, "shadow_light_fraction": 0.0, **options}
-        self._compiled = {}  # batch size (0: unbatched) -> (render context, jitted render)
+        self._compiled = {}  # (batch size (0: unbatched), depth) -> (render context, jitted render)
 
     def close(self):
         self._compiled.clear()
 
-    def _render_fn(self, n: int):
-        if n in self._compiled:
-            return self._compiled[n][1]
+    def _render_fn(self, n: int, depth: bool = False):
+        """The jitted render of n states (0: one unbatched state): (rgb, seg), and the depth with ``depth``."""
+        if (n, depth) in self._compiled:
+            return self._compiled[n, depth][1]
         from mujoco import mjx  # here: imported first outside env.py, MJX prints "Failed to import warp"
         cfg, env = self.cfg, self.env
         rc = mjx.create_render_context(self.model, nworld=max(n, 1), cam_res=(cfg.width, cfg.height),
-                                       render_rgb=True, render_depth=False, render_seg=True,
+                                       render_rgb=True, render_depth=depth, render_seg=True,
                                        enabled_geom_groups=self._groups, cam_active=[cfg.camera],
                                        **self.options)
         ctx = rc.pytree()
@@ -343,21 +344,26 @@ class MjxBatchRenderer(BatchRenderer):
             d = d.replace(cam_xpos=poses[0], cam_xmat=poses[1])
             d = d.tree_replace({"_impl.light_xpos": poses[2], "_impl.light_xdir": poses[3]})
             d = mjx.refit_bvh(m, d, ctx)
-            rgb, _, seg, _ = mjx.render_with_segmentation(m, d, ctx)
+            rgb, dist, seg, _ = mjx.render_with_segmentation(m, d, ctx)
             packed = rgb[..., :npix]  # one active camera: its pixels start at 0; uint32 0x00RRGGBB
             rgb = jnp.stack([(packed >> s) & 0xFF for s in (16, 8, 0)], -1).astype(jnp.uint8)
             ids, kind = seg[..., :npix, 0], seg[..., :npix, 1]
             geom = jnp.where((kind == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0), ids, ngeom)
             lead = packed.shape[:-1]  # () under vmap; (1,) for one unbatched state (the FFI's world axis)
-            return rgb.reshape(lead + (cfg.height, cfg.width, 3)), lut[geom].reshape(lead + (cfg.height, cfg.width))
+            out = (rgb.reshape(lead + (cfg.height, cfg.width, 3)), lut[geom].reshape(lead + (cfg.height, cfg.width)))
+            if depth:
+                out += (dist[..., :npix].reshape(lead + (cfg.height, cfg.width)),)
+            return out
 
         # n == 0: one unbatched state; Warp's FFI adds the world axis itself (its shared buffers have none).
         fn = jax.jit(jax.vmap(one) if n else one)
-        self._compiled[n] = (rc, fn)
+        self._compiled[n, depth] = (rc, fn)
         return fn
 
     def render_rgbd(self, states):
-        raise ValueError("the mjx renderer's depth is not read yet: use renderer egl for a depth count")
+        """As BatchRenderer.render_rgbd, from states on the device."""
+        rgb, seg, depth = jax.device_get(self._render_fn(batch_size(states), depth=True)(states))
+        return np.asarray(rgb), np.asarray(seg, np.int32), np.asarray(depth, np.float32)
 
     def render(self, states, segmentation: bool = True):
         """As BatchRenderer.render, from states on the device (env impl 'warp')."""

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_declutter import config, hed_flax, train
+from mjx_declutter import config, depth_count, hed_flax, train
 from mjx_declutter.env import DeclutterEnv
 from mjx_declutter.perception import Perception, PerceptionConfig
 from mjx_declutter.render import BatchRenderer, MjxBatchRenderer, RenderConfig, check_mjx_renderer
@@ -124,6 +124,24 @@ def test_images_and_visible_objects_agree(env, states, which):
     _assert_agree(egl, mjx_r, out_e, out_m)
     assert (egl.visible_objects(out_e[1]) > 0).all()
     np.testing.assert_array_equal(mjx_r.table_roi(), egl.table_roi())
+
+
+@needs_warp
+def test_depth_agrees_with_egl(env, states):
+    """Both renderers' depth is metres along the optical axis: on this CPU (Warp 1.18.0) within 1e-6 m on 99% of
+    the pixels that show the same object, at most 1.1 mm at object rims; the depth counts then agree."""
+    for which in ("reset", "stepped"):
+        with BatchRenderer(env, RenderConfig(H, W)) as egl:
+            _, seg_e, d_e = egl.render_rgbd(states[which])
+            plane, roi = depth_count.table_depth(egl.model, egl.camera, H, W), egl.table_roi()
+        mjx_r = MjxBatchRenderer(env, RenderConfig(H, W))
+        rgb_m, seg_m, d_m = mjx_r.render_rgbd(states[which])
+        np.testing.assert_array_equal(rgb_m, mjx_r.render(states[which])[0])  # the same image as without depth
+        err = np.abs(d_m - d_e)[seg_e == seg_m]
+        assert np.percentile(err, 99) < 1e-5 and err.max() < 5e-3, (np.percentile(err, 99), err.max())
+        for source in depth_count.SOURCES:
+            np.testing.assert_array_equal(depth_count.count(source, d_m, plane, roi),
+                                          depth_count.count(source, d_e, plane, roi))
 
 
 @needs_warp
