@@ -586,11 +586,11 @@ def _measured_stats(env, cfg: TrainConfig, episodes, blowup, demo, start: dict, 
     w = replay.episode_valid(episodes, blowup).astype(jnp.float32) * (1.0 - demo.astype(jnp.float32))
     r = env.compute_reward(episodes.ag[:, 1:], episodes.g, episodes.info)
     out = {"measured_return": _wmean(r.sum(1), w)}
-    for name, short in (("contours", "contours"), ("visible", "visible")):
+    for name in start:  # contours, visible, and a depth count source's count
         s, e = (jnp.asarray(x[name], jnp.float32) for x in (start, end))
-        out.update({f"{short}_start": _wmean(s, w), f"{short}_end": _wmean(e, w)})
-    out["contour_gain"] = out["contours_end"] - out["contours_start"]
-    out["revealed"] = out["visible_end"] - out["visible_start"]
+        out.update({f"{name}_start": _wmean(s, w), f"{name}_end": _wmean(e, w)})
+        gain = {"contours": "contour_gain", "visible": "revealed"}.get(name, f"{name}_gain")
+        out[gain] = out[f"{name}_end"] - out[f"{name}_start"]
     return out
 
 

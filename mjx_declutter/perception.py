@@ -57,7 +57,7 @@ class PerceptionConfig:
     perceive_explore: bool = option(True, "measured episodes use the training exploration (else the mean policy)")
     count_source: CountSource = option("contours", "count set_contours writes: HED contours; visible (the "
                                        "ground-truth oracle); depth_regions or depth_edges (the depth render's "
-                                       "counts, depth_count.py; count_every epoch)")
+                                       "counts, depth_count.py)")
     demo_episodes: int = option(0, "measured episodes per env slot per epoch of "
                                 "the scripted sweep, stored as demonstrations")
     count_every: CountEvery = option("epoch", "epoch: the thesis's loop measures perceived_episodes extra episodes "
@@ -90,10 +90,8 @@ class PerceptionConfig:
             raise ValueError(f"count_source must be one of {COUNT_SOURCES}, got {self.count_source!r}")
         if self.count_every not in ("epoch", "episode"):
             raise ValueError(f"count_every must be 'epoch' or 'episode', got {self.count_every!r}")
-        if self.count_every == "episode" and (self.measure == "step" or self.demo_episodes
-                                              or self.count_source in DEPTH_SOURCES):
-            flag = ("measure step" if self.measure == "step" else f"demo_episodes {self.demo_episodes}"
-                    if self.demo_episodes else f"count_source {self.count_source}")
+        if self.count_every == "episode" and (self.measure == "step" or self.demo_episodes):
+            flag = "measure step" if self.measure == "step" else f"demo_episodes {self.demo_episodes}"
             raise ValueError(f"{flag} is the epoch-end loop's: it needs count_every epoch")
         return self
 
@@ -200,22 +198,29 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
     """The device-side twin of ``Perception.measure`` (the reference, tests/test_perception.py checks they agree)."""
     p = perception or Perception(env, cfg, params)
     workers = concurrent.futures.ThreadPoolExecutor(os.cpu_count() or 1)  # OpenCV releases the GIL
+    source = DEPTH_SOURCES.get(cfg.count_source)
+    plane = depth_count.table_depth(p.renderer.model, p.renderer.camera, cfg.render_height,
+                                    cfg.render_width) if source else None
 
-    def count_host(prob):
-        lead = prob.shape[:-2]
-        flat = prob.reshape(-1, *prob.shape[-2:])
-        parts = np.array_split(np.arange(len(flat)), min(len(flat), os.cpu_count() or 1))
-        counts = workers.map(lambda idx: contours.count_contours(flat[idx], p.contour_cfg, p.roi), parts)
-        return np.concatenate(list(counts)).reshape(lead).astype(np.int32)
+    def on_host(count):  # count(images) -> (n,) over the images' leading axes, spread over the host's cores
+        def run(images):
+            flat = images.reshape(-1, *images.shape[-2:])
+            parts = np.array_split(np.arange(len(flat)), min(len(flat), os.cpu_count() or 1))
+            counts = workers.map(lambda idx: count(flat[idx]), parts)
+            return np.concatenate(list(counts)).reshape(images.shape[:-2]).astype(np.int32)
+        return lambda images: jax.pure_callback(run, jax.ShapeDtypeStruct(images.shape[:-2], jnp.int32), images,
+                                                vmap_method="expand_dims")
+
+    count_contours = on_host(lambda prob: contours.count_contours(prob, p.contour_cfg, p.roi))
+    count_depth = on_host(lambda depth: depth_count.count(source, depth, plane, p.roi)) if source else None
 
     def measure(states):
-        rgb, seg = p.renderer.render_traced(states)
+        rgb, seg, *depth = p.renderer.render_traced(states, depth=bool(source))
         prob = _chunked(p.hed, rgb, cfg.hed_batch)
-        counts = jax.pure_callback(count_host, jax.ShapeDtypeStruct(prob.shape[:-2], jnp.int32), prob,
-                                   vmap_method="expand_dims")
-        visible = p.renderer.visible_traced(seg)
-        count = visible if cfg.count_source == "visible" else counts
-        return count, {"contours": counts, "visible": visible}
+        stats = {"contours": count_contours(prob), "visible": p.renderer.visible_traced(seg)}
+        if source:
+            stats[cfg.count_source] = count_depth(depth[0])
+        return stats.get(cfg.count_source, stats["contours"]), stats
 
     return DeviceMeasure(measure, p)
 

@@ -130,20 +130,22 @@ class BatchRenderer:
             host = jax.tree.map(lambda x: np.asarray(x)[None], host)
         return host
 
-    def render_traced(self, states):
-        """``render`` inside a compiled program: (rgb, seg) as arrays, the batch (leading axes) rendered on the
-        host by one callback. Under a further vmap (make_train's runs) the callback gets every run's envs."""
+    def render_traced(self, states, depth: bool = False):
+        """``render`` inside a compiled program: (rgb, seg) as arrays, and the depth with ``depth``, the batch
+        (leading axes) rendered on the host by one callback. Under a further vmap (make_train's runs) the callback
+        gets every run's envs."""
         h, w = self.cfg.height, self.cfg.width
         lead = jnp.shape(states.data.time)
         shapes = (jax.ShapeDtypeStruct((*lead, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((*lead, h, w), jnp.int32))
+        shapes += (jax.ShapeDtypeStruct((*lead, h, w), jnp.float32),) if depth else ()
 
         def host(part):
             shape = np.shape(part.data.time)
             n = int(np.prod(shape))  # not -1: a leaf may be empty (act, for no actuators with state)
             flat = jax.tree.map(lambda x: np.reshape(np.asarray(x), (n, *np.shape(x)[len(shape):])), part)
             pool, own = self._render_worker()
-            rgb, seg, _ = pool.submit(self._render_host, flat, True, *own).result()
-            return rgb.reshape(*shape, h, w, 3), seg.reshape(*shape, h, w)
+            out = pool.submit(self._render_host, flat, True, *own, depth=depth).result()
+            return tuple(x.reshape(*shape, *x.shape[1:]) for x in out[:len(shapes)])
 
         return jax.pure_callback(host, shapes, written(states), vmap_method="expand_dims")
 
@@ -370,6 +372,6 @@ class MjxBatchRenderer(BatchRenderer):
         rgb, seg = jax.device_get(self._render_fn(batch_size(states))(states))
         return np.asarray(rgb), (np.asarray(seg, np.int32) if segmentation else None)
 
-    def render_traced(self, states):
+    def render_traced(self, states, depth: bool = False):
         """As BatchRenderer.render_traced, on the device: the ray tracer is part of the compiled program."""
-        return self._render_fn(batch_size(states))(states)
+        return self._render_fn(batch_size(states), depth)(states)

@@ -87,8 +87,17 @@ def test_bad_config_is_one_line(field, value):
         depth_count.count("blobs", depth, plane, roi)
 
 
-def test_depth_sources_need_the_epoch_end_loop():
-    """A depth count_source runs in the epoch-end loop (either renderer); in the program one line says so."""
-    from mjx_declutter.perception import PerceptionConfig
-    with pytest.raises(ValueError, match="count_source depth_regions is the epoch-end loop's"):
-        PerceptionConfig(count_source="depth_regions", count_every="episode").validate()
+def test_a_camera_off_its_calibration_is_refitted():
+    """The table seen 1.5 cm nearer at the top of the image and 1 cm farther at its bottom than the calibration
+    says (a jittered camera): without the refit the near part of the table counts as an object; with it, two."""
+    plane, _, roi = _table()
+    h, w = plane.shape
+    v = np.mgrid[0:h, 0:w][0] / h
+    seen = (1.0 / (1.0 / plane + 0.015 - 0.025 * v)).astype(np.float32)  # an affine error in inverse depth
+    depth = seen.copy()
+    depth[10:25, 10:25] -= 0.05
+    depth[30:45, 40:60] -= 0.05
+    np.testing.assert_allclose(depth_count.table_seen(depth, plane, roi), seen, atol=1e-5)
+    assert depth_count.count_regions(depth, plane, roi) == 2
+    stiff = depth_count.DepthConfig(refit=False)
+    assert depth_count.count_regions(depth, plane, roi, stiff) != 2

@@ -415,6 +415,19 @@ def test_device_measure_equals_the_host_pipeline(device_measure, perception, sta
     np.testing.assert_array_equal(np.asarray(both["contours"]), np.stack([ref.counts, ref.counts]))
 
 
+def test_device_measure_counts_depth(env, perception, states):
+    """--count-source depth_regions in the program: the depth rendered through the same callback, counted on the
+    host, equals the host pipeline's depth count, and it is the written count."""
+    from mjx_declutter.perception import make_device_measure
+    cfg = dataclasses.replace(PCFG, count_source="depth_regions", count_every="episode")
+    ref = perception.measure(states, count_source="depth_regions")
+    count, stats = jax.jit(make_device_measure(env, cfg, perception=perception).measure)(states)
+    assert ref.depth_count.min() > 0  # the scenes show objects, and the depth count sees them
+    np.testing.assert_array_equal(stats["depth_regions"], ref.depth_count)
+    np.testing.assert_array_equal(count, ref.depth_count)
+    np.testing.assert_array_equal(stats["contours"], ref.counts)
+
+
 def test_every_stored_episode_carries_its_measured_counts(env, device_measure, perception):
     """make_train(measure=...): each episode is measured after its reset and after its last step, inside the
     compiled epoch. The stored counts are those of the host pipeline on the same reset states, the steps in
