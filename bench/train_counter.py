@@ -105,15 +105,18 @@ def main(argv=None):
     _, predict = counter.make_count_fn(params, card)
     mae = lambda mask: float(np.abs(predict(x[mask]) - y[mask]).mean()) if mask.any() else None
     exact = float((predict(x[val]) == y[val]).mean()) if val.any() else None
+    mode = int(np.bincount(y[train]).argmax())  # the constant guess the counter must beat
+    constant = float(np.abs(mode - y[val]).mean()) if val.any() else None
     report = {**card, "device": jax.devices()[0].device_kind, "steps": steps, "data_s": data_s, "fit_s": fit_s,
               "validation_frames": int(val.sum()), "validation_mae": mae(val), "validation_exact": exact,
-              "train_mae": mae(train),
+              "train_mae": mae(train), "constant": mode, "constant_validation_mae": constant,
               "label_mean": float(y.mean()), "label_std": float(y.std())}
     counter.save(str(out), params, card)
     out.with_suffix(".json").write_text(json.dumps(report, indent=1))
     print(f"{PROG}: {len(y)} frames ({data_s:.0f} s), fitted in {fit_s:.0f} s; MAE train {report['train_mae']}, "
           f"validation {report['validation_mae']} on {report['validation_frames']} frames (exact "
-          f"{report['validation_exact']}; labels {y.mean():.2f} ± {y.std():.2f}); wrote {out} and its .json")
+          f"{report['validation_exact']}; always {mode}: MAE {constant}; labels {y.mean():.2f} ± {y.std():.2f}); "
+          f"wrote {out} and its .json")
 
 
 if __name__ == "__main__":
