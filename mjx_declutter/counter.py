@@ -105,6 +105,9 @@ def save(path: str, params, card: dict) -> None:
     fd, tmp = tempfile.mkstemp(dir=folder, suffix=".npz")
     with os.fdopen(fd, "wb") as f:
         np.savez(f, **flat, **{"meta/card": np.asarray(meta)})
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # as open() would make it (mkstemp's file is private)
     os.replace(tmp, path)
 
 
