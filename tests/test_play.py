@@ -112,7 +112,15 @@ def test_ctrl_c_is_one_line_and_writes_nothing(tmp_path):
     out = tmp_path / "x.mp4"
     proc = subprocess.Popen([sys.executable, "-m", "mjx_declutter.play", "--policy", "sweep", "--height", "60",
                              "--width", "80", "--out", str(out)], stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+
+    def caught():  # play's handlers are in: it catches SIGTERM (installed beside SIGINT's), as Python alone does not
+        with open(f"/proc/{proc.pid}/status") as f:
+            mask = int(next(line for line in f if line.startswith("SigCgt:")).split()[1], 16)
+        return mask >> (signal.SIGTERM - 1) & 1
+
+    deadline = time.monotonic() + 60
+    while not caught() and time.monotonic() < deadline:
+        time.sleep(0.01)
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 130 and err.strip().splitlines() == ["mjx_declutter.play: SIGINT: stopped; nothing "
