@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
+import functools
 import os
 import time
 from typing import Callable, Literal, NamedTuple, Optional
@@ -138,8 +139,14 @@ class Perception:
         self.contour_cfg = cfg.contour_config()
         # Counted inside the table top only: the table's outline would otherwise enclose every object.
         self.roi = self.renderer.table_roi()
-        self._plane = None  # the empty table's depth (depth_count.table_depth), made when a depth count is asked
         self.seconds = collections.Counter()
+
+    @functools.cached_property
+    def plane(self) -> np.ndarray:
+        """The empty table top's depth at each pixel (depth_count.table_depth: the static camera's calibration),
+        made when a depth count is first asked for."""
+        return depth_count.table_depth(self.renderer.model, self.renderer.camera, self.cfg.render_height,
+                                       self.cfg.render_width)
 
     def close(self):
         self.renderer.close()
@@ -169,11 +176,7 @@ class Perception:
         prob = self.edges(rgb)
         t2 = time.perf_counter()
         counts = contours.count_contours(prob, self.contour_cfg, self.roi)
-        camera = None
-        if depth_source:
-            if self._plane is None:  # the static camera's calibration
-                self._plane = depth_count.table_depth(self.renderer.model, self.renderer.camera, *depth.shape[1:])
-            camera = depth_count.count(depth_source, depth, self._plane, self.roi)
+        camera = depth_count.count(depth_source, depth, self.plane, self.roi) if depth_source else None
         t3 = time.perf_counter()
         self.seconds.update(render=t1 - t0, hed=t2 - t1, count=t3 - t2)
         visible = self.renderer.visible_objects(seg)
@@ -199,8 +202,6 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
     p = perception or Perception(env, cfg, params)
     workers = concurrent.futures.ThreadPoolExecutor(os.cpu_count() or 1)  # OpenCV releases the GIL
     source = DEPTH_SOURCES.get(cfg.count_source)
-    plane = depth_count.table_depth(p.renderer.model, p.renderer.camera, cfg.render_height,
-                                    cfg.render_width) if source else None
 
     def on_host(count):  # count(images) -> (n,) over the images' leading axes, spread over the host's cores
         def run(images):
@@ -212,7 +213,7 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
                                                 vmap_method="expand_dims")
 
     count_contours = on_host(lambda prob: contours.count_contours(prob, p.contour_cfg, p.roi))
-    count_depth = on_host(lambda depth: depth_count.count(source, depth, plane, p.roi)) if source else None
+    count_depth = on_host(lambda depth: depth_count.count(source, depth, p.plane, p.roi)) if source else None
 
     def measure(states):
         rgb, seg, *depth = p.renderer.render_traced(states, depth=bool(source))
