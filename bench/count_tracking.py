@@ -20,6 +20,7 @@ JSON summary and a scatter PNG per source (change against revealed, coloured by 
     python bench/count_tracking.py --out docs/results/count_tracking                   # 256 scenes, 240x320
     python bench/count_tracking.py --hed-sizes 240x320 360x420 720x1080 --out /tmp/ct  # Table 7.3's scales
     python bench/count_tracking.py --quick --out /tmp/ct                               # a smoke run
+    python bench/count_tracking.py --redraw --out /tmp/ct   # statistics and plots again from /tmp/ct.csv and .json
 """
 from __future__ import annotations
 
@@ -67,6 +68,8 @@ def parser():
     p.add_argument("--scene-key", type=objects_revealed.scene_key, default=objects_revealed.HELD_OUT_KEY,
                    help="root key of the held-out scenes (objects_revealed's)")
     p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
+    p.add_argument("--redraw", action="store_true",
+                   help="plays nothing: the statistics, table and plots again from --out's CSV and JSON")
     p.add_argument("--out", default="docs/results/count_tracking", help="output prefix (.csv, .json, _<source>.png)")
     return p
 
@@ -95,7 +98,9 @@ def _policies(a, env_kwargs):
 
 class Sources:
     """Every count source of the bench for a batch of states: renders at the base size (RGB-D and segmentation)
-    and at each HED size, then counts. ``seconds`` accumulates host time per source and for the renders."""
+    and at each HED size, then counts. ``seconds`` accumulates host time per source and for the renders, and
+    ``images`` the images counted, both from the second call on: the first call compiles HED and the counters
+    and opens the renderers, which is not a cost per image."""
 
     def __init__(self, env, base: tuple[int, int], hed_sizes, params, learned=None):
         self.base = BatchRenderer(env, RenderConfig(*base))
@@ -110,6 +115,7 @@ class Sources:
         self.learned = counter.make_count_fn(*learned)[0] if learned else None
         self.seconds = dict.fromkeys(self.names + ["render"], 0.0)
         self.images = 0
+        self.calls = 0
 
     def close(self):
         for r in {id(r): r for r in (self.base, *self.hed_renderers.values())}.values():
@@ -118,12 +124,18 @@ class Sources:
     def _timed(self, name, fn, *args):
         t0 = time.perf_counter()
         out = fn(*args)
-        self.seconds[name] += time.perf_counter() - t0
+        if self.calls:
+            self.seconds[name] += time.perf_counter() - t0
         return out
 
     def __call__(self, states) -> dict[str, np.ndarray]:
+        out = self._count(states)
+        self.calls += 1
+        return out
+
+    def _count(self, states) -> dict[str, np.ndarray]:
         rgb, seg, depth = self._timed("render", self.base.render_rgbd, states)
-        self.images += len(rgb)
+        self.images += len(rgb) if self.calls else 0
         out = {"visible": self.base.visible_objects(seg)}
         for (h, w), r in self.hed_renderers.items():
             img = rgb if r is self.base else self._timed("render", lambda: r.render(states, segmentation=False)[0])
@@ -150,9 +162,28 @@ def sign_agreement(change, revealed) -> float:
     return float(np.mean(np.sign(change[moved]) == np.sign(revealed[moved]))) if moved.any() else float("nan")
 
 
+def scene_bootstrap(rows: list[dict], key: str, n_boot: int = 2000, seed: int = 0) -> list[float]:
+    """95% percentile interval of Spearman's rho of ``key`` against revealed, resampling the scenes with
+    replacement and keeping each scene's episodes (one per policy) together; [nan, nan] when every resample's
+    rho is undefined (a constant count)."""
+    scenes = sorted({r["scene"] for r in rows})
+    by_scene = {s: [] for s in scenes}
+    for r in rows:
+        by_scene[r["scene"]].append((r[key], r["revealed"]))
+    pairs = [np.array(by_scene[s], float) for s in scenes]
+    rng = np.random.default_rng(seed)
+    rhos = []
+    for _ in range(n_boot):
+        xy = np.concatenate([pairs[i] for i in rng.integers(0, len(scenes), len(scenes))])
+        rhos.append(spearman(xy[:, 0], xy[:, 1]))
+    rhos = np.array(rhos)
+    rhos = rhos[np.isfinite(rhos)]
+    return [float(np.percentile(rhos, 2.5)), float(np.percentile(rhos, 97.5))] if rhos.size else [np.nan] * 2
+
+
 def summarise(rows: list[dict], names: list[str], seconds: dict, images: int) -> dict:
-    """Per source: Spearman of its change against revealed (all episodes, and per policy), sign agreement, the
-    mean change per policy, and host ms per image."""
+    """Per source: Spearman of its change against revealed (all episodes, with its scene-bootstrap 95% interval,
+    and per policy), sign agreement, the mean change per policy, and host ms per image."""
     policies = list(dict.fromkeys(r["policy"] for r in rows))
     col = lambda key, pol=None: np.array([r[key] for r in rows if pol is None or r["policy"] == pol], float)
     out = {"revealed": {p: float(col("revealed", p).mean()) for p in policies}, "sources": {}}
@@ -160,6 +191,7 @@ def summarise(rows: list[dict], names: list[str], seconds: dict, images: int) ->
         ch = f"{name}_change"
         out["sources"][name] = {
             "spearman": spearman(col(ch), col("revealed")),
+            "spearman_ci95": scene_bootstrap(rows, ch),
             "spearman_per_policy": {p: spearman(col(ch, p), col("revealed", p)) for p in policies},
             "sign_agreement": sign_agreement(col(ch), col("revealed")),
             "mean_change": {p: float(col(ch, p).mean()) for p in policies},
@@ -193,6 +225,8 @@ def scatter(rows, name: str, stats: dict, path: Path, title: str) -> None:
 
 def main(argv=None):
     a = parser().parse_args(argv)
+    if a.redraw:
+        return redraw(Path(a.out))
     pick = lambda value, quick, full: value if value is not None else (quick if a.quick else full)
     a.scenes, a.size = pick(a.scenes, 4, 256), pick(a.size, (60, 80), (240, 320))
     hed_sizes = list(dict.fromkeys(a.hed_sizes or [a.size]))
@@ -244,20 +278,49 @@ def main(argv=None):
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+    report(kept, summary, out)
+
+
+def redraw(out: Path) -> None:
+    """The statistics, plots and table of an earlier run again, from its CSV and JSON (the run's timings, device
+    and settings are kept): for a result whose plots did not come back, or statistics added since."""
+    try:
+        with open(out.with_suffix(".csv"), newline="") as f:
+            rows = list(csv.DictReader(f))
+        old = json.loads(out.with_suffix(".json").read_text())
+    except (OSError, ValueError) as e:
+        cli.fail(PROG, f"--redraw needs the CSV and JSON of an earlier run at --out {out}: {e}")
+    cli.check_writable(str(out.with_suffix(".json")), "--out")
+    for r in rows:
+        r["blowup"] = r["blowup"] == "True"
+        for k in r:
+            if k not in ("policy", "blowup"):
+                r[k] = int(r[k])
+    kept = [r for r in rows if not r["blowup"]]
+    names = list(old["sources"])
+    per = {n: old["sources"][n]["ms_per_image"] for n in names} | {"render": old["render_ms_per_image"]}
+    summary = {**old, **summarise(kept, names, {k: v / 1e3 for k, v in per.items()}, 1)}
+    report(kept, summary, out)
+
+
+def report(kept: list[dict], summary: dict, out: Path) -> None:
+    """The JSON summary, a scatter PNG per source and the printed table."""
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
-    title = f"{a.scenes} held-out multi scenes, {env.episode_length} steps, {summary['device']}"
+    title = f"{summary['scenes']} held-out multi scenes, {summary['episode_length']} steps, {summary['device']}"
     for name, stats in summary["sources"].items():
         scatter(kept, name, stats, out.with_name(f"{out.name}_{name.replace('@', '_')}.png"), title)
-    pols = list(policies)
+    pols = summary["policies"]
     print("revealed per episode: " + ", ".join(f"{p} {summary['revealed'][p]:+.2f}" for p in pols))
-    print(f"{'source':<16} {'Spearman':>8} " + " ".join(f"{'rho ' + p:>13}" for p in pols)
+    print(f"{'source':<16} {'Spearman':>8} {'95% scene bootstrap':>19} " + " ".join(f"{'rho ' + p:>13}" for p in pols)
           + f" {'sign agr.':>9} " + " ".join(f"{'change ' + p:>13}" for p in pols) + f" {'ms/image':>9}")
     for name, s in summary["sources"].items():
-        print(f"{name:<16} {s['spearman']:>8.3f} " + " ".join(f"{s['spearman_per_policy'][p]:>13.3f}" for p in pols)
+        lo, hi = s["spearman_ci95"]
+        print(f"{name:<16} {s['spearman']:>8.3f} {f'[{lo:.3f}, {hi:.3f}]':>19} "
+              + " ".join(f"{s['spearman_per_policy'][p]:>13.3f}" for p in pols)
               + f" {s['sign_agreement']:>9.2f} " + " ".join(f"{s['mean_change'][p]:>+13.2f}" for p in pols)
               + f" {s['ms_per_image']:>9.1f}")
     print(f"render {summary['render_ms_per_image']:.1f} ms per image (every size); {summary['blowups']} blown-up "
-          f"episodes left out; wrote {out.with_suffix('.csv')}, .json and a PNG per source")
+          f"episodes left out; wrote {out.with_suffix('.json')} and a PNG per source")
 
 
 if __name__ == "__main__":

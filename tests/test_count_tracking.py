@@ -24,8 +24,8 @@ def test_sign_agreement_by_hand(ct):
 
 def test_summary_matches_scipy(ct):
     rng = np.random.default_rng(0)
-    rows = [{"policy": p, "revealed": int(r), "src_change": int(c)}
-            for p in ("sweep", "random") for r, c in zip(rng.integers(-2, 3, 30), rng.integers(-3, 4, 30))]
+    rows = [{"policy": p, "scene": i, "revealed": int(r), "src_change": int(c)}
+            for p in ("sweep", "random") for i, (r, c) in enumerate(zip(rng.integers(-2, 3, 30), rng.integers(-3, 4, 30)))]
     s = ct.summarise(rows, ["src"], {"src": 2.0, "render": 4.0}, 20)
     rev, ch = [r["revealed"] for r in rows], [r["src_change"] for r in rows]
     assert s["sources"]["src"]["spearman"] == pytest.approx(scipy.stats.spearmanr(ch, rev).statistic)
@@ -34,10 +34,29 @@ def test_summary_matches_scipy(ct):
         scipy.stats.spearmanr([r["src_change"] for r in sweep], [r["revealed"] for r in sweep]).statistic)
     assert s["sources"]["src"]["ms_per_image"] == 100.0 and s["render_ms_per_image"] == 200.0
     assert s["revealed"]["random"] == pytest.approx(np.mean([r["revealed"] for r in rows[30:]]))
+    lo, hi = s["sources"]["src"]["spearman_ci95"]
+    assert lo < s["sources"]["src"]["spearman"] < hi
+
+
+def test_scene_bootstrap_by_hand(ct):
+    """A count that moves exactly as the objects do has rho 1 in every resample; a constant count has none; and a
+    scene's episodes travel together: with every scene's two episodes equal, the interval is the one-episode
+    data's, which a bootstrap over episodes would narrow."""
+    rows = [{"scene": i, "revealed": i % 3, "src_change": 2 * (i % 3)} for i in range(12) for _ in range(2)]
+    assert ct.scene_bootstrap(rows, "src_change") == pytest.approx([1.0, 1.0])
+    flat = [{**r, "src_change": 4} for r in rows]
+    assert np.isnan(ct.scene_bootstrap(flat, "src_change")).all()
+    rng = np.random.default_rng(1)
+    one = [{"scene": i, "revealed": int(a), "src_change": int(b)}
+           for i, (a, b) in enumerate(zip(rng.integers(-2, 3, 40), rng.integers(-2, 3, 40)))]
+    both = [r for r in one for _ in range(2)]
+    assert ct.scene_bootstrap(both, "src_change", n_boot=500) == pytest.approx(
+        ct.scene_bootstrap(one, "src_change", n_boot=500))
 
 
 @pytest.mark.parametrize("name, argv, message", [
     ("count_tracking", ["--policies", "trained"], "count_tracking: error: --policies trained needs --checkpoint"),
+    ("count_tracking", ["--redraw"], "count_tracking: error: --redraw needs the CSV and JSON of an earlier run"),
     ("count_tracking", ["--size", "4x4"], "count_tracking: error: render size must be at least 8x8, got 4x4"),
     ("count_tracking", ["--counter", "/nonexistent.npz"], "count_tracking: error: counter /nonexistent.npz could"),
     ("train_counter", ["--out", "/tmp", "--quick"], "train_counter: error: --out /tmp is a directory"),
@@ -121,3 +140,13 @@ def test_quick_runs_agree_with_themselves(ct, tmp_path):
         want = scipy.stats.spearmanr(ch, rev).statistic if len(set(ch)) > 1 and len(set(rev)) > 1 else None
         assert (np.isnan(s["spearman"]) if want is None else s["spearman"] == pytest.approx(want))
         assert (tmp_path / f"t_{src.replace('@', '_')}.png").exists()
+    # --redraw plays nothing and gives the same statistics and plots again from the CSV and JSON
+    for png in tmp_path.glob("t_*.png"):
+        png.unlink()
+    ct.main(["--redraw", "--out", str(tmp_path / "t")])
+    again = json.loads((tmp_path / "t.json").read_text())
+    for src, s in summary["sources"].items():
+        assert again["sources"][src]["spearman"] == pytest.approx(s["spearman"], nan_ok=True)
+        assert again["sources"][src]["ms_per_image"] == pytest.approx(s["ms_per_image"])
+        assert (tmp_path / f"t_{src.replace('@', '_')}.png").exists()
+    assert again["device"] == summary["device"] and again["scenes"] == summary["scenes"]
