@@ -90,17 +90,21 @@ def _blowup_and_off(states):
     return states.info["blowup"], states.metrics["off_table"]
 
 
-def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT_KEY, starts: dict | None = None):
+def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT_KEY, starts: dict | None = None,
+             start_count: str | None = None):
     """Per scene: visible objects and contour counts at start and end, whether the episode blew up and how
     many objects left the table (the env parks them out of view; docs/design.md). ``starts`` keeps each batch's
-    start measurement for the next policy's call: the scenes' keys, and so their start, are the same."""
+    start measurement for the next policy's call: the scenes' keys, and so their start, are the same.
+    ``start_count`` (a count source: checkpoint.measured_count) writes that count of the start into the states
+    before the first step, as the policy's measured training episodes began."""
     import jax
     import numpy as np
     keys = jax.random.split(jax.random.PRNGKey(scene_key), (n + batch - 1) // batch)
     out = {k: [] for k in COLUMNS}
     for i, key in enumerate(keys):
         m = min(batch, n - i * batch)
-        start, end, (blown, off) = rollout.rollout(env, act, key, m, record=_blowup_and_off)
+        seed = start_count and (lambda s: perception.measure(s, count_source=start_count).source(start_count))
+        start, end, (blown, off) = rollout.rollout(env, act, key, m, record=_blowup_and_off, start_count=seed)
         blown, off = np.asarray(blown).any(0), np.asarray(off).sum(0)
         a = starts.get(i) if starts is not None else None
         if a is None:
@@ -174,8 +178,10 @@ def main(argv=None):
             raise ValueError("--policies trained needs --checkpoint DIR")
         cli.check_writable(out, "--out", folder=True)
         length = {"episode_length": pick(a.episode_length, 4, None)} if a.quick or a.episode_length else {}
+        a.start_count = None
         if a.checkpoint:  # the scenes are the preset's; what the policy sees follows the run it was trained in
             trained_env, train_cfg, ts, a.epoch = checkpoint.load_checkpoint(a.checkpoint, a.epoch)  # the card names it
+            a.start_count = checkpoint.measured_count(a.checkpoint, a.epoch)
             length.update({k: getattr(trained_env.cfg, k) for k in POLICY_VIEW})
         env = DeclutterEnv(config.preset(a.preset, **length), num_envs=min(a.batch, n))
         # The baselines never read the count, and ray-casting it every step is most of a CPU rollout's time: they
@@ -202,7 +208,8 @@ def main(argv=None):
     starts = {}  # every policy starts from the same scenes: each batch's start is measured once
     try:
         for i, (name, (penv, act)) in enumerate(policies.items(), 1):
-            results[name] = evaluate(penv, act, perception, n, min(a.batch, n), a.scene_key, starts)
+            results[name] = evaluate(penv, act, perception, n, min(a.batch, n), a.scene_key, starts,
+                                     a.start_count if name == "trained" else None)
             r = results[name]
             print(f"{PROG}: {name}: revealed {(r['visible_end'] - r['visible_start']).mean():+.3f} "
                   f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}, "
@@ -278,6 +285,7 @@ def report(out, results, a, n, size, env, quiet: bool = False):
                       f"{fmt(over_sweep)}: **{met(verdict['aim_beats_sweep'])}**."]
     card = {**common.card(), "quick": a.quick, **scenes_card(n, a.batch, a.preset, env, size, a.scene_key),
             "checkpoint": a.checkpoint, "checkpoint_epoch": a.epoch, "baselines_from": a.baselines,
+            "trained_start_count": getattr(a, "start_count", None),
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]
     with open(os.path.join(out, "objects_revealed.md"), "w") as f:

@@ -348,6 +348,18 @@ def load_checkpoint(logdir: str, epoch: int | None = None) -> Checkpoint:
     Reads logdir/policy (the actor and normalisers alone) where it holds that epoch, or where the logdir has no
     full checkpoints (a copy of logdir/policy from another machine); else restores the full checkpoint.
     ValueError, naming the epochs there are, if neither holds ``epoch``."""
+    sub, epoch = _holder(logdir, epoch)
+    env_cfg, train_cfg = saved_configs(logdir, sub=sub, epoch=epoch)
+    env = make_env(env_cfg)
+    abstract = _policy_shape(env, train_cfg) if sub == POLICY else train_state_shape(env_cfg, train_cfg)
+    with manager(logdir, 1, read_only=True, sub=sub) as mngr:
+        ts = restore(mngr, logdir, sub, epoch, ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+    return Checkpoint(env, train_cfg, PolicyState.of(ts["state"]), epoch)
+
+
+def _holder(logdir: str, epoch: int | None) -> tuple[str, int]:
+    """(sub-folder, epoch) that load_checkpoint reads: logdir/policy where it holds the epoch (newest: None) or
+    where there are no full checkpoints, else logdir/checkpoints. ValueError naming the epochs there are."""
     full, small = saved_epochs(logdir), saved_epochs(logdir, POLICY)
     if not full and not small:
         raise ValueError(f"no checkpoint in {logdir}/checkpoints or {logdir}/{POLICY} (--checkpoint takes a "
@@ -357,13 +369,16 @@ def load_checkpoint(logdir: str, epoch: int | None = None) -> Checkpoint:
     if epoch not in full + small:
         raise ValueError(f"{logdir} holds no epoch {epoch} (policies: epochs {_epochs(small)}; full checkpoints: "
                          f"epochs {_epochs(full)})")
-    sub = POLICY if epoch in small else "checkpoints"
-    env_cfg, train_cfg = saved_configs(logdir, sub=sub, epoch=epoch)
-    env = make_env(env_cfg)
-    abstract = _policy_shape(env, train_cfg) if sub == POLICY else train_state_shape(env_cfg, train_cfg)
-    with manager(logdir, 1, read_only=True, sub=sub) as mngr:
-        ts = restore(mngr, logdir, sub, epoch, ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-    return Checkpoint(env, train_cfg, PolicyState.of(ts["state"]), epoch)
+    return (POLICY if epoch in small else "checkpoints"), epoch
+
+
+def measured_count(logdir: str, epoch: int | None = None) -> str | None:
+    """The count source whose count a run's measured episodes began with (set_contours after reset, so the
+    policy saw it): the saved PerceptionConfig's count_source when perception ran and the env did not count for
+    itself (ray_count); None otherwise. An evaluation gives the policy the same (rollout's ``start_count``)."""
+    sub, epoch = _holder(logdir, epoch)
+    env_cfg, _, seen = saved_configs(logdir, with_perception=True, sub=sub, epoch=epoch)
+    return seen["count_source"] if seen.get("perceive", True) and not env_cfg.ray_count else None
 
 
 def _policy_shape(env, train_cfg: TrainConfig) -> PolicyState:

@@ -99,22 +99,54 @@ def run_episode(env, act: Act, key: jax.Array, n: int, on_step=None, steps: int 
     return start, states
 
 
-def rollout(env, act: Act, key: jax.Array, n: int, steps: int | None = None, record=None):
+def rollout(env, act: Act, key: jax.Array, n: int, steps: int | None = None, record=None, start_count=None):
     """run_episode's episodes (the same keys, so the same scenes) as one jitted scan over the steps: returns
     (start states, end states, trace), the trace being ``record(states)`` after every step stacked time-major
-    (None without ``record``). One compile per (env, act, steps, record) and batch size."""
-    return _compiled_rollout(env, act, steps or env.episode_length, record)(key, n)
+    (None without ``record``). One compile per (env, act, steps, record) and batch size.
+
+    ``start_count(start states) -> (n,) counts``, a host function (a render and a count), writes its count into
+    the reset states (``env.set_contours``) before the first step: the episode begins as a measured training
+    episode began (``--count-every episode``, the perception loop), with the count in the policy's observation.
+    The scenes and the step keys are the same as without it."""
+    steps = steps or env.episode_length
+    if start_count is None:
+        return _compiled_rollout(env, act, steps, record)(key, n)
+    k_reset, k_steps = jax.random.split(key)
+    start = _compiled_reset(env)(k_reset, n)
+    start = _compiled_set_contours(env)(start, jnp.asarray(start_count(start), jnp.float32))
+    return (start, *_compiled_scan(env, act, steps, record)(start, k_steps))
+
+
+def _resets(env, key, n):
+    return jax.vmap(env.reset)(jax.random.split(key, n))
+
+
+def _scan(env, act: Act, steps: int, record, start, key):
+    def body(states, k):
+        states = jax.vmap(env.step)(states, act(states, k))
+        return states, None if record is None else record(states)
+    return jax.lax.scan(body, start, jax.random.split(key, steps))
 
 
 @functools.lru_cache(maxsize=8)
 def _compiled_rollout(env, act: Act, steps: int, record):
     def run(key, n):
         k_reset, k_steps = jax.random.split(key)
-        start = jax.vmap(env.reset)(jax.random.split(k_reset, n))
-
-        def body(states, k):
-            states = jax.vmap(env.step)(states, act(states, k))
-            return states, None if record is None else record(states)
-        end, trace = jax.lax.scan(body, start, jax.random.split(k_steps, steps))
-        return start, end, trace
+        start = _resets(env, k_reset, n)
+        return (start, *_scan(env, act, steps, record, start, k_steps))
     return jax.jit(run, static_argnums=1)
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_reset(env):
+    return jax.jit(functools.partial(_resets, env), static_argnums=1)
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_set_contours(env):
+    return jax.jit(jax.vmap(env.set_contours))
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_scan(env, act: Act, steps: int, record):
+    return jax.jit(functools.partial(_scan, env, act, steps, record))

@@ -204,6 +204,7 @@ def test_objects_revealed_sees_scenes_as_the_checkpoint_was_trained(tiny_run, tm
     with open(os.path.join(out, "card.json")) as f:
         card = json.load(f)
     assert card["policy_view"]["goal_side"] == "registered" and card["checkpoint"] == logdir
+    assert card["trained_start_count"] is None  # a --no-perceive run: its policy never saw a measured count
     assert {r["policy"] for r in _rows(os.path.join(out, "objects_revealed.csv"))} == {"trained"}
 
 

@@ -256,9 +256,9 @@ def test_demo_episodes_store_the_sweep(env, trainer_state, perception):
     np.testing.assert_array_equal(demo.info["contours_start"][:, 0], perception.log[2].counts.astype(np.float32))
 
 
-def _config_checkpoint(logdir, perception=None):
+def _config_checkpoint(logdir, perception=None, **env):
     import orbax.checkpoint as ocp
-    values = {"env": json.loads(json.dumps(config.preset("single").__dict__)), "train": {"epochs": 2}}
+    values = {"env": json.loads(json.dumps(config.preset("single", **env).__dict__)), "train": {"epochs": 2}}
     if perception is not None:
         values["perception"] = perception
     with ocp.CheckpointManager(os.path.join(logdir, "checkpoints")) as mngr:
@@ -285,6 +285,23 @@ def test_count_source_is_saved_and_restored(tmp_path, capsys):
             train.main(["--logdir", str(tmp_path / logdir), "--resume", "--count-source", flag])
         err = capsys.readouterr().err
         assert e.value.code == 2 and err.count("\n") == 1 and f"--count-source {flag} differs" in err, err
+
+
+def test_measured_count_names_what_the_policy_saw(tmp_path):
+    """checkpoint.measured_count, what objects_revealed seeds a trained policy's start with: the saved count
+    source when perception ran, none when it did not or when the env ray-casts its own count, and HED contours
+    for a checkpoint from before the perception section was saved."""
+    cases = {"depth": ({"count_source": "depth_regions"}, {}, "depth_regions"),
+             "off": ({"perceive": False}, {}, None),
+             "rays": ({}, {"ray_count": 8}, None),
+             "old": (None, {}, "contours")}
+    for name, (fields, env, want) in cases.items():
+        saved = None if fields is None else dataclasses.asdict(PerceptionConfig(**fields))
+        _config_checkpoint(str(tmp_path / name), saved, **env)
+        assert checkpoint.measured_count(str(tmp_path / name)) == want, name
+        assert checkpoint.measured_count(str(tmp_path / name), 3) == want, name
+    with pytest.raises(ValueError, match="holds no epoch 4"):
+        checkpoint.measured_count(str(tmp_path / "depth"), 4)
 
 
 @pytest.mark.parametrize("argv,message", [

@@ -70,20 +70,52 @@ def test_sweep_targets_cross_the_table():
     assert mid[1] == 1.0 and abs(mid[0]) < 1 and 0 < mid[2] < 1  # sweeping across at full speed, at z_top
 
 
-def test_compiled_rollout_plays_the_host_loops_episodes():
+@pytest.fixture(scope="module")
+def swept():
+    """A `single` env and its sweep, made once: the rollouts of the tests below share one compiled program."""
+    env = DeclutterEnv(config.preset("single", episode_length=T), num_envs=N)
+    return env, rollout.sweep_policy(env)
+
+
+def _qpos(states):
+    return states.data.qpos
+
+
+def test_compiled_rollout_plays_the_host_loops_episodes(swept):
     """rollout (one jitted scan, what objects_revealed plays) and run_episode's host loop with on_step play the
     same scenes and steps: equal starts, the same end states, and the trace is on_step's view after each step."""
-    env = DeclutterEnv(config.preset("single", episode_length=T), num_envs=N)
-    act, key = rollout.sweep_policy(env), jax.random.PRNGKey(4)
+    env, act = swept
+    key = jax.random.PRNGKey(4)
     seen = []
     start, end = rollout.run_episode(env, act, key, N, lambda t, s: seen.append(np.asarray(s.data.qpos)))
-    start2, end2, trace = rollout.rollout(env, act, key, N, record=lambda s: s.data.qpos)
+    start2, end2, trace = rollout.rollout(env, act, key, N, record=_qpos)
     np.testing.assert_array_equal(np.asarray(start2.data.qpos), seen[0])
     assert np.asarray(trace).shape == (T, N, env.mj_model.nq)
     np.testing.assert_allclose(np.asarray(trace), np.stack(seen[1:]), atol=1e-5)
     np.testing.assert_allclose(np.asarray(end2.data.qpos), np.asarray(end.data.qpos), atol=1e-5)
     assert np.abs(seen[-1] - seen[0]).max() > 1e-3, "the sweep must move the arm"
     assert rollout.run_episode(env, act, key, N)[1].data.qpos.shape == end.data.qpos.shape  # no on_step: rollout
+
+
+def test_a_seeded_start_plays_the_same_scenes_with_the_count_in_view(swept):
+    """rollout's start_count (what objects_revealed gives a policy trained on measured counts): the same scenes
+    and step keys as without it, the count written into the start's info and observation, and a policy that
+    reads no count (the sweep) ends where it ends unseeded."""
+    env, act = swept
+    key = jax.random.PRNGKey(4)
+    start, end, trace = rollout.rollout(env, act, key, N, record=_qpos)
+    given = []
+    seeded, end2, trace2 = rollout.rollout(env, act, key, N, record=_qpos,
+                                           start_count=lambda s: given.append(s) or np.arange(N) + 7)
+    np.testing.assert_array_equal(np.asarray(given[0].data.qpos), np.asarray(start.data.qpos))
+    np.testing.assert_array_equal(np.asarray(seeded.data.qpos), np.asarray(start.data.qpos))
+    for k in ("contours", "contours_start", "contours_max"):
+        np.testing.assert_array_equal(np.asarray(seeded.info[k]), np.arange(N) + 7)
+    assert np.asarray(start.info["contours"]).max() == 0  # unseeded: no count until one is measured
+    c = env.n_registered * 6 + 10  # structure 3 (the default): the count follows the arm and registered parts
+    np.testing.assert_array_equal(np.asarray(seeded.obs["observation"])[:, c], np.arange(N) + 7)
+    np.testing.assert_allclose(np.asarray(end2.data.qpos), np.asarray(end.data.qpos), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(trace2), np.asarray(trace), atol=1e-6)
 
 
 @pytest.mark.parametrize("argv,message", [
