@@ -17,6 +17,11 @@ part counts as met only where its paired 95% CI (trained - 2 x random, trained -
 run must have played the same scenes (scenes, scene key, preset, episode length, render size and registered
 objects). --scene-key K draws another set of held-out scenes from root K, independent of the default one: a
 replication of a result on scenes nobody has looked at yet.
+
+A policy trained on measured counts (perception on, no --ray-count: HED contours, or a camera-only count such as
+depth_regions) began each measured training episode with that count in its observation. Its held-out episodes
+begin the same way: the start is measured with the run's count source and written with set_contours before the
+first step (checkpoint.measured_count; card.json's trained_start_count). The baselines read no count.
 """
 from __future__ import annotations
 
