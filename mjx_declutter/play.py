@@ -48,19 +48,21 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 
 
 def frames(env, act: rollout.Act, key, height: int, width: int, side_by_side: bool, perception_cfg=None,
-           params=None) -> list[np.ndarray]:
-    """The frames of one episode: camera view (arm shown), plus HED map and contour overlay if side_by_side."""
+           params=None, start_count: str | None = None) -> list[np.ndarray]:
+    """The frames of one episode: camera view (arm shown), plus HED map and contour overlay if side_by_side.
+    ``start_count`` (checkpoint.measured_count) starts the episode with that count in the policy's view."""
     out = []
     camera = BatchRenderer(env, RenderConfig(height, width, hide_robot=False))
     perception = None
-    if side_by_side:
+    if side_by_side or start_count:
         pcfg = perception_cfg or PerceptionConfig(render_height=height, render_width=width)
         perception = Perception(env, pcfg, params)
+    seed = start_count and (lambda s: perception.measure(s, count_source=start_count).source(start_count))
 
     def on_step(t, states):
         rgb, _ = camera.render(states, segmentation=False)
         panels = [_label(rgb[0], f"t={t}")]
-        if perception is not None:
+        if side_by_side:
             m = perception.measure(states, keep_images=True)
             found = contours.find_contours(m.prob[0], perception.contour_cfg, perception.roi)
             grey = np.repeat((np.clip(m.prob[0], 0, 1) * 255).astype(np.uint8)[..., None], 3, -1)
@@ -70,7 +72,7 @@ def frames(env, act: rollout.Act, key, height: int, width: int, side_by_side: bo
         out.append(np.concatenate(panels, axis=1))
 
     try:
-        rollout.run_episode(env, act, key, 1, on_step)
+        rollout.run_episode(env, act, key, 1, on_step, start_count=seed)
     finally:
         camera.close()
         if perception is not None:
@@ -138,15 +140,17 @@ def command(argv: Sequence[str] | None = None) -> str:
                 print(f"{PROG}: wrote epoch {epoch}'s policy to {dest}", file=sys.stderr)
                 return dest
             act = make_policy(env, train_cfg).mean(ps)
+            seen = checkpoint.measured_count(a.checkpoint, epoch)
         else:
             env = make_env(job.configs({"preset": a.preset}).env)  # the train command's checks and messages
             act = rollout.scripted_policy(policy, env)
+            seen = None
     except checkpoint.DamagedCheckpoint as e:
         cli.fail(p.prog, f"{e}: pass --epoch {e.intact}" if e.intact is not None else e)
     except ValueError as e:
         cli.fail(p.prog, e)
     try:
-        images = frames(env, act, jax.random.PRNGKey(a.seed), a.height, a.width, a.side_by_side)
+        images = frames(env, act, jax.random.PRNGKey(a.seed), a.height, a.width, a.side_by_side, start_count=seen)
     except hed_flax.WeightsError as e:
         cli.fail(p.prog, e)
     write_video(out, images, a.fps or 1.0 / env.cfg.control_dt)

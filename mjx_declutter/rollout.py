@@ -77,17 +77,20 @@ def scripted_policy(name: str, env) -> Act:
 
 
 # ---------------------------------------------------------------------------------- episodes
-def run_episode(env, act: Act, key: jax.Array, n: int, on_step=None, steps: int | None = None):
+def run_episode(env, act: Act, key: jax.Array, n: int, on_step=None, steps: int | None = None, start_count=None):
     """n episodes from fresh scenes (keys from ``key``): returns (start states, end states).
 
     With ``on_step(t, states)``, NOT a pure jittable function: a host loop over the steps (a jitted vmapped
     step each), so that on_step can render; t = 0 is the reset state. Without it, one compiled program
     (``rollout``). The episode runs its full length even if an env blows up (``info['blowup']`` says so).
+    ``start_count`` seeds the start's count as in ``rollout``.
     """
     if on_step is None:
-        return rollout(env, act, key, n, steps)[:2]
+        return rollout(env, act, key, n, steps, start_count=start_count)[:2]
     k_reset, k_steps = jax.random.split(key)
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, n))
+    states = _compiled_reset(env)(k_reset, n)
+    if start_count is not None:
+        states = _compiled_set_contours(env)(states, jnp.asarray(start_count(states), jnp.float32))
     step = jax.jit(lambda s, k: jax.vmap(env.step)(s, act(s, k)))
     start = states
     if on_step is not None:

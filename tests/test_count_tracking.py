@@ -24,8 +24,9 @@ def test_sign_agreement_by_hand(ct):
 
 def test_summary_matches_scipy(ct):
     rng = np.random.default_rng(0)
+    pairs = list(zip(rng.integers(-2, 3, 60), rng.integers(-3, 4, 60)))
     rows = [{"policy": p, "scene": i, "revealed": int(r), "src_change": int(c)}
-            for p in ("sweep", "random") for i, (r, c) in enumerate(zip(rng.integers(-2, 3, 30), rng.integers(-3, 4, 30)))]
+            for p, half in (("sweep", pairs[:30]), ("random", pairs[30:])) for i, (r, c) in enumerate(half)]
     s = ct.summarise(rows, ["src"], {"src": 2.0, "render": 4.0}, 20)
     rev, ch = [r["revealed"] for r in rows], [r["src_change"] for r in rows]
     assert s["sources"]["src"]["spearman"] == pytest.approx(scipy.stats.spearmanr(ch, rev).statistic)
