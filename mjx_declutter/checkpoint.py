@@ -375,10 +375,11 @@ def _holder(logdir: str, epoch: int | None) -> tuple[str, int]:
 def measured_count(logdir: str, epoch: int | None = None) -> str | None:
     """The count source whose count a run's measured episodes began with (set_contours after reset, so the
     policy saw it): the saved PerceptionConfig's count_source when perception ran and the env did not count for
-    itself (ray_count); None otherwise. An evaluation gives the policy the same (rollout's ``start_count``)."""
+    itself (ray_count); None otherwise, and for a checkpoint with no saved perception section (a run without the
+    perception loop saves none). An evaluation gives the policy the same (rollout's ``start_count``)."""
     sub, epoch = _holder(logdir, epoch)
     env_cfg, _, seen = saved_configs(logdir, with_perception=True, sub=sub, epoch=epoch)
-    return seen["count_source"] if seen.get("perceive", True) and not env_cfg.ray_count else None
+    return seen["count_source"] if seen.get("perceive", False) and not env_cfg.ray_count else None
 
 
 def _policy_shape(env, train_cfg: TrainConfig) -> PolicyState:

@@ -289,12 +289,12 @@ def test_count_source_is_saved_and_restored(tmp_path, capsys):
 
 def test_measured_count_names_what_the_policy_saw(tmp_path):
     """checkpoint.measured_count, what objects_revealed seeds a trained policy's start with: the saved count
-    source when perception ran, none when it did not or when the env ray-casts its own count, and HED contours
-    for a checkpoint from before the perception section was saved."""
+    source when perception ran, none when it did not (a run without the perception loop saves no perception
+    section) or when the env ray-casts its own count."""
     cases = {"depth": ({"count_source": "depth_regions"}, {}, "depth_regions"),
              "off": ({"perceive": False}, {}, None),
              "rays": ({}, {"ray_count": 8}, None),
-             "old": (None, {}, "contours")}
+             "none saved": (None, {}, None)}
     for name, (fields, env, want) in cases.items():
         saved = None if fields is None else dataclasses.asdict(PerceptionConfig(**fields))
         _config_checkpoint(str(tmp_path / name), saved, **env)
