@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 import objects_revealed  # noqa: E402
 from contours_vs_visible import spearman  # noqa: E402
-from count_tracking import scene_bootstrap, sign_agreement  # noqa: E402
+from count_tracking import _blowup, scene_bootstrap, sign_agreement  # noqa: E402
 
 from mjx_declutter import cli, config, depth_count, rollout  # noqa: E402
 from mjx_declutter.env import DeclutterEnv  # noqa: E402
@@ -73,9 +73,6 @@ def grid(a) -> list[depth_count.DepthConfig]:
            for r, j, m in itertools.product(a.rise, a.jump, a.min_area)]
     return list(dict.fromkeys([DEFAULT, *out]))
 
-
-def _blowup(states):
-    return states.info["blowup"]
 
 
 def episodes(env, renderer, key, scenes: int, batch: int) -> dict[str, np.ndarray]:
