@@ -10,6 +10,7 @@ differences against the trained policy, and a plot.
     python experiments/objects_revealed.py --quick --checkpoint DIR   # toy: 4 scenes, 4 steps, 60x80, CPU
     python experiments/objects_revealed.py --checkpoint runs/declutter-multi-seed0   # 128 scenes x 50 steps
                                                                       # -> docs/results/objects_revealed
+    python experiments/objects_revealed.py --pretrained declutter --out revealed     # a shipped policy
 
 Without --checkpoint only the three baselines run. The aim (issue 5): trained >= 2x random, and > sweep; each
 part counts as met only where its paired 95% CI (trained - 2 x random, trained - sweep) lies above 0.
@@ -31,7 +32,7 @@ import os
 import sys
 
 import common
-from mjx_declutter import checkpoint, cli, config, rollout
+from mjx_declutter import checkpoint, cli, config, pretrained, rollout
 from mjx_declutter.ddpg_her import make_policy
 
 PROG = "experiments/objects_revealed.py"
@@ -53,6 +54,7 @@ def parser():
     p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", metavar="DIR", help="logdir of the trained declutter run")
     p.add_argument("--epoch", type=cli.at_least(1), default=None, help="the checkpoint's epoch (default: the newest)")
+    pretrained.add_flag(p)
     p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
     p.add_argument("--out", default=None, help="output folder (default docs/results/objects_revealed)")
     p.add_argument("--scenes", type=cli.at_least(2), default=None,
@@ -176,6 +178,7 @@ def main(argv=None):
     n, h, w = pick(a.scenes, 4, 128), pick(a.render_height, 60, 240), pick(a.render_width, 80, 320)
     out = a.out or os.path.join("docs", "results", "objects_revealed")
     try:
+        pretrained.checkpoint_of(a)
         for flag, folder in (("--checkpoint", a.checkpoint), ("--baselines", a.baselines)):
             if folder and not os.path.isdir(folder):
                 raise ValueError(f"{flag} {folder}: no such directory")
@@ -289,7 +292,8 @@ def report(out, results, a, n, size, env, quiet: bool = False):
                       f"**{met(verdict['aim_2x_random'])}**; beats the sweep, trained - sweep "
                       f"{fmt(over_sweep)}: **{met(verdict['aim_beats_sweep'])}**."]
     card = {**common.card(), "quick": a.quick, **scenes_card(n, a.batch, a.preset, env, size, a.scene_key),
-            "checkpoint": a.checkpoint, "checkpoint_epoch": a.epoch, "baselines_from": a.baselines,
+            "checkpoint": a.checkpoint, "checkpoint_epoch": a.epoch, "pretrained": a.pretrained,
+            "baselines_from": a.baselines,
             "trained_start_count": getattr(a, "start_count", None),
             "policy_view": {k: getattr(env.cfg, k) for k in POLICY_VIEW}}
     lines += ["", f"Card: {card['device']} ({card['platform']}), jax {card['jax']}, {card['date']}."]

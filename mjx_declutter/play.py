@@ -3,6 +3,7 @@
     python -m mjx_declutter.play --checkpoint runs/declutter-seed0                 # -> .../play.mp4
     python -m mjx_declutter.play --checkpoint runs/declutter-seed0 --side-by-side --out play.gif
     python -m mjx_declutter.play --policy sweep --preset multi --out sweep.mp4       # a baseline, no checkpoint
+    python -m mjx_declutter.play --pretrained declutter --side-by-side               # a shipped policy (pretrained.py)
 
 ``--side-by-side`` puts three panels in each frame: the camera view (arm shown), HED's edge map of the view
 the perception loop sees (arm hidden), and that view with the counted contours drawn and the count, the
@@ -28,7 +29,7 @@ import imageio.v2 as imageio
 import jax
 import numpy as np
 
-from mjx_declutter import checkpoint, contours, hed_flax, job, rollout
+from mjx_declutter import checkpoint, contours, hed_flax, job, pretrained, rollout
 from mjx_declutter.ddpg_her import make_policy
 from mjx_declutter.env import make_env
 from mjx_declutter.perception import Perception, PerceptionConfig
@@ -96,6 +97,7 @@ def parser() -> cli.ArgumentParser:
     p = cli.ArgumentParser(prog=PROG, description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--checkpoint", metavar="DIR", help="logdir of a train run (policy 'trained', the default)")
     p.add_argument("--epoch", type=int, default=None, help="the checkpoint's epoch (default: the newest)")
+    pretrained.add_flag(p)
     p.add_argument("--export-policy", metavar="OUT", default=None,
                    help="write the checkpoint's policy of --epoch to OUT/policy (checkpoint.load_checkpoint reads it "
                         "alone) and render nothing")
@@ -115,10 +117,11 @@ def command(argv: Sequence[str] | None = None) -> str:
     """Parse, roll out, write; returns the output path. User errors exit with status 2, one line."""
     p = parser()
     a = p.parse_args(argv)
-    policy = a.policy or ("trained" if a.checkpoint else None)
     try:
+        shipped = pretrained.checkpoint_of(a)
+        policy = a.policy or ("trained" if a.checkpoint else None)
         if policy is None:
-            raise ValueError("pass --checkpoint DIR, or --policy random|noop|sweep")
+            raise ValueError("pass --checkpoint DIR or --pretrained NAME, or --policy random|noop|sweep")
         if a.export_policy and policy != "trained":
             raise ValueError("--export-policy needs --checkpoint DIR (a trained policy)")
         for flag, value in (("--height", a.height), ("--width", a.width)):
@@ -126,7 +129,9 @@ def command(argv: Sequence[str] | None = None) -> str:
                 raise ValueError(f"{flag} must be at least 8, got {value}")
         if a.fps is not None and not 0 < a.fps < float("inf"):  # NaN fails too
             raise ValueError(f"--fps must be > 0 and finite, got {a.fps:g}")
-        out = a.out or (os.path.join(a.checkpoint, "play.mp4") if a.checkpoint else f"play-{policy}.mp4")
+        # a shipped policy's folder is the package's: its video goes to the working directory
+        out = a.out or (f"play-{shipped.name}.mp4" if shipped else os.path.join(a.checkpoint, "play.mp4")
+                        if a.checkpoint else f"play-{policy}.mp4")
         if not out.lower().endswith((".mp4", ".gif")):
             raise ValueError(f"--out must end in .mp4 or .gif, got {out!r}")
         if policy == "trained":

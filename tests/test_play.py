@@ -6,7 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_declutter import config, play, rollout, scene, train
+import json
+
+from mjx_declutter import checkpoint as ckpt
+from mjx_declutter import config, play, pretrained, rollout, scene, train
 from mjx_declutter.env import DeclutterEnv
 
 H, W, T, N = 60, 80, 4, 2
@@ -120,6 +123,8 @@ def test_a_seeded_start_plays_the_same_scenes_with_the_count_in_view(swept):
 
 @pytest.mark.parametrize("argv,message", [
     ([], "--checkpoint"),
+    (["--pretrained", "no-such-policy"], "no such policy; shipped:"),
+    (["--pretrained", "x", "--checkpoint", "runs/x"], "not both"),
     (["--checkpoint", "/nonexistent/run"], "no such directory"),
     (["--policy", "sweep", "--out", "x.avi"], ".mp4 or .gif"),
     (["--policy", "trained"], "needs --checkpoint"),
@@ -158,3 +163,42 @@ def test_ctrl_c_is_one_line_and_writes_nothing(tmp_path):
     assert proc.returncode == 130 and err.strip().splitlines() == ["mjx_declutter.play: SIGINT: stopped; nothing "
                                                                    "was written"], err
     assert not out.exists()
+
+
+@pytest.fixture()
+def shelf(checkpoint, tmp_path, monkeypatch):
+    """A shelf of shipped policies holding one, `tiny`: the module's trained run exported as pretrained.py lays it
+    out, with its card; pretrained.ROOT points at the shelf."""
+    root = tmp_path / "policies"
+    ckpt.export(checkpoint, 1, str(root / "tiny"))
+    card = dict(summary="a 1-epoch test run", epoch=1, task="declutter", trained_on="this CPU",
+                recipe=["python -m mjx_declutter.train ..."], figures={"revealed": 0.0}, results="tests/test_play.py")
+    (root / "tiny" / "card.json").write_text(json.dumps(card))
+    monkeypatch.setattr(pretrained, "ROOT", root)
+    return root
+
+
+@pytest.mark.slow
+def test_a_shipped_policy_plays_as_its_run_does(shelf, checkpoint, tmp_path, monkeypatch):
+    """--pretrained NAME plays the shelf's copy at its card's epoch: the same frames as --checkpoint of the run it
+    came from, written to the working directory (never into the package's folder)."""
+    monkeypatch.chdir(tmp_path)
+    assert pretrained.names() == ["tiny"] and pretrained.get("tiny").card.epoch == 1
+    size = ["--height", str(H), "--width", str(W)]
+    out = play.command(["--pretrained", "tiny", *size, "--out", "shipped.gif"])
+    ref = play.command(["--checkpoint", checkpoint, *size, "--out", str(tmp_path / "run.gif")])
+    np.testing.assert_array_equal(np.stack(imageio.mimread(out)), np.stack(imageio.mimread(ref)))
+    assert play.command(["--pretrained", "tiny", *size]) == "play-tiny.mp4" and (tmp_path / "play-tiny.mp4").is_file()
+    assert not list(shelf.rglob("*.mp4"))
+
+
+def test_a_broken_card_is_named(shelf, capsys):
+    """A card that lacks a field, or names an epoch its folder does not hold, is refused with the file named."""
+    card = shelf / "tiny" / "card.json"
+    raw = json.loads(card.read_text())
+    card.write_text(json.dumps({k: v for k, v in raw.items() if k != "figures"}))
+    with pytest.raises(ValueError, match="tiny.*card.json is not a valid card.*figures"):
+        pretrained.get("tiny")
+    card.write_text(json.dumps({**raw, "epoch": 7}))
+    assert "names epoch 7" in _exit_2(capsys, ["--pretrained", "tiny"])
+    assert "--epoch is for --checkpoint" in _exit_2(capsys, ["--pretrained", "tiny", "--epoch", "1"])
