@@ -55,6 +55,25 @@ def ignore_signals_at_exit() -> None:
         signal.signal(s, signal.SIG_IGN)
 
 
+CACHE_ENV = "MJX_DECLUTTER_JAX_CACHE"  # the folder of compile_cache's persistent cache, or "off"
+
+
+def compile_cache(min_compile_secs: float = 1.0) -> str | None:
+    """Turns on JAX's persistent compilation cache for a command, so that a second run of the same shapes loads
+    its programs from disk instead of compiling them again (minutes on a CPU): ``$MJX_DECLUTTER_JAX_CACHE``,
+    default ``~/.cache/mjx_declutter/jax``; ``off`` leaves it off. A cache folder JAX was given already
+    (``JAX_COMPILATION_CACHE_DIR``) is kept. Returns the folder in use, or None."""
+    import jax
+    folder = jax.config.jax_compilation_cache_dir
+    if not folder:
+        folder = os.environ.get(CACHE_ENV) or os.path.join(os.path.expanduser("~"), ".cache", "mjx_declutter", "jax")
+        if folder.lower() == "off":
+            return None
+        jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_secs)
+    return folder
+
+
 class ArgumentParser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line on stderr and exit status 2.
 

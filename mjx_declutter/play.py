@@ -164,6 +164,7 @@ def command(argv: Sequence[str] | None = None) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    cli.compile_cache()
     command(argv)
 
 

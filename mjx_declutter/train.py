@@ -188,6 +188,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     the run in one line and status 130 or 143: before the epochs start at once, then at the next cycle boundary
     with the last whole epoch logged and checkpointed (runner.py; docs/reliability.md)."""
     cli.exit_on_signals(PROG)  # until the runner installs its own handlers, and after they are gone
+    cli.compile_cache()
     try:
         command(argv)
     except cli.Interrupted as e:

@@ -14,10 +14,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-_cache = os.environ.get(
-    "MJX_DECLUTTER_JAX_CACHE", os.path.expanduser("~/.cache/mjx_declutter/jax"))
-jax.config.update("jax_compilation_cache_dir", _cache)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+from mjx_declutter import cli  # noqa: E402
+
+cli.compile_cache(min_compile_secs=0.5)  # the commands' cache (MJX_DECLUTTER_JAX_CACHE), kept for shorter compiles
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 

@@ -41,3 +41,26 @@ def test_a_field_without_help_is_refused():
         bare: int = 2  # a comment is not help
     with pytest.raises(TypeError, match="field 'bare' of Bare has no help"):
         cli.build_parser("p", "", [("bare", Bare)])
+
+
+@pytest.mark.parametrize("setting", ["folder", "off", "jax's own"])
+def test_commands_cache_their_compiles_on_disk(tmp_path, setting):
+    """cli.compile_cache (train's and play's main): MJX_DECLUTTER_JAX_CACHE names the folder that a fresh process's
+    compiles land in; `off` writes none; JAX_COMPILATION_CACHE_DIR, where given, is the one used."""
+    import os
+    import subprocess
+    import sys
+    ours, jaxs = tmp_path / "ours", tmp_path / "jaxs"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION")}
+    env[cli.CACHE_ENV] = "off" if setting == "off" else str(ours)
+    if setting == "jax's own":
+        env["JAX_COMPILATION_CACHE_DIR"] = str(jaxs)
+    code = ("import jax, jax.numpy as jnp; from mjx_declutter import cli; print(cli.compile_cache(0));"
+            "jax.config.update('jax_persistent_cache_min_entry_size_bytes', 0);"
+            "jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((8, 8))).block_until_ready()")
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "JAX_PLATFORMS": "cpu"}, capture_output=True,
+                         text=True, check=True).stdout.strip()
+    want = {"folder": ours, "off": None, "jax's own": jaxs}[setting]
+    assert out == str(want)
+    assert (ours.is_dir() and any(ours.iterdir())) == (setting == "folder")
+    assert (jaxs.is_dir() and any(jaxs.iterdir())) == (setting == "jax's own")
