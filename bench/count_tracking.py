@@ -227,7 +227,7 @@ def main(argv=None):
     a = parser().parse_args(argv)
     if a.redraw:
         return redraw(Path(a.out))
-    pick = lambda value, quick, full: value if value is not None else (quick if a.quick else full)
+    pick = cli.sizer(a.quick)
     a.scenes, a.size = pick(a.scenes, 4, 256), pick(a.size, (60, 80), (240, 320))
     hed_sizes = list(dict.fromkeys(a.hed_sizes or [a.size]))
     out = Path(a.out)

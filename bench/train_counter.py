@@ -65,7 +65,7 @@ def frames(env, policies, renderer, key, n: int, every: int):
 
 def main(argv=None):
     a = parser().parse_args(argv)
-    pick = lambda value, quick, full: value if value is not None else (quick if a.quick else full)
+    pick = cli.sizer(a.quick)
     n, steps, size = pick(a.episodes, 4, 256), pick(a.steps, 20, 3000), pick(a.input_size, (30, 40), (120, 160))
     out = Path(a.out)
     try:

@@ -119,7 +119,7 @@ def score(data: dict, source: str, plane, roi, cfg) -> dict:
 
 def main(argv=None):
     a = parser().parse_args(argv)
-    pick = lambda value, quick, full: value if value is not None else (quick if a.quick else full)
+    pick = cli.sizer(a.quick)
     scenes, heldout, size = pick(a.scenes, 4, 128), pick(a.heldout, 4, 256), pick(a.size, (60, 80), (240, 320))
     out = Path(a.out)
     try:

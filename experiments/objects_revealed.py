@@ -174,7 +174,7 @@ def main(argv=None):
     from mjx_declutter import hed_flax
     from mjx_declutter.env import DeclutterEnv
     from mjx_declutter.perception import Perception, PerceptionConfig
-    pick = lambda value, quick, full: value if value is not None else (quick if a.quick else full)
+    pick = cli.sizer(a.quick)
     n, h, w = pick(a.scenes, 4, 128), pick(a.render_height, 60, 240), pick(a.render_width, 80, 320)
     out = a.out or os.path.join("docs", "results", "objects_revealed")
     try:

@@ -91,6 +91,12 @@ def fail(prog: str, message: Any, status: int = 2) -> NoReturn:
     sys.exit(status)
 
 
+def sizer(quick: bool) -> Callable[[Any, Any, Any], Any]:
+    """A script's defaults that ``--quick`` shrinks: ``pick = cli.sizer(a.quick)``, then ``pick(a.scenes, 4, 128)``
+    is the flag's value where given, else the quick or the full default."""
+    return lambda value, small, full: value if value is not None else (small if quick else full)
+
+
 def parse_size(s: str) -> tuple[int, int]:
     """argparse type for an image size ``HxW`` (e.g. 240x320): (rows, columns), both positive."""
     try:
