@@ -108,14 +108,20 @@ def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT
     import numpy as np
     keys = jax.random.split(jax.random.PRNGKey(scene_key), (n + batch - 1) // batch)
     out = {k: [] for k in COLUMNS}
+    seen = {}  # the seed's measurement of the start: its render is the table's start too
+
+    def seed(s):
+        seen["start"] = perception.measure(s, count_source=start_count)
+        return seen["start"].source(start_count)
+
     for i, key in enumerate(keys):
         m = min(batch, n - i * batch)
-        seed = start_count and (lambda s: perception.measure(s, count_source=start_count).source(start_count))
-        start, end, (blown, off) = rollout.rollout(env, act, key, m, record=_blowup_and_off, start_count=seed)
+        start, end, (blown, off) = rollout.rollout(env, act, key, m, record=_blowup_and_off,
+                                                   start_count=seed if start_count else None)
         blown, off = np.asarray(blown).any(0), np.asarray(off).sum(0)
         a = starts.get(i) if starts is not None else None
         if a is None:
-            a = perception.measure(start)
+            a = seen.pop("start", None) or perception.measure(start)
             if starts is not None:
                 starts[i] = a
         b = perception.measure(end)

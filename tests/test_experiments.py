@@ -503,7 +503,7 @@ def test_objects_revealed_aim_needs_the_paired_ci_above_zero(tmp_path):
     from mjx_declutter.env import DeclutterEnv
     env = DeclutterEnv(config.preset("single"))
     a = argparse.Namespace(preset="single", quick=True, checkpoint=None, baselines=None, batch=128,
-                           scene_key=objects_revealed.HELD_OUT_KEY, epoch=None)
+                           scene_key=objects_revealed.HELD_OUT_KEY, epoch=None, pretrained=None)
 
     def verdict(trained, random, sweep, name):
         res = {}
