@@ -243,11 +243,16 @@ class PerceptionLoop:
     NOT a pure jittable class: the host loop over the T steps of a measured episode, with a render -> HED ->
     count at the measurement points, then one jitted insert of the measured episodes into the HER buffer.
     Pass ``layout=trainer.layout`` when make_train was given a mesh other than its default (every device).
+
+    ``runs`` K > 1 makes it the hook of a K-run program (make_train's ``runs``): it takes the program's state and
+    plays every run's measured episodes at once, each jitted piece vmapped over the run axis and each measurement
+    one render/HED/count batch of K x N images, and returns a list of K metrics dicts. Run i's episodes, buffer and
+    metrics are those of the one-run loop on run i's state (tests/test_multi_run.py).
     """
 
     def __init__(self, env, train_cfg, cfg: PerceptionConfig = PerceptionConfig(), params=None,
-                 perception: Perception | None = None, layout: replay.Layout | None = None):
-        self.env, self.train_cfg, self.cfg = env, train_cfg, cfg.validate()
+                 perception: Perception | None = None, layout: replay.Layout | None = None, runs: int = 1):
+        self.env, self.train_cfg, self.cfg, self.runs = env, train_cfg, cfg.validate(), runs
         # EnvConfig.ray_count: the env counts at reset and every step itself, and the loop only observes.
         self.env_counts = check_count_source(env.cfg, cfg)
         self.perception = perception or Perception(env, cfg, params)
@@ -256,116 +261,148 @@ class PerceptionLoop:
         tc, policy = train_cfg, self.policy
         n, horizon = env.num_envs, env.episode_length
         self.n, self.horizon = n, horizon
-
+        # measure="episode": the steps before the last one measure nothing, so they run as one compiled scan
+        # (one dispatch instead of T-1; on a GPU shared by several runs, the dispatches dominated the hook)
+        self.scanned = horizon - 1 if self.cfg.measure == "episode" else 0
         sweep = rollout.sweep_policy(env)
-
-        def step(ts, states, noise, key, explore):  # -> (next states, action, with --dagger the sweep's action)
-            u = policy.act(ts, states.obs, noise, key, explore)
-            label = sweep(states, key) * policy.max_u if tc.dagger else None
-            return jax.vmap(env.step)(states, u / policy.max_u), u, label
-
-        def demo_step(ts, states, noise, key, explore):  # the scripted sweep, its actions in the learner's units
-            a = sweep(states, key)
-            return jax.vmap(env.step)(states, a), a * policy.max_u, a * policy.max_u
-
         # The trainer's replay layout (Trainer.layout); make_train's default mesh spans every device.
         layout = replay.Layout(jax.device_count(), n) if layout is None else layout
 
-        def scan_steps(ts, states, noise, keys, explore, demo):  # steps with no measurement in between, compiled
-            play = demo_step if demo else step
+        def play(demo):  # (ts, states, noise, key, explore) -> (next states, action, with --dagger the sweep's)
+            def step(ts, states, noise, key, explore):
+                u = policy.act(ts, states.obs, noise, key, explore)
+                label = sweep(states, key) * policy.max_u if tc.dagger else None
+                return jax.vmap(env.step)(states, u / policy.max_u), u, label
 
+            def demo_step(ts, states, noise, key, explore):  # the scripted sweep, its actions in the learner's units
+                a = sweep(states, key)
+                return jax.vmap(env.step)(states, a), a * policy.max_u, a * policy.max_u
+            return demo_step if demo else step
+
+        def begin(key):  # the episode's scenes and keys
+            k_reset, k_noise, k_steps, k_her = jax.random.split(key, 4)
+            return jax.vmap(env.reset)(jax.random.split(k_reset, n)), policy.new_noise(k_noise, n), k_steps, k_her
+
+        def scan_steps(ts, states, noise, k_steps, explore, demo):  # steps with no measurement in between
             def body(states, k):
-                states, u, label = play(ts, states, noise, k, explore)
+                states, u, label = play(demo)(ts, states, noise, k, explore)
                 return states, (states.obs, u, self._info(states, demo, label))
-            return jax.lax.scan(body, states, keys)
+            return jax.lax.scan(body, states, jax.random.split(k_steps, horizon)[:self.scanned])
+
+        def step_at(ts, states, noise, k_steps, t, explore, demo):  # step t, whose end is measured
+            return play(demo)(ts, states, noise, jax.random.split(k_steps, horizon)[t], explore)
+
+        def assemble(first, parts):  # the start's obs and time-major (obs, u, info) parts -> episodes, blowups, stats
+            cat = lambda *x: jnp.moveaxis(jnp.concatenate(x), 0, 1)  # (T, N, ...) -> (N, T, ...)
+            o = jax.tree.map(cat, jax.tree.map(lambda x: x[None], first), *(p[0] for p in parts))
+            us, info = jax.tree.map(cat, *(p[1:] for p in parts))
+            episodes = replay.Episodes(obs=o["observation"], ag=o["achieved_goal"], g=o["desired_goal"][:, :-1],
+                                       u=us, info={k: v for k, v in info.items() if k != "blowup"})
+            return episodes, info["blowup"], self._episode_stats(episodes, info["blowup"])
 
         def store(ts, episodes, blowup, key):
             ts = ddpg_her.store_episodes(ts, episodes, blowup, key, tc, layout)
             return ts.replace(env_steps=ts.env_steps + n * horizon)
 
-        self._reset = jax.jit(lambda keys: jax.vmap(env.reset)(keys))
-        self._step = jax.jit(step)
-        self._demo_step = jax.jit(demo_step)
-        self._rollout = jax.jit(scan_steps, static_argnums=5)
-        self._set = jax.jit(jax.vmap(env.set_contours))
-        self._noise = jax.jit(policy.new_noise, static_argnums=1)
-        self._store = jax.jit(store, donate_argnums=0)
-        self._stats = jax.jit(self._episode_stats)
+        # each piece takes one run's values; in a K-run program it is vmapped over their leading run axis
+        lift = (lambda f, axes: f) if runs == 1 else (lambda f, axes: jax.vmap(f, in_axes=axes))
+        self._begin = jax.jit(lift(begin, 0))
+        self._fold = jax.jit(lift(jax.random.fold_in, (0, None)))
+        part = lambda states, u, label, demo: jax.tree.map(lambda x: x[None],
+                                                           (states.obs, u, self._info(states, demo, label)))
+        with_demo = lambda f, axes: jax.jit(  # demo (the last argument) picks the program: bound before the vmap
+            lambda *a: lift(functools.partial(f, demo=a[-1]), axes)(*a[:-1]), static_argnums=len(axes))
+        self._scan = with_demo(scan_steps, (0, 0, 0, 0, None))
+        self._step_at = with_demo(step_at, (0, 0, 0, 0, None, None))
+        self._part = with_demo(part, (0, 0, 0))
+        self._set = jax.jit(lift(jax.vmap(env.set_contours), (0, 0)))
+        self._assemble = jax.jit(lift(assemble, (0, 0)))
+        self._store = jax.jit(lift(store, (0, 0, 0, 0)), donate_argnums=0)
+        self._flat = jax.jit(lambda s: jax.tree.map(lambda x: x.reshape((runs * n,) + x.shape[2:]), s))  # 0-size too
 
     def close(self):
         self.perception.close()
 
     def __call__(self, env, ts):
+        """(ts, metrics): a dict of the run's perception/* metrics, or with ``runs`` K a list of K."""
         t0 = time.perf_counter()
         self.perception.seconds.clear()
-        stats = []
-        for k in range(self.cfg.perceived_episodes):
-            key = jax.random.fold_in(ts.key, 0x9E5CE + k)  # ts.key advances every epoch
-            ts, s = self.episode(ts, key)
-            stats.append(s)
-        out = {f"perception/{k}": float(np.mean([s[k] for s in stats])) for k in stats[0] if k != "contours_max"}
-        out["perception/contours_max"] = float(max(s["contours_max"] for s in stats))
-        demos = []
+        learner, demos = [], []
+        for k in range(self.cfg.perceived_episodes):  # ts.key advances every epoch, not with the episodes stored
+            ts, s = self.episode(ts, self._fold(ts.key, 0x9E5CE + k))
+            learner.append(s)
         for k in range(self.cfg.demo_episodes):  # logged apart: the perception/* stats stay the learner's
-            ts, s = self.episode(ts, jax.random.fold_in(ts.key, 0xDE70 + k), demo=True)
+            ts, s = self.episode(ts, self._fold(ts.key, 0xDE70 + k), demo=True)
             demos.append(s)
-        for k in ("return", "revealed", "contour_gain", "blowup_rate") if demos else ():
-            out[f"perception/demo/{k}"] = float(np.mean([s[k] for s in demos]))
-        sec = self.perception.seconds
-        out.update({f"perception/{k}_s": float(sec[k]) for k in ("render", "hed", "count")})
-        out["perception/total_s"] = time.perf_counter() - t0
-        return ts, out
+        sec, total = self.perception.seconds, time.perf_counter() - t0
+        outs = []
+        for i in range(self.runs):
+            run = [s if self.runs == 1 else s[i] for s in learner]
+            out = {f"perception/{k}": float(np.mean([s[k] for s in run])) for k in run[0] if k != "contours_max"}
+            out["perception/contours_max"] = float(max(s["contours_max"] for s in run))
+            demo = [s if self.runs == 1 else s[i] for s in demos]
+            for k in ("return", "revealed", "contour_gain", "blowup_rate") if demo else ():
+                out[f"perception/demo/{k}"] = float(np.mean([s[k] for s in demo]))
+            out.update({f"perception/{k}_s": float(sec[k]) for k in ("render", "hed", "count")})
+            out["perception/total_s"] = total
+            outs.append(out)
+        return ts, outs[0] if self.runs == 1 else outs
 
     def episode(self, ts, key, explore: bool | None = None, demo: bool = False):
-        """One measured episode in every env slot, of the behaviour policy or (``demo``) of the scripted sweep;
-        returns (ts with the episodes stored, stats)."""
-        explore = self.cfg.perceive_explore if explore is None else explore
-        step = self._demo_step if demo else self._step
-        k_reset, k_noise, k_steps, k_her = jax.random.split(key, 4)
-        states = self._reset(jax.random.split(k_reset, self.n))
-        src = self.cfg.count_source  # what set_contours writes; the logged contour stats stay the HED counts
-        start = self.perception.measure(states, count_source=src)
-        if not self.env_counts:
-            states = self._set(states, jnp.asarray(start.source(src)))
-        noise = self._noise(k_noise, self.n)
-        keys = jax.random.split(k_steps, self.horizon)
-        # measure="episode": the steps before the last one measure nothing, so they run as one compiled scan
-        # (one dispatch instead of T-1; on a GPU shared by several runs, the dispatches dominated the hook)
-        scanned = self.horizon - 1 if self.cfg.measure == "episode" else 0
-        seq = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)  # per-step trees -> time-major
-        parts = [seq([(states.obs,)])]  # (obs,) then (obs, u, info) per step, time-major
-        if scanned:
-            states, part = self._rollout(ts, states, noise, keys[:scanned], jnp.asarray(explore), demo)
+        """One measured episode in every env slot (of every run: ``key`` then holds a key per run), of the
+        behaviour policy or (``demo``) of the scripted sweep; returns (ts with the episodes stored, stats), the
+        stats a list of one dict per run for ``runs`` K > 1."""
+        explore = jnp.asarray(self.cfg.perceive_explore if explore is None else explore)
+        states, noise, k_steps, k_her = self._begin(key)
+        start = self._measure(states)
+        states = self._written(states, start)
+        first, parts, end = states.obs, [], start
+        if self.scanned:
+            states, part = self._scan(ts, states, noise, k_steps, explore, demo)
             parts.append(part)
-        end = start
-        steps = []
-        for k in keys[scanned:]:
-            states, u, label = step(ts, states, noise, k, jnp.asarray(explore))
-            end = self.perception.measure(states, count_source=src)
-            if not self.env_counts:
-                states = self._set(states, jnp.asarray(end.source(src)))
-            steps.append((states.obs, u, self._info(states, demo, label)))
-        parts.append(seq(steps))
-        cat = lambda *x: jnp.moveaxis(jnp.concatenate(x), 0, 1)  # (T, N, ...) -> (N, T, ...)
-        o = jax.tree.map(cat, *(p[0] for p in parts))
-        us, info = jax.tree.map(cat, *(p[1:] for p in parts[1:]))
-        episodes = replay.Episodes(obs=o["observation"], ag=o["achieved_goal"], g=o["desired_goal"][:, :-1],
-                                   u=us, info={k: v for k, v in info.items() if k != "blowup"})
-        blowup = info["blowup"]
-        stats = jax.device_get(self._stats(episodes, blowup))
+        for t in range(self.scanned, self.horizon):
+            states, u, label = self._step_at(ts, states, noise, k_steps, t, explore, demo)
+            end = self._measure(states)
+            states = self._written(states, end)
+            parts.append(self._part(states, u, label, demo))
+        episodes, blowup, stats = self._assemble(first, parts)
+        stats = jax.device_get(stats)
         shardings = jax.tree.map(lambda x: x.sharding, ts)
         ts = jax.device_put(self._store(ts, episodes, blowup, k_her), shardings)  # as the compiled epoch expects
-        ok = ~np.asarray(blowup).any(1)  # a blown-up scene's render says nothing about decluttering
+        blowup = np.asarray(blowup)
+        if self.runs == 1:
+            return ts, self._host_stats(stats, start, end, blowup)
+        run = lambda m, i: m._replace(**{f: v[i] for f, v in m._asdict().items() if v is not None})
+        return ts, [self._host_stats({k: v[i] for k, v in stats.items()}, run(start, i), run(end, i), blowup[i])
+                    for i in range(self.runs)]
+
+    def _measure(self, states) -> Measurement:
+        """perception.measure of every env (of every run, as one batch), its counts shaped as the envs are."""
+        m = self.perception.measure(states if self.runs == 1 else self._flat(states),
+                                    count_source=self.cfg.count_source)
+        if self.runs == 1:
+            return m
+        return m._replace(**{f: np.reshape(v, (self.runs, self.n)) for f, v in m._asdict().items()
+                             if v is not None and f in ("counts", "visible", "depth_count")})
+
+    def _written(self, states, m: Measurement):
+        """The states with the measured count written in (set_contours), unless the env counts for itself."""
+        return states if self.env_counts else self._set(states, jnp.asarray(m.source(self.cfg.count_source)))
+
+    def _host_stats(self, stats: dict, start: Measurement, end: Measurement, blowup: np.ndarray) -> dict:
+        """One run's episode stats: the device's, and the counts of its scenes that did not blow up."""
+        ok = ~blowup.any(1)  # a blown-up scene's render says nothing about decluttering
         ok = ok if ok.any() else np.ones_like(ok)
         mean = lambda x: float(np.mean(x[ok]))
         stats.update(contours_start=mean(start.counts), contours=mean(end.counts),
                      contours_max=float(end.counts[ok].max()), contour_gain=mean(end.counts - start.counts),
                      visible_start=mean(start.visible), visible_end=mean(end.visible),
                      revealed=mean(end.visible - start.visible))
+        src = self.cfg.count_source
         if src in DEPTH_SOURCES:  # the rewarded count, beside the HED and ground-truth ones
             stats.update({f"{src}_start": mean(start.depth_count), f"{src}_end": mean(end.depth_count),
                           f"{src}_gain": mean(end.depth_count - start.depth_count)})
-        return ts, stats
+        return stats
 
     def _info(self, states, demo, label):
         """What a measured transition stores of its info (ddpg_her.stored_info), and its blowup flag."""

@@ -468,17 +468,21 @@ def _restack(states: list, like):
 
 def _epoch_end(on_epoch_end, env, ts, seconds: float, runs: int = 1):
     """(ts, [metrics of each run]) after the epoch-end hook, which takes one run's state: each run of a program in
-    turn. Its time and share of the epoch (all runs' hooks) are among the metrics."""
+    turn, or the program's state where the hook has that many ``runs`` (then it returns every run's metrics). Its
+    time and share of the epoch (all runs' hooks) are among the metrics."""
     if on_epoch_end is None:
         return ts, [{}] * runs
     t1 = time.perf_counter()
-    states, extras = [], []
-    for i in range(runs):
-        out = on_epoch_end(env, ts if runs == 1 else run_state(ts, i))
-        ts_i, extra = out if isinstance(out, tuple) else (out, {})  # (ts, metrics to log)
-        states.append(ts_i)
-        extras.append(extra)
-    ts = _restack(states, ts)
+    if runs > 1 and getattr(on_epoch_end, "runs", 1) == runs:  # a hook of the whole program (PerceptionLoop's)
+        ts, extras = on_epoch_end(env, ts)
+    else:
+        states, extras = [], []
+        for i in range(runs):
+            out = on_epoch_end(env, ts if runs == 1 else run_state(ts, i))
+            ts_i, extra = out if isinstance(out, tuple) else (out, {})  # (ts, metrics to log)
+            states.append(ts_i)
+            extras.append(extra)
+        ts = _restack(states, ts)
     hook_s = time.perf_counter() - t1
     return ts, [{**extra, "epoch_end_s": hook_s, "epoch_end_share": hook_s / (seconds + hook_s)} for extra in extras]
 

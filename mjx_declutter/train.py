@@ -100,7 +100,7 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         loop = make_device_measure(env, perception_cfg, params)
         hook = {"measure": loop.measure}
     else:
-        loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params)
+        loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params, runs=run_cfg.seeds)
         hook = {"on_epoch_end": loop}
     try:
         return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg, env=env, perception_cfg=perception_cfg, **hook)

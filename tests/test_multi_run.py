@@ -126,3 +126,28 @@ def test_resume_with_more_seeds_than_the_program_ran_names_the_missing_run(progr
     err = capsys.readouterr().err
     assert f"no checkpoint in {many}/seed0/checkpoints ({many} holds seed4, seed5, seed6: --seed names the first)" \
         in err, err
+
+
+# test_perception's end-to-end flags (so the one-run epoch comes from the disk cache), counting the depth regions
+DECLUTTER = ("--episode-length 4 --num-envs 2 --n-cycles 1 --n-batches 1 --layers 1 --hidden 16 --batch-size 8 "
+             "--buffer-size 64 --render-height 60 --render-width 80 --no-progress --count-source depth_regions "
+             "--perceived-episodes 2 --demo-episodes 1").split()
+
+
+@pytest.mark.slow
+def test_the_epoch_end_loop_of_a_program_plays_each_run_as_a_one_run_program(tmp_path):
+    """A declutter program of 2 runs, whose perception loop (runs=2) plays both runs' measured episodes at once (one
+    render, HED and count batch of both runs' envs): each run's log, with its perception/* metrics, and its
+    params after the second epoch (which learns from the measured episodes) equal a one-run program's."""
+    train.command([*DECLUTTER, "--epochs", "2", "--seed", "3", "--seeds", "2", "--logdir", str(tmp_path / "many")])
+    for seed in (4,):  # run 1 of the program: its slice of every batch
+        one = tmp_path / f"one{seed}"
+        train.command([*DECLUTTER, "--epochs", "2", "--seed", str(seed), "--logdir", str(one)])
+        lines, ref = _lines(tmp_path / "many" / f"seed{seed}"), _lines(one)
+        timing = lambda k: k.endswith(("_s", "_share")) or k in TIMING
+        assert {k for k in ref[-1] if k.startswith("perception/depth_regions")} and ref[-1]["perception/demo/return"]
+        _same_lines([{k: v for k, v in r.items() if not timing(k)} for r in lines],
+                    [{k: v for k, v in r.items() if not timing(k)} for r in ref])
+        for a, b in zip(_params(tmp_path / "many" / f"seed{seed}", 2), _params(one, 2)):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert _lines(tmp_path / "many" / "seed3")[-1] != _lines(tmp_path / "many" / "seed4")[-1]
