@@ -164,13 +164,11 @@ def test_unmeasured_steps_scan_like_the_step_loop(env, trainer_state, perception
     trainer, ts = trainer_state
     loop = PerceptionLoop(env, TCFG, PCFG, perception=perception)
     key = jax.random.PRNGKey(14)
-    k_reset, k_noise, k_steps, _ = jax.random.split(key, 4)
-    states = loop._reset(jax.random.split(k_reset, N))
+    states, noise, k_steps, _ = loop._begin(key)  # the episode's own reset and keys
     states = loop._set(states, jnp.asarray(perception.measure(states).counts))
-    noise = loop._noise(k_noise, N)
     us, ags = [], [states.obs["achieved_goal"]]
-    for k in jax.random.split(k_steps, T)[:-1]:
-        states, u, _ = loop._step(ts, states, noise, k, jnp.asarray(True))
+    for t in range(T - 1):  # the jitted step of a measured step (what measure="step" plays), one at a time
+        states, u, _ = loop._step_at(ts, states, noise, k_steps, t, jnp.asarray(True), False)
         us.append(u)
         ags.append(states.obs["achieved_goal"])
     at = int(ts.replay.insert_at)
