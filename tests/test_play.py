@@ -202,3 +202,30 @@ def test_a_broken_card_is_named(shelf, capsys):
     card.write_text(json.dumps({**raw, "epoch": 7}))
     assert "names epoch 7" in _exit_2(capsys, ["--pretrained", "tiny"])
     assert "--epoch is for --checkpoint" in _exit_2(capsys, ["--pretrained", "tiny", "--epoch", "1"])
+
+
+SHIPPED = ("declutter-camera",)  # the policies the README and docs/usage.md name
+
+
+def test_the_named_policies_ship():
+    assert set(SHIPPED) <= set(pretrained.names())
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_a_shipped_policy_loads_as_its_card_says(name):
+    """Each shipped policy: its card's epoch loads alone (no full checkpoint ships), in the card's task; the count
+    it saw in training is what its card's figures were measured with; its mean action on fresh scenes is finite
+    and inside the action box; and the write-up its card names is in the repository."""
+    import os
+    shipped = pretrained.get(name)
+    env, train_cfg, ps, epoch = ckpt.load_checkpoint(shipped.logdir, shipped.card.epoch)
+    assert epoch == shipped.card.epoch and env.cfg.task == shipped.card.task
+    assert ckpt.saved_epochs(shipped.logdir) == []  # the policy alone, 0.6 MB
+    assert ckpt.measured_count(shipped.logdir, epoch) == shipped.card.figures.get("trained_start_count")
+    small = DeclutterEnv(env.cfg, num_envs=2)
+    states = jax.vmap(small.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    from mjx_declutter.ddpg_her import make_policy
+    act = make_policy(small, train_cfg).mean(ps)
+    u = np.asarray(act(states, jax.random.PRNGKey(1)))
+    assert u.shape == (2, small.action_size) and np.isfinite(u).all() and np.abs(u).max() <= 1 + 1e-6
+    assert os.path.isfile(os.path.join(os.path.dirname(__file__), "..", shipped.card.results))
