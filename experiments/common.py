@@ -140,11 +140,12 @@ def host_cpu() -> str:
 
 class Trained(NamedTuple):
     """What `train_variants` got: one row per (variant, seed, epoch) with every logged metric, one note per failed
-    run, and, where a SIGTERM stopped the runs (--jobs > 1 only), a line saying so; their epochs so far are in
-    the rows."""
+    run, and, where a signal stopped the runs (SIGTERM to --jobs > 1, Ctrl-C or SIGTERM in process), a line saying
+    so and the exit status; their epochs so far are in the rows."""
     rows: list[dict]
     failed: list[str]
     stopped: str | None = None
+    status: int = 128 + signal.SIGTERM  # the exit status of a stop: 128 + the signal
 
 
 def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> Trained:
@@ -182,11 +183,19 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
     if args.jobs > 1:
         trained = _train_jobs(args, programs)
     else:
+        trained = Trained([], [])
         for label, _, argv in programs:
             print(f"{args.prog}: {label}, {_seeds(args)}: python -m mjx_declutter.train {' '.join(argv)}",
                   file=sys.stderr, flush=True)
-            train.command(argv)
-        trained = Trained(_logged(programs), [])
+            try:
+                train.command(argv)
+            except (cli.Interrupted, KeyboardInterrupt) as e:  # Ctrl-C (or SIGTERM inside an epoch): one line
+                why = str(e) if isinstance(e, cli.Interrupted) else "SIGINT: stopped before its epochs"
+                trained = Trained([], [], f"{label}: {why}; the epochs logged are in the CSV, and --resume "
+                                          "continues from each run's last checkpoint",
+                                  getattr(e, "status", 128 + signal.SIGINT))
+                break
+        trained = trained._replace(rows=_logged(programs))
     return trained._replace(rows=in_order(_logged(done) + trained.rows, variants, args.seeds))
 
 
@@ -403,12 +412,12 @@ def sweep(name: str, doc: str, title: str, base: Sequence[str], variants: dict[s
     """The whole script for a one-flag comparison."""
     args = parse(name, doc, list(variants), argv)
     trained = Trained(redraw(args, variants), []) if args.redraw else train_variants(args, base, variants)
-    rows, failed, stopped = trained
+    rows, failed, stopped, status = trained
     if rows or not failed:  # what the runs measured is written even when others failed or a SIGTERM stopped them
         finish(args, name, title, rows, extra_plot and (lambda rows: extra_plot(args, rows)))
     if stopped:
         print(f"{args.prog}: {stopped}", file=sys.stderr, flush=True)
-        sys.exit(128 + signal.SIGTERM)
+        sys.exit(status)
     if failed:
         cli.fail(args.prog, f"{len(failed)} variant(s) failed: {'; '.join(failed)}")
     return rows

@@ -137,6 +137,34 @@ def test_jobs_sigterm_stops_every_child_and_resume_continues_them(tmp_path, monk
     assert summary["ci95"] == pytest.approx(12.706 * np.std(by_seed, axis=0, ddof=1) / np.sqrt(2))
 
 
+@pytest.mark.slow
+def test_ctrl_c_of_an_in_process_grid_is_one_line_and_keeps_the_epochs(tmp_path, monkeypatch):
+    """Without --jobs the variants train in the script's own process: a Ctrl-C once a run holds a checkpoint ends
+    the script in one line and status 130, with no traceback; the CSV holds the epochs logged, and the run its
+    checkpoint for --resume."""
+    _cached_children(monkeypatch)
+    out = str(tmp_path / "exp1")
+    script = [sys.executable, os.path.join(ROOT, "experiments", "exp1_rewards.py"), "--quick", "--only", "exp5",
+              "--out", out, "--", "--epochs", "1000"]
+    parent = subprocess.Popen(script, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    run = os.path.join(out, "runs", "exp5", "seed0")
+    deadline = time.monotonic() + 600
+    try:
+        while not checkpoint.latest_epoch(run):
+            assert parent.poll() is None and time.monotonic() < deadline, parent.stderr.read() if parent.poll() else ""
+            time.sleep(0.2)
+        parent.send_signal(signal.SIGINT)
+        err = parent.communicate(timeout=120)[1]
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+    last = err.splitlines()[-1]
+    assert parent.returncode == 130 and "Traceback" not in err, err
+    assert last.startswith("experiments/exp1_rewards.py: exp5: SIGINT") and "--resume continues" in last, last
+    epochs = [int(r["epoch"]) for r in _rows(os.path.join(out, "exp1_rewards.csv"))]
+    assert epochs == _epochs_logged(run) and epochs[0] == 1 and checkpoint.latest_epoch(run) == epochs[-1]
+
+
 def _epochs_logged(logdir):
     try:
         with open(os.path.join(logdir, "metrics.jsonl")) as f:
