@@ -10,7 +10,7 @@ differences against the trained policy, and a plot.
     python experiments/objects_revealed.py --quick --checkpoint DIR   # toy: 4 scenes, 4 steps, 60x80, CPU
     python experiments/objects_revealed.py --checkpoint runs/declutter-multi-seed0   # 128 scenes x 50 steps
                                                                       # -> docs/results/objects_revealed
-    python experiments/objects_revealed.py --pretrained declutter --out revealed     # a shipped policy
+    python experiments/objects_revealed.py --pretrained declutter-camera   # a shipped policy -> objects_revealed-NAME
 
 Without --checkpoint only the three baselines run. The aim (issue 5): trained >= 2x random, and > sweep; each
 part counts as met only where its paired 95% CI (trained - 2 x random, trained - sweep) lies above 0.
@@ -56,7 +56,8 @@ def parser():
     p.add_argument("--epoch", type=cli.at_least(1), default=None, help="the checkpoint's epoch (default: the newest)")
     pretrained.add_flag(p)
     p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
-    p.add_argument("--out", default=None, help="output folder (default docs/results/objects_revealed)")
+    p.add_argument("--out", default=None, help="output folder (default docs/results/objects_revealed; with "
+                                               "--pretrained NAME, objects_revealed-NAME)")
     p.add_argument("--scenes", type=cli.at_least(2), default=None,
                    help="held-out scenes, at least 2 for a confidence interval (default 128, quick 4)")
     p.add_argument("--policies", nargs="+", choices=POLICIES, default=POLICIES,
@@ -182,7 +183,9 @@ def main(argv=None):
     from mjx_declutter.perception import Perception, PerceptionConfig
     pick = cli.sizer(a.quick)
     n, h, w = pick(a.scenes, 4, 128), pick(a.render_height, 60, 240), pick(a.render_width, 80, 320)
-    out = a.out or os.path.join("docs", "results", "objects_revealed")
+    # a shipped policy's figures are the package's (its card): its new ones go to the working directory
+    out = a.out or (f"objects_revealed-{a.pretrained}" if a.pretrained else os.path.join("docs", "results",
+                                                                                         "objects_revealed"))
     try:
         pretrained.checkpoint_of(a)
         for flag, folder in (("--checkpoint", a.checkpoint), ("--baselines", a.baselines)):

@@ -3,7 +3,7 @@
     python -m mjx_declutter.play --checkpoint runs/declutter-seed0                 # -> .../play.mp4
     python -m mjx_declutter.play --checkpoint runs/declutter-seed0 --side-by-side --out play.gif
     python -m mjx_declutter.play --policy sweep --preset multi --out sweep.mp4       # a baseline, no checkpoint
-    python -m mjx_declutter.play --pretrained declutter --side-by-side               # a shipped policy (pretrained.py)
+    python -m mjx_declutter.play --pretrained declutter-camera --side-by-side        # a shipped policy (pretrained.py)
 
 ``--side-by-side`` puts three panels in each frame: the camera view (arm shown), HED's edge map of the view
 the perception loop sees (arm hidden), and that view with the counted contours drawn and the count, the

@@ -4,8 +4,8 @@ Each one is a folder ``assets/policies/<name>/``: ``policy/<epoch>`` (the actor 
 layout `checkpoint.load_checkpoint` reads on any machine, 0.6 MB) and ``card.json``, a `Card`: what it is, the
 commands that trained it, the card and software it trained on, and what it measured.
 
-    python -m mjx_declutter.play --pretrained declutter --side-by-side      # -> play-declutter.mp4
-    python experiments/objects_revealed.py --pretrained declutter           # its held-out figures again
+    python -m mjx_declutter.play --pretrained declutter-camera --side-by-side   # -> play-declutter-camera.mp4
+    python experiments/objects_revealed.py --pretrained declutter-camera       # -> objects_revealed-declutter-camera
 
 A run of your own becomes one with ``play --checkpoint RUN --epoch E --export-policy assets/policies/NAME``
 and a card.json beside it.

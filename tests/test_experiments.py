@@ -270,6 +270,20 @@ def test_select_epoch_chooses_on_validation_scenes_and_reads_back(tiny_run, tmp_
 
 
 @pytest.mark.slow
+@pytest.mark.slow
+def test_objects_revealed_measures_a_shipped_policy_into_the_working_directory(tmp_path, monkeypatch):
+    """--pretrained NAME plays the package's policy at its card's epoch, seeded with the count it trained on, and
+    writes its table to objects_revealed-NAME in the working directory, never over docs/results."""
+    monkeypatch.chdir(tmp_path)
+    objects_revealed.main(["--quick", "--pretrained", "declutter-camera", "--policies", "trained", "--scenes", "2"])
+    with open(tmp_path / "objects_revealed-declutter-camera" / "card.json") as f:
+        card = json.load(f)
+    assert card["pretrained"] == "declutter-camera" and card["checkpoint_epoch"] == 18
+    assert card["trained_start_count"] == "depth_regions" and card["policy_view"]["obs_time"]
+    assert [r["policy"] for r in _rows(tmp_path / "objects_revealed-declutter-camera" / "objects_revealed.csv")] \
+        == ["trained", "trained"]
+
+
 def test_objects_revealed_quick_noop(tmp_path, capsys):
     out = str(tmp_path / "rev")
     objects_revealed.main(["--quick", "--preset", "single", "--policies", "noop", "--scenes", "2", "--out", out])
