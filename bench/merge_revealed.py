@@ -54,7 +54,7 @@ def main(argv=None):
     c = cards[0]
     a = argparse.Namespace(preset=c["preset"], quick=c.get("quick", False), batch=c["scenes"] // c["scene_batches"],
                            scene_key=c["held_out_key"], checkpoint=c["checkpoint"], epoch=c["checkpoint_epoch"],
-                           baselines=None)
+                           baselines=None, pretrained=c.get("pretrained"), start_count=c.get("trained_start_count"))
     env = DeclutterEnv(config.preset(c["preset"], episode_length=c["episode_length"], **c["policy_view"]))
     card = rev.common.card
     rev.common.card = lambda: {k: c[k] for k in ("device", "platform", "device_count", "jax", "date")}  # the parts'
