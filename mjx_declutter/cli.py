@@ -70,7 +70,8 @@ def compile_cache(min_compile_secs: float = 1.0) -> str | None:
         if folder.lower() == "off":
             return None
         jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_secs)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:  # JAX's own setting, where given, stays
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_secs)
     return folder
 
 

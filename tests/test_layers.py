@@ -20,7 +20,7 @@ LAYERS = (
     ("learner", ("replay", "ddpg_her")),
     ("perception", ("contours", "depth_count", "counter", "hed_flax", "render", "perception")),
     ("gym", ("gym",)),
-    ("runs", ("job", "checkpoint", "runner")),
+    ("runs", ("job", "checkpoint", "runner", "pretrained")),
     ("commands", ("train", "play", "__main__")),
 )
 LAYER = {m: i for i, (_, mods) in enumerate(LAYERS) for m in mods}
