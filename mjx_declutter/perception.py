@@ -329,18 +329,18 @@ class PerceptionLoop:
         self.perception.seconds.clear()
         learner, demos = [], []
         for k in range(self.cfg.perceived_episodes):  # ts.key advances every epoch, not with the episodes stored
-            ts, s = self.episode(ts, self._fold(ts.key, 0x9E5CE + k))
+            ts, s = self._episode(ts, self._fold(ts.key, 0x9E5CE + k))
             learner.append(s)
         for k in range(self.cfg.demo_episodes):  # logged apart: the perception/* stats stay the learner's
-            ts, s = self.episode(ts, self._fold(ts.key, 0xDE70 + k), demo=True)
+            ts, s = self._episode(ts, self._fold(ts.key, 0xDE70 + k), demo=True)
             demos.append(s)
         sec, total = self.perception.seconds, time.perf_counter() - t0
         outs = []
         for i in range(self.runs):
-            run = [s if self.runs == 1 else s[i] for s in learner]
+            run = [s[i] for s in learner]
             out = {f"perception/{k}": float(np.mean([s[k] for s in run])) for k in run[0] if k != "contours_max"}
             out["perception/contours_max"] = float(max(s["contours_max"] for s in run))
-            demo = [s if self.runs == 1 else s[i] for s in demos]
+            demo = [s[i] for s in demos]
             for k in ("return", "revealed", "contour_gain", "blowup_rate") if demo else ():
                 out[f"perception/demo/{k}"] = float(np.mean([s[k] for s in demo]))
             out.update({f"perception/{k}_s": float(sec[k]) for k in ("render", "hed", "count")})
@@ -352,6 +352,11 @@ class PerceptionLoop:
         """One measured episode in every env slot (of every run: ``key`` then holds a key per run), of the
         behaviour policy or (``demo``) of the scripted sweep; returns (ts with the episodes stored, stats), the
         stats a list of one dict per run for ``runs`` K > 1."""
+        ts, stats = self._episode(ts, key, explore, demo)
+        return ts, stats[0] if self.runs == 1 else stats
+
+    def _episode(self, ts, key, explore: bool | None = None, demo: bool = False):
+        """``episode``, its stats a list of one dict per run whatever the number of runs."""
         explore = jnp.asarray(self.cfg.perceive_explore if explore is None else explore)
         states, noise, k_steps, k_her = self._begin(key)
         start = self._measure(states)
@@ -371,7 +376,7 @@ class PerceptionLoop:
         ts = jax.device_put(self._store(ts, episodes, blowup, k_her), shardings)  # as the compiled epoch expects
         blowup = np.asarray(blowup)
         if self.runs == 1:
-            return ts, self._host_stats(stats, start, end, blowup)
+            return ts, [self._host_stats(stats, start, end, blowup)]
         run = lambda m, i: m._replace(**{f: v[i] for f, v in m._asdict().items() if v is not None})
         return ts, [self._host_stats({k: v[i] for k, v in stats.items()}, run(start, i), run(end, i), blowup[i])
                     for i in range(self.runs)]
