@@ -18,7 +18,9 @@ NOT a library module: the scripts import it from this folder. Every script takes
                       continues it. Without --resume, a run already in --out is an error and nothing is overwritten
     --redraw          train nothing: write the CSV, PNG and card.json again from the metrics.jsonl of the runs in
                       --out, checkpoints or not; card.json keeps the device of the card.json already there
-    --jobs N          variants at once (default 1: one after another, in this process). N > 1 runs each variant's
+    --jobs N          variants at once (default 1: in this process, one after another, except that variants
+                      differing in one value of mjx_declutter.variants.FIELDS, such as exp1's rewards and exp3's
+                      HER strategies, train as one `train --vary` program of all their runs). N > 1 runs each variant's
                       program as a `python -m mjx_declutter.train` subprocess, up to N sharing the device, each with
                       XLA_PYTHON_CLIENT_MEM_FRACTION min(0.75, 0.9 / N) unless set, and its output in
                       <out>/runs/<label>/train.log. A SIGTERM to the script stops every running child (each resumes
@@ -150,12 +152,14 @@ class Trained(NamedTuple):
 
 def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence[str]]) -> Trained:
     """Train each variant as one program of its --seeds learners (`train --seeds K`: seed s of it equals a
-    one-run training of seed s), logging to <out>/runs/<label>/seed<s>. With --jobs 1 a failure ends the program
-    at once, with more the other variants finish first. Every run's rows are read back from its metrics.jsonl, so
-    a resumed run's include the epochs of the earlier invocations."""
+    one-run training of seed s), logging to <out>/runs/<label>/seed<s>. With --jobs 1, variants that differ in
+    one value only (`shared_field`: exp1's rewards, exp3's strategies) train as one program of all their runs
+    (`train --vary`), and a failure ends the script at once; with more, each variant is a program of its own
+    in a subprocess, and a failure lets the others finish. Every run's rows are read back from its
+    metrics.jsonl, so a resumed run's include the epochs of the earlier invocations."""
     from mjx_declutter import job, train
     size, train_parser = QUICK if args.quick else FULL, job.parser()  # parsed once per variant for its --epochs
-    programs, done = [], []  # (label, logdirs, argv) to train; (label, logdirs) already at their --epochs
+    programs, done = [], []  # (name, [(label, logdirs)], argv) to train; (label, logdirs) at their --epochs
     for label in _selected(args, variants):
         logdirs = seed_dirs(args, label)
         top = logdirs[0] if args.seeds == 1 else os.path.dirname(logdirs[0])  # train's own layout for K runs
@@ -179,13 +183,21 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
                                     f"--epochs {n} to read them back, or move them away" if n < epochs else
                                     f"{d} holds its {n} epochs as logs only while other seeds of {label} must "
                                     "train: a variant's seeds train as one program; train them in another --out")
-        programs.append((label, logdirs, argv + ["--resume"] * any(e is not None for e in latest)))
+        programs.append((label, [(label, logdirs)], argv + ["--resume"] * any(e is not None for e in latest)))
+    field = shared_field(variants)
+    if field and args.jobs == 1 and len(programs) > 1 and len({"--resume" in a for *_, a in programs}) == 1:
+        runs = [run for _, r, _ in programs for run in r]
+        values = ",".join(label for label, _ in runs)
+        argv = [*size, *base, "--vary", f"{field}={values}", "--seed", "0", "--seeds", str(args.seeds), "--logdir",
+                os.path.join(args.out, "runs"), "--no-progress", *args.extra] + ["--resume"] * ("--resume" in
+                                                                                         programs[0][2])
+        programs = [(f"vary-{field.replace('_', '-')}", runs, argv)]
     if args.jobs > 1:
         trained = _train_jobs(args, programs)
     else:
         trained = Trained([], [])
         for label, _, argv in programs:
-            print(f"{args.prog}: {label}, {_seeds(args)}: python -m mjx_declutter.train {' '.join(argv)}",
+            print(f"{args.prog}: {label}, {_seeds(args, argv)}: python -m mjx_declutter.train {' '.join(argv)}",
                   file=sys.stderr, flush=True)
             try:
                 train.command(argv)
@@ -195,12 +207,31 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
                                           "continues from each run's last checkpoint",
                                   getattr(e, "status", 128 + signal.SIGINT))
                 break
-        trained = trained._replace(rows=_logged(programs))
+        trained = trained._replace(rows=_logged(_runs(programs)))
     return trained._replace(rows=in_order(_logged(done) + trained.rows, variants, args.seeds))
 
 
-def _seeds(args: Args) -> str:
-    return "seed 0" if args.seeds == 1 else f"seeds 0-{args.seeds - 1} in one program"
+def _runs(programs: Sequence[tuple]) -> list[tuple]:
+    """The (label, logdirs) of every variant the programs train."""
+    return [run for _, runs, _ in programs for run in runs]
+
+
+def _seeds(args: Args, argv: Sequence[str]) -> str:
+    seeds = "seed 0" if args.seeds == 1 else f"seeds 0-{args.seeds - 1}"
+    return f"{seeds} of each value in one program" if "--vary" in argv else (
+        seeds + " in one program" * (args.seeds > 1))
+
+
+def shared_field(variants: dict[str, Sequence[str]]) -> str | None:
+    """The field each variant sets alone, with its label as the value (``--her future``), where that field is a
+    value of one program (mjx_declutter.variants.FIELDS): its variants then train as one `train --vary` program."""
+    from mjx_declutter import variants as variants_lib
+    flags = {tuple(v[:1]) for v in variants.values()}
+    if len(flags) != 1 or any(len(v) != 2 for v in variants.values()):
+        return None
+    field = next(iter(flags))[0].lstrip("-").replace("-", "_") if next(iter(flags)) else None
+    ok = field in variants_lib.FIELDS and all(label == v[1] for label, v in variants.items())
+    return field if ok else None
 
 
 def in_order(rows: list[dict], variants: Iterable[str], seeds: int) -> list[dict]:
@@ -211,10 +242,10 @@ def in_order(rows: list[dict], variants: Iterable[str], seeds: int) -> list[dict
 
 
 def _logged(programs: Sequence[tuple]) -> list[dict]:
-    """The epoch records in the metrics.jsonl of each (label, logdirs, ...)'s runs, tagged with its variant and
+    """The epoch records in the metrics.jsonl of each (label, logdirs)'s runs, tagged with its variant and
     seed (a program's records carry their own ``seed`` and ``runs``; ``seed`` is the same)."""
     rows = []
-    for label, logdirs, *_ in programs:
+    for label, logdirs in programs:
         for seed, logdir in enumerate(logdirs):
             metrics = os.path.join(logdir, "metrics.jsonl")
             if os.path.exists(metrics):
@@ -255,14 +286,14 @@ def _train_jobs(args: Args, programs: list[tuple]) -> Trained:
     stopped = threading.Event()
 
     def one(program) -> int | None:
-        label, logdirs, argv = program
+        label, _, argv = program
         log_path = train_log(args, label)
         t0 = time.perf_counter()
         with lock:  # a SIGTERM handled after this block sees the child, and one handled before starts none
             if stopped.is_set():
                 return None
             os.makedirs(os.path.dirname(log_path), exist_ok=True)
-            print(f"{args.prog}: {label}: started, {_seeds(args)}, log {log_path}: python -m mjx_declutter.train "
+            print(f"{args.prog}: {label}: started, {_seeds(args, argv)}, log {log_path}: python -m mjx_declutter.train "
                   f"{' '.join(argv)}", file=sys.stderr, flush=True)
             with open(log_path, "a") as log:  # a resumed or restarted program's log goes on after the earlier one
                 child = subprocess.Popen([sys.executable, "-m", "mjx_declutter.train", *argv],
@@ -296,7 +327,7 @@ def _train_jobs(args: Args, programs: list[tuple]) -> Trained:
             if not stopped.is_set():
                 continue
         read.append(program)
-    rows = _logged(read)
+    rows = _logged(_runs(read))
     if not stopped.is_set():
         return Trained(rows, failed)
     ended = sum(code is not None for code in codes)

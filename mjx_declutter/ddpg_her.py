@@ -23,14 +23,14 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
-from typing import Any, Callable, Literal, NamedTuple, Optional
+from typing import Any, Callable, Literal, NamedTuple, Optional, Sequence
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
 
-from mjx_declutter import noisy, replay, sharding
+from mjx_declutter import noisy, replay, sharding, variants
 from mjx_declutter.config import check_finite, option
 from mjx_declutter.networks import Actor, Critic, Normaliser
 
@@ -214,11 +214,13 @@ class Policy(NamedTuple):
         return act
 
 
-def make_policy(env, cfg: TrainConfig, nets: Optional[Networks] = None) -> Policy:
+def make_policy(env, cfg: TrainConfig, nets: Optional[Networks] = None, cfgs: Sequence[TrainConfig] = ()) -> Policy:
     """The behaviour policy of a TrainConfig: Gaussian + uniformly random actions (the HER reference), or NoisyNet
-    layers whose ε is held fixed per env and episode (thesis §6.2.3); ``explore=False`` is the mean policy."""
+    layers whose ε is held fixed per env and episode (thesis §6.2.3); ``explore=False`` is the mean policy.
+    ``cfgs``: the configs of a many-run program's runs, where they differ in the noise scales (variants.py)."""
     nets = make_networks(env, cfg) if nets is None else nets
     kind = nets.noise_kind
+    cfgs = tuple(cfgs) or (cfg,)
 
     def normalise(ps, o, g):
         o = ps.obs_norm.normalise(jnp.clip(o, -cfg.clip_obs, cfg.clip_obs), cfg.norm_eps, cfg.norm_clip)
@@ -233,10 +235,12 @@ def make_policy(env, cfg: TrainConfig, nets: Optional[Networks] = None) -> Polic
         u = nets.pi(ps.actor_params, nets.actor_noise0, og)
         if cfg.noise == "gaussian":
             k_n, k_r, k_p = jax.random.split(key, 3)
-            noisy_u = jnp.clip(u + cfg.noise_eps * cfg.max_u * jax.random.normal(k_n, u.shape),
+            noise_eps, random_eps = (variants.per_run(cfgs, lambda c, f=f: getattr(c, f))
+                                     for f in ("noise_eps", "random_eps"))
+            noisy_u = jnp.clip(u + noise_eps * cfg.max_u * jax.random.normal(k_n, u.shape),
                                -cfg.max_u, cfg.max_u)
             rand = jax.random.uniform(k_r, u.shape, minval=-cfg.max_u, maxval=cfg.max_u)
-            noisy_u = jnp.where(jax.random.bernoulli(k_p, cfg.random_eps, (u.shape[0], 1)), rand, noisy_u)
+            noisy_u = jnp.where(jax.random.bernoulli(k_p, random_eps, (u.shape[0], 1)), rand, noisy_u)
             u = jnp.where(explore, noisy_u, u)
         return u
 
@@ -315,14 +319,22 @@ def _tree_mean_finite(tree: Any, w: jax.Array | float = 1.0) -> Any:
     return jax.tree.map(mean, tree)
 
 
-def store_episodes(ts: TrainingState, episodes, blowup, key, cfg: TrainConfig, layout) -> TrainingState:
+def her_values(cfgs: Sequence[TrainConfig]):
+    """(strategy, replay_k) of the run being traced: names and numbers, or traced where the runs differ."""
+    return (variants.per_run(cfgs, lambda c: c.her, replay.STRATEGIES.index),
+            variants.per_run(cfgs, lambda c: c.replay_k))
+
+
+def store_episodes(ts: TrainingState, episodes, blowup, key, cfg: TrainConfig, layout,
+                   cfgs: Sequence[TrainConfig] = ()) -> TrainingState:
     """Insert episodes into the replay buffer (in ``layout``) and update the normalisers with their valid
-    transitions, goals HER-relabelled as at sample time. ``env_steps`` is the caller's to count."""
+    transitions, goals HER-relabelled as at sample time. ``env_steps`` is the caller's to count. ``cfgs``: the
+    configs of a many-run program's runs, where they differ in the HER strategy or replay_k (variants.py)."""
     n_envs, horizon = blowup.shape[0], episodes.obs.shape[1] - 1
     valid = replay.episode_valid(episodes, blowup)
     clean = replay.sanitise(episodes)
     mask = jnp.broadcast_to(valid[:, None], (n_envs, horizon))
-    goals = replay.relabel_all(key, clean, valid, cfg.her, cfg.replay_k)
+    goals = replay.relabel_all(key, clean, valid, *her_values(tuple(cfgs) or (cfg,)))
     clip = lambda x: jnp.clip(x, -cfg.clip_obs, cfg.clip_obs)
     return ts.replace(replay=replay.insert(ts.replay, episodes, blowup, layout),
                       obs_norm=ts.obs_norm.update(clip(clean.obs[:, :horizon]), mask),
@@ -375,7 +387,8 @@ def check_env(env, cfg: TrainConfig, demo_policy: Optional[Callable]) -> None:
 
 
 def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
-               demo_policy: Optional[Callable] = None, runs: int = 1, measure: Optional[Callable] = None) -> Trainer:
+               demo_policy: Optional[Callable] = None, runs: int = 1, measure: Optional[Callable] = None,
+               run_cfgs: Sequence[TrainConfig] = ()) -> Trainer:
     """Build the compiled DDPG+HER learner for ``env`` (a GoalEnv built for ``cfg.num_envs`` envs) on ``mesh``
     (default: all devices). ``demo_policy(states, key) -> actions in [-1, 1]`` (batched, jittable; rollout.py's
     policies) is what the first ``cfg.demo_envs`` envs of every training rollout play, and with ``cfg.dagger``
@@ -389,10 +402,18 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
     ``measure(states) -> (count, stats)`` (perception.make_device_measure: render, HED and contour count inside
     the program) measures every episode of every cycle after its reset and after its last step and writes the
     count into the env state (env.set_contours), so that every stored transition carries measured counts; the
-    rollout stats then add the counts' and visible objects' start, end and gain (``revealed``)."""
+    rollout stats then add the counts' and visible objects' start, end and gain (``revealed``).
+
+    ``run_cfgs`` (one per run; default: ``cfg`` for every run) lets the runs differ in the values of
+    variants.TRAIN_FIELDS (the HER strategy, the noise scales, ...): run i then behaves as a one-run learner of
+    ``run_cfgs[i]``. The env's runs may differ in its reward likewise (env.make_env's ``run_cfgs``)."""
     cfg.validate()
     if not (isinstance(runs, int) and runs >= 1):
         raise ValueError(f"runs must be an int >= 1, got {runs!r}")
+    cfgs = tuple(run_cfgs) or (cfg,)
+    if len(cfgs) not in (1, runs):
+        raise ValueError(f"run_cfgs holds {len(cfgs)} configs for {runs} runs")
+    variants.check(cfgs)
     if runs > 1 and getattr(env, "impl", "jax") == "warp":  # its contact buffers hold one run's envs
         raise ValueError(f"--seeds {runs} runs under --impl jax: MuJoCo Warp's buffers are sized for one run's envs")
     check_env(env, cfg, demo_policy)
@@ -401,12 +422,12 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
     horizon, n_envs = env.episode_length, cfg.num_envs
     capacity = max(cfg.buffer_size // horizon // n_envs, 1) * n_envs
     nets = make_networks(env, cfg)
-    policy = make_policy(env, cfg, nets)
+    policy = make_policy(env, cfg, nets, cfgs)
     trace_counts = collections.Counter()
     layout = replay.Layout(mesh.size, n_envs)
     split = lambda tree: sharding.constrain(tree, mesh)  # axis 0 over the devices
     rollout = _make_rollout(env, cfg, policy, demo_policy, split, measure)
-    learn, sgd_step = _make_learn(env, cfg, nets, policy, layout, split)
+    learn, sgd_step = _make_learn(env, cfg, nets, policy, layout, split, cfgs)
 
     cycles, finish, total = _make_cycles(cfg, rollout, learn, n_envs)
 
@@ -427,7 +448,7 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
     init = _make_init(env, cfg, nets, capacity, trace_counts)
     fns = {"init": init, "epoch": epoch, "chunk": chunk, "finish": finish, "evaluate": evaluate}
     if runs > 1:  # the same functions over a leading run axis of the state, the keys and the outputs
-        fns = {name: jax.vmap(f) for name, f in fns.items() if name != "chunk"}
+        fns = {name: variants.run_vmap(f) for name, f in fns.items() if name != "chunk"}
         fns["chunk"] = functools.partial(_chunk_runs, chunk)
     state_sh = sharding.state_shardings(jax.eval_shape(fns["init"], init_keys(0, runs)), mesh,
                                         lambda ts: ts.replay.episodes, axis=int(runs > 1))
@@ -439,7 +460,8 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
         if src == layout:
             return ts
         move_one = lambda ts: ts.replace(replay=replay.relayout(ts.replay, src, layout))
-        move = jax.jit(move_one if runs == 1 else jax.vmap(move_one), out_shardings=state_sh, donate_argnums=0)
+        move = jax.jit(move_one if runs == 1 else variants.run_vmap(move_one), out_shardings=state_sh,
+                       donate_argnums=0)
         return move(ts)
 
     return Trainer(init=jax.jit(fns["init"], out_shardings=state_sh),
@@ -452,11 +474,12 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
                    reset=jax.jit(lambda key: _reset_envs(env, split, key, n_envs)), policy=policy, runs=runs)
 
 
-def init_keys(seed: int, runs: int = 1) -> jax.Array:
-    """``Trainer.init``'s key: that of seed ``seed`` for one run, else the stacked keys of seeds seed..seed+runs−1."""
-    if runs == 1:
+def init_keys(seed: int, runs: int = 1, variants: int = 1) -> jax.Array:
+    """``Trainer.init``'s key: that of seed ``seed`` for one run, else the stacked keys of seeds seed..seed+runs−1,
+    repeated for each of ``variants`` (a --vary program's runs: its values' seeds, value by value)."""
+    if runs * variants == 1:
         return jax.random.PRNGKey(seed)
-    return jnp.stack([jax.random.PRNGKey(seed + i) for i in range(runs)])
+    return jnp.stack([jax.random.PRNGKey(seed + i) for _ in range(variants) for i in range(runs)])
 
 
 def run_state(ts, i: int):
@@ -471,7 +494,7 @@ def stack_runs(states: list):
 
 def _chunk_runs(chunk, ts, start, k: int):
     """``chunk`` over a leading run axis (the cycle index and count are shared)."""
-    return jax.vmap(lambda t: chunk(t, start, k))(ts)
+    return variants.run_vmap(lambda t: chunk(t, start, k))(ts)
 
 
 def _make_cycles(cfg: TrainConfig, rollout, learn, n_envs: int):
@@ -609,14 +632,17 @@ def _rollout_stats(env, cfg: TrainConfig, episodes, blowup, final, reward, metri
     return stats
 
 
-def _make_learn(env, cfg: TrainConfig, nets: Networks, policy: Policy, layout, split):
+def _make_learn(env, cfg: TrainConfig, nets: Networks, policy: Policy, layout, split,
+                cfgs: Sequence[TrainConfig] = ()):
     """(learn, sgd_step): learn(ts, episodes, blowup, key) stores one rollout, then makes n_batches updates and
-    the target updates of the HER reference's cycle; sgd_step(ts) is one critic + actor update."""
+    the target updates of the HER reference's cycle; sgd_step(ts) is one critic + actor update. ``cfgs``: the
+    runs' configs (make_train's run_cfgs), read in the traced run."""
     horizon = env.episode_length
+    cfgs = tuple(cfgs) or (cfg,)
     gamma = cfg.gamma if cfg.gamma is not None else 1.0 - 1.0 / horizon
-    critic_loss, actor_loss = make_losses(nets.pi, nets.q, gamma, target_clip_range(cfg, env, gamma),
-                                          cfg.action_l2, cfg.max_u, cfg.bc_weight, cfg.bc_q_filter,
-                                          cfg.dagger)
+    losses = lambda: make_losses(nets.pi, nets.q, gamma, target_clip_range(cfg, env, gamma),
+                                 variants.per_run(cfgs, lambda c: c.action_l2), cfg.max_u, cfg.bc_weight,
+                                 cfg.bc_q_filter, cfg.dagger)  # at trace time: action_l2 may be the run's
     actor_opt, critic_opt = optax.adam(cfg.lr_actor), optax.adam(cfg.lr_critic)
 
     def update_noise(key):
@@ -628,7 +654,8 @@ def _make_learn(env, cfg: TrainConfig, nets: Networks, policy: Policy, layout, s
                 "target_critic": draw(nets.critic_noise0, k[3], nets.critic_kind)}
 
     def sgd_step(ts):
-        buf, tr = replay.sample(ts.replay, cfg.batch_size, cfg.her, cfg.replay_k, env.compute_reward, layout,
+        critic_loss, actor_loss = losses()
+        buf, tr = replay.sample(ts.replay, cfg.batch_size, *her_values(cfgs), env.compute_reward, layout,
                                 cfg.demo_fraction)
         tr = split(tr)  # data parallel: each device takes batch_size / D rows; the loss means sum over devices
         batch = {"og": policy.normalise(ts, tr.o, tr.g), "og2": policy.normalise(ts, tr.o2, tr.g), "u": tr.u,
@@ -660,7 +687,7 @@ def _make_learn(env, cfg: TrainConfig, nets: Networks, policy: Policy, layout, s
         return ts, losses
 
     def learn(ts, episodes, blowup, key):
-        ts = store_episodes(ts, episodes, blowup, key, cfg, layout)
+        ts = store_episodes(ts, episodes, blowup, key, cfg, layout, cfgs)
         ts = ts.replace(env_steps=ts.env_steps + cfg.num_envs * horizon)
         ts, losses = jax.lax.scan(update_step, ts, jnp.arange(cfg.n_batches))
         if not cfg.target_every:

@@ -12,7 +12,7 @@ MuJoCo C). `reset(key)` and `step(state, action)` are pure and unbatched; batch 
 import abc
 import contextlib
 import io
-from typing import Any, Dict, NamedTuple, Optional, Tuple
+from typing import Any, Dict, NamedTuple, Optional, Sequence, Tuple
 
 import flax.struct
 import jax
@@ -23,7 +23,7 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):  # MJX prints "Failed to import warp" when warp-lang is absent
     from mujoco import mjx
 
-from mjx_declutter import appearance, config, raycount, scene
+from mjx_declutter import appearance, config, raycount, scene, variants
 from mjx_declutter.appearance import hsv_to_rgb, quat_mul
 from mjx_declutter.config import EnvConfig
 
@@ -133,12 +133,19 @@ class GoalEnv(abc.ABC):
         return {}
 
 
-def make_env(cfg: EnvConfig, num_envs: int = 1) -> "FetchEnv":
-    """The env of cfg.task (`ReachEnv`, `PushEnv` or `DeclutterEnv`), for `num_envs` vmapped envs."""
+def make_env(cfg: EnvConfig, num_envs: int = 1, run_cfgs: Sequence[EnvConfig] = ()) -> "FetchEnv":
+    """The env of cfg.task (`ReachEnv`, `PushEnv` or `DeclutterEnv`), for `num_envs` vmapped envs.
+
+    ``run_cfgs`` (one per run of a many-run program, each differing from ``cfg`` at most in
+    variants.ENV_FIELDS): the reward each run's steps pay, read in the traced run (variants.py)."""
     tasks = {"reach": ReachEnv, "push": PushEnv, "declutter": DeclutterEnv}
     if cfg.task not in tasks:
         raise ValueError(f"task must be one of {tuple(tasks)}, got {cfg.task!r}")
-    return tasks[cfg.task](cfg, num_envs=num_envs)
+    env = tasks[cfg.task](cfg, num_envs=num_envs)
+    if run_cfgs:
+        variants.check((cfg, *run_cfgs))
+        env.run_cfgs = tuple(c.validate() for c in run_cfgs)
+    return env
 
 
 class FetchEnv(GoalEnv):
@@ -154,6 +161,7 @@ class FetchEnv(GoalEnv):
     action_size = 4
     reward_range = (-1.0, 0.0)  # Fetch's sparse reward: -1 until the goal is within distance_threshold
     ray_counter: Optional[raycount.RayCounter] = None  # the env's own visible-object count (DeclutterEnv)
+    run_cfgs: Tuple[EnvConfig, ...] = ()  # a many-run program's configs, where their rewards differ (make_env)
 
     def __init__(self, cfg: EnvConfig, num_envs: int = 1):
         self.cfg = cfg.validate()
@@ -792,8 +800,9 @@ class DeclutterEnv(FetchEnv):
 
     def _reward_and_terms(self, achieved_goal, desired_goal, info):
         terms = self.compute_terms(achieved_goal, desired_goal, info)
-        scales = {**REWARD_SCALES[self.cfg.reward], OFF_TABLE_TERM: -self.cfg.off_table_penalty}
-        reward = sum(scales[k] * terms[k] for k in scales if k in terms)
+        cfgs = self.run_cfgs or (self.cfg,)  # a many-run program's runs may pay different Table 7.1 functions
+        paid = [k for k in terms if any(_scale(c, k) for c in cfgs)]
+        reward = sum(variants.per_run(cfgs, lambda c, k=k: _scale(c, k)) * terms[k] for k in paid)
         return jnp.asarray(reward, jnp.float32), terms
 
     def is_success(self, achieved_goal, desired_goal) -> jax.Array:
@@ -805,6 +814,11 @@ class DeclutterEnv(FetchEnv):
         batch = achieved_goal.shape[:-1]
         d = jnp.linalg.norm((achieved_goal - desired_goal).reshape(batch + (r, 3)), axis=-1)
         return (d < self.cfg.near_threshold).all(-1)
+
+
+def _scale(cfg: EnvConfig, term: str) -> float:
+    """The scale of a raw reward term in ``cfg``'s reward: Table 7.1's, or the off-table penalty."""
+    return -cfg.off_table_penalty if term == OFF_TABLE_TERM else REWARD_SCALES[cfg.reward].get(term, 0.0)
 
 
 class AutoReset:

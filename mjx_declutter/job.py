@@ -21,7 +21,7 @@ from typing import NamedTuple, Optional
 
 import jax
 
-from mjx_declutter import cli, config, env as env_lib, render, sharding
+from mjx_declutter import cli, config, env as env_lib, render, replay, sharding, variants
 from mjx_declutter.config import EnvConfig, option
 from mjx_declutter.ddpg_her import TrainConfig
 from mjx_declutter.perception import PerceptionConfig, check_count_source
@@ -96,6 +96,9 @@ class RunConfig:
                                       "checkpoint of that run (networks, optimisers, normaliser, "
                                       "replay, counters); of the learner flags only --bc-*, --demo-*, "
                                       "--action-l2, --noise-eps and --random-eps may differ")
+    vary: Optional[str] = option(None, "FIELD=V1,V2,...: one program trains --seeds learners of each value of "
+                                 f"one field ({', '.join(variants.FIELDS)}; those change no shape), each "
+                                 "value's runs in LOGDIR/<value>/seed<N>")
 
     def validate(self) -> "RunConfig":
         """Raise ValueError with a one-line message for values the run cannot use. Returns self."""
@@ -106,6 +109,10 @@ class RunConfig:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
         if self.seeds > 1 and self.init_from:
             raise ValueError(f"--seeds {self.seeds} starts new runs: --init-from takes one run's checkpoint")
+        if self.vary is not None:
+            variants.parse(self.vary, VARY_CHOICES)
+            if self.init_from:
+                raise ValueError("--vary starts new runs: --init-from takes one run's checkpoint")
         if self.cycles_per_call < 1:
             raise ValueError(f"cycles_per_call must be >= 1, got {self.cycles_per_call}")
         if self.keep_policies < 0:
@@ -113,6 +120,47 @@ class RunConfig:
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise ValueError(f"max_minutes must be > 0 (or none), got {self.max_minutes}")
         return self
+
+
+VARY_CHOICES = {"her": replay.STRATEGIES, "reward": config.REWARDS}  # --vary's fields with named values
+
+
+class Program(NamedTuple):
+    """The runs of one training program: ``seeds`` learners of each value of --vary (of the one config without),
+    variant by variant. Run i's configs are ``env[i]`` and ``train[i]`` (its seed included)."""
+    labels: tuple  # each value's name, its runs' folder under the logdir; () without --vary
+    env: tuple
+    train: tuple
+    seeds: int
+
+    @property
+    def runs(self) -> int:
+        return len(self.train)
+
+
+def labels(run_cfg) -> tuple:
+    """The name of each --vary value (its runs' folder under the logdir); () without --vary."""
+    vary = getattr(run_cfg, "vary", None)
+    return () if vary is None else tuple(map(variants.label, variants.parse(vary, VARY_CHOICES)[1]))
+
+
+def program(env_cfg: EnvConfig, train_cfg: TrainConfig, run_cfg) -> Program:
+    """The runs that ``run_cfg``'s --seeds and --vary ask of one program (None: one run); ValueError with one
+    line for a --vary value that its config refuses."""
+    seeds = getattr(run_cfg, "seeds", 1)
+    vary = getattr(run_cfg, "vary", None)
+    field, values = (None, (None,)) if vary is None else variants.parse(vary, VARY_CHOICES)
+    envs, trains = [], []
+    for value in values:
+        env_v, train_v = env_cfg, train_cfg
+        if field in variants.ENV_FIELDS:
+            env_v = dataclasses.replace(env_cfg, **{field: value}).validate()
+        elif field is not None:
+            train_v = dataclasses.replace(train_cfg, **{field: value}).validate()
+        envs += [env_v] * seeds
+        trains += [dataclasses.replace(train_v, seed=train_cfg.seed + s) for s in range(seeds)]
+    variants.check(envs)
+    return Program(labels(run_cfg), tuple(envs), tuple(trains), seeds)
 
 
 CONFIGS = (EnvConfig, TrainConfig, PerceptionConfig, RunConfig)
@@ -157,6 +205,7 @@ class Job:
             for cfg in (env, train, perception, self.run):
                 if cfg is not None:
                     cfg.validate()
+            program(env, train, self.run)  # each --vary value's configs
             if devices is not None:
                 sharding.check_divisible(train.num_envs, train.batch_size, devices)
                 if self.perceives and perception.count_every == "episode" and devices > 1:
@@ -233,6 +282,9 @@ def build(flags: dict) -> Job:
     template = run_cfg.logdir
     if run_cfg.seeds > 1 and template == RunConfig.logdir:  # the default names the seeds it holds
         template = f"runs/{{task}}-seeds{{seed}}-{train_cfg.seed + run_cfg.seeds - 1}"
+    if run_cfg.vary is not None and run_cfg.logdir == RunConfig.logdir:  # and the field it varies
+        field = variants.parse(run_cfg.vary, VARY_CHOICES)[0].replace("_", "-")
+        template = template.replace("{task}-", f"{{task}}-{field}-")
     logdir = template.format(task=env_cfg.task, seed=train_cfg.seed)
     return Job(env_cfg, train_cfg, perception_cfg, dataclasses.replace(run_cfg, logdir=logdir))
 

@@ -20,13 +20,13 @@ import dataclasses
 import functools
 import os
 import time
-from typing import Callable, Literal, NamedTuple, Optional
+from typing import Callable, Literal, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_declutter import contours, ddpg_her, depth_count, hed_flax, replay, rollout
+from mjx_declutter import contours, ddpg_her, depth_count, hed_flax, replay, rollout, variants
 from mjx_declutter.config import check_finite, option
 from mjx_declutter.render import RENDERERS, RenderConfig, make_renderer
 
@@ -247,17 +247,19 @@ class PerceptionLoop:
     ``runs`` K > 1 makes it the hook of a K-run program (make_train's ``runs``): it takes the program's state and
     plays every run's measured episodes at once, each jitted piece vmapped over the run axis and each measurement
     one render/HED/count batch of K x N images, and returns a list of K metrics dicts. Run i's episodes, buffer and
-    metrics are those of the one-run loop on run i's state (tests/test_multi_run.py).
+    metrics are those of the one-run loop on run i's state (tests/test_multi_run.py). ``run_cfgs``: the runs'
+    TrainConfigs where they differ in values (make_train's; variants.py).
     """
 
     def __init__(self, env, train_cfg, cfg: PerceptionConfig = PerceptionConfig(), params=None,
-                 perception: Perception | None = None, layout: replay.Layout | None = None, runs: int = 1):
+                 perception: Perception | None = None, layout: replay.Layout | None = None, runs: int = 1,
+                 run_cfgs: Sequence = ()):
         self.env, self.train_cfg, self.cfg, self.runs = env, train_cfg, cfg.validate(), runs
         # EnvConfig.ray_count: the env counts at reset and every step itself, and the loop only observes.
         self.env_counts = check_count_source(env.cfg, cfg)
         self.perception = perception or Perception(env, cfg, params)
         ddpg_her.check_env(env, train_cfg, rollout.demo_policy(env, train_cfg))
-        self.policy = ddpg_her.make_policy(env, train_cfg)
+        self.policy = ddpg_her.make_policy(env, train_cfg, cfgs=run_cfgs)
         tc, policy = train_cfg, self.policy
         n, horizon = env.num_envs, env.episode_length
         self.n, self.horizon = n, horizon
@@ -301,11 +303,11 @@ class PerceptionLoop:
             return episodes, info["blowup"], self._episode_stats(episodes, info["blowup"])
 
         def store(ts, episodes, blowup, key):
-            ts = ddpg_her.store_episodes(ts, episodes, blowup, key, tc, layout)
+            ts = ddpg_her.store_episodes(ts, episodes, blowup, key, tc, layout, run_cfgs)
             return ts.replace(env_steps=ts.env_steps + n * horizon)
 
         # each piece takes one run's values; in a K-run program it is vmapped over their leading run axis
-        lift = (lambda f, axes: f) if runs == 1 else (lambda f, axes: jax.vmap(f, in_axes=axes))
+        lift = (lambda f, axes: f) if runs == 1 else variants.run_vmap
         self._begin = jax.jit(lift(begin, 0))
         self._fold = jax.jit(lift(jax.random.fold_in, (0, None)))
         part = lambda states, u, label, demo: jax.tree.map(lambda x: x[None],

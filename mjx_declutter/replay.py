@@ -177,26 +177,29 @@ def future_index(t: jax.Array, u: jax.Array, horizon: int) -> jax.Array:
     return jnp.minimum(t + 1 + jnp.floor(u * (horizon - t)).astype(t.dtype), horizon)
 
 
-def goal_indices(key: jax.Array, t: jax.Array, horizon: int, strategy: Strategy,
+def goal_indices(key: jax.Array, t: jax.Array, horizon: int, strategy: Strategy | jax.Array,
                  pool_p: jax.Array, ep: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(episode, time) indices of the achieved goal that replaces the desired goal of transition (ep, t)."""
+    """(episode, time) indices of the achieved goal that replaces the desired goal of transition (ep, t).
+
+    ``strategy`` is a name, or a traced index into STRATEGIES (the runs of one program that differ in it:
+    variants.py), which draws every strategy's indices and keeps that one's."""
     k_u, k_ep = jax.random.split(key)
     u = jax.random.uniform(k_u, t.shape)
-    if strategy == "future":
-        t_g = future_index(t, u, horizon)
-    elif strategy == "episode":
-        t_g = jnp.floor(u * (horizon + 1)).astype(t.dtype)
-    elif strategy == "random":
-        t_g = jnp.floor(u * (horizon + 1)).astype(t.dtype)
-        ep = jax.random.choice(k_ep, pool_p.shape[0], t.shape, p=pool_p)
-    elif strategy == "final":
-        t_g = jnp.full_like(t, horizon)
+    anywhere = jnp.floor(u * (horizon + 1)).astype(t.dtype)
+    draws = {"future": lambda: (ep, future_index(t, u, horizon)),
+             "episode": lambda: (ep, anywhere),
+             "random": lambda: (jax.random.choice(k_ep, pool_p.shape[0], t.shape, p=pool_p), anywhere),
+             "final": lambda: (ep, jnp.full_like(t, horizon))}
+    if isinstance(strategy, str):
+        if strategy not in draws:
+            raise ValueError(f"unknown HER strategy {strategy!r}; expected one of {STRATEGIES}")
+        g_ep, t_g = draws[strategy]()
     else:
-        raise ValueError(f"unknown HER strategy {strategy!r}; expected one of {STRATEGIES}")
-    return ep, jnp.minimum(t_g, horizon)
+        g_ep, t_g = jax.tree.map(lambda *x: jnp.stack(x)[strategy], *(draws[s]() for s in STRATEGIES))
+    return g_ep, jnp.minimum(t_g, horizon)
 
 
-def relabel(key: jax.Array, episodes: Episodes, ep: jax.Array, t: jax.Array, strategy: Strategy,
+def relabel(key: jax.Array, episodes: Episodes, ep: jax.Array, t: jax.Array, strategy: Strategy | jax.Array,
             her_p: float, pool_p: jax.Array, layout: Layout = FLAT) -> tuple[jax.Array, jax.Array]:
     """Goals for transitions (ep, t): the stored desired goal, or w.p. her_p a relabelled achieved goal.
 

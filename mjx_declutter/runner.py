@@ -32,7 +32,7 @@ from mjx_declutter.config import EnvConfig
 from mjx_declutter.ddpg_her import (PolicyState, TrainConfig, TrainingState, chunk_size, init_keys, make_train,
                                     run_state, stack_runs)
 from mjx_declutter.env import make_env
-from mjx_declutter.job import PROG
+from mjx_declutter.job import PROG, Program, program
 
 LOSSES = ("q_mean", "target_mean", "actor_loss", "critic_loss")
 BC_LOSSES = ("bc_loss", "bc_share")  # with --bc-weight only
@@ -157,10 +157,13 @@ class _Outputs:
     writer: object = None
 
 
-def run_dirs(logdir: str, seed: int, runs: int = 1) -> list[str]:
+def run_dirs(logdir: str, seed: int, seeds: int = 1, labels: tuple = ()) -> list[str]:
     """The logdir of each run of a program: ``logdir`` itself for one run, else logdir/seed<N> for the seeds
-    seed..seed+runs−1 (each a one-run logdir: play, objects_revealed.py and --resume read it alone)."""
-    return [logdir] if runs == 1 else [os.path.join(logdir, f"seed{seed + i}") for i in range(runs)]
+    seed..seed+seeds−1, and logdir/<label>/seed<N> for each of a --vary program's ``labels`` (its values), seeds
+    one too. Each is a one-run logdir: play, objects_revealed.py and --resume read it alone."""
+    if labels:
+        return [os.path.join(logdir, label, f"seed{seed + i}") for label in labels for i in range(seeds)]
+    return [logdir] if seeds == 1 else [os.path.join(logdir, f"seed{seed + i}") for i in range(seeds)]
 
 
 def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, on_epoch_end: Callable | None = None, env=None,
@@ -173,39 +176,45 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, on_epoch_end: Callable | 
 
     ``run_cfg.seeds`` K > 1 trains K learners of seeds cfg.seed.. in one compiled program (make_train's runs),
     each with its own logs and checkpoints in ``run_dirs``; the records are then those of every run, epoch by
-    epoch (each has its ``seed``).
+    epoch (each has its ``seed``). ``run_cfg.vary`` trains K learners of each of its values in the program
+    (job.program; the env must then be built with make_env's ``run_cfgs``, as ``env=None`` is).
 
     ``on_epoch_end(env, ts) -> ts`` or ``-> (ts, metrics)`` runs on the host after each epoch and its test
     rollouts (the perception loop); its metrics and its share of the epoch's time (``epoch_end_share``) are
     logged with the epoch. It takes one run's state: in a program of several runs it runs for each in turn.
     ``measure`` (perception.make_device_measure) measures every episode inside the compiled epoch instead.
     """
-    runs = getattr(run_cfg, "seeds", 1)
-    env = make_env(env_cfg, num_envs=cfg.num_envs) if env is None else env
-    trainer = make_train(env, cfg, mesh, demo_policy=rollout.demo_policy(env, cfg), runs=runs, measure=measure)
+    prog = program(env_cfg, cfg, run_cfg)
+    runs = prog.runs
+    if env is None:
+        env = make_env(env_cfg, num_envs=cfg.num_envs, run_cfgs=prog.env if prog.labels else ())
+    trainer = make_train(env, cfg, mesh, demo_policy=rollout.demo_policy(env, cfg), runs=runs, measure=measure,
+                         run_cfgs=prog.train if prog.labels else ())
     check_memory(trainer, cfg, runs)  # before anything is allocated, written or compiled
     outs = []
-    for i, logdir in enumerate(run_dirs(run_cfg.logdir, cfg.seed, runs)):
+    for i, logdir in enumerate(run_dirs(run_cfg.logdir, cfg.seed, prog.seeds, prog.labels)):
         os.makedirs(logdir, exist_ok=True)
         # replay_shards: the device count the buffer's episode arrays are laid out for (replay.Layout)
-        saved = {"env": dataclasses.asdict(env_cfg), "train": dataclasses.asdict(dataclasses.replace(
-            cfg, seed=cfg.seed + i)), "replay_shards": trainer.layout.shards}
+        saved = {"env": dataclasses.asdict(prog.env[i]), "train": dataclasses.asdict(prog.train[i]),
+                 "replay_shards": trainer.layout.shards}
         if perception_cfg is not None:  # the perception loop's config, restored on --resume (resume_configs)
             saved["perception"] = dataclasses.asdict(perception_cfg)
         if runs > 1:
-            saved["program"] = {"runs": runs, "run": i}
+            saved["program"] = {"runs": runs, "run": i, **({"vary": run_cfg.vary} if prog.labels else {})}
         outs.append(_Outputs(logdir, saved))
     if run_cfg.resume and runs > 1:
         _align_runs(outs)
     with contextlib.ExitStack() as stack:
         # first, so that a Ctrl-C while restoring is one line too
+        again = (f" --seeds {prog.seeds}" if prog.seeds > 1 else "") + (f" --vary {run_cfg.vary}" if prog.labels
+                                                                          else "")
         signals = stack.enter_context(_Signals(run_cfg.logdir, "the restored epoch" if run_cfg.resume else None,
-                                               f" --seeds {runs}" if runs > 1 else ""))
+                                               again))
         for out in outs:
             out.mngr = stack.enter_context(checkpoint.manager(out.logdir, run_cfg.keep_checkpoints))
             out.policy_mngr = stack.enter_context(checkpoint.manager(out.logdir, run_cfg.keep_policies or None,
                                                                      sub=checkpoint.POLICY))
-        ts = trainer.init(init_keys(cfg.seed, runs))
+        ts = trainer.init(init_keys(cfg.seed, prog.seeds, len(prog.labels) or 1))
         if run_cfg.resume or run_cfg.init_from:
             ts = _restore(trainer, ts, run_cfg, outs, stack)
         first = outs[0].config.get("init_from", [{"epoch": 0}])[-1]["epoch"] + 1  # a stage logs from its source's next
@@ -216,7 +225,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, on_epoch_end: Callable | 
         if run_cfg.resume:
             signals.saved = f"epoch {epoch}"
         epoch_fn, compile_s = _compile(trainer, ts, env_cfg, cfg, run_cfg, signals)
-        records = _epochs(epoch_fn, ts, env, env_cfg.task, cfg, run_cfg, on_epoch_end, compile_s, outs, signals)
+        records = _epochs(epoch_fn, ts, env, env_cfg.task, prog, run_cfg, on_epoch_end, compile_s, outs, signals)
         for out in outs:
             out.mngr.wait_until_finished()
             out.policy_mngr.wait_until_finished()
@@ -347,12 +356,12 @@ def _wait_ready(tree) -> None:
         delay = min(2 * delay, 5e-3)
 
 
-def _epochs(epoch_fn, ts, env, task: str, cfg: TrainConfig, run_cfg, on_epoch_end, compile_s: float,
+def _epochs(epoch_fn, ts, env, task: str, prog: Program, run_cfg, on_epoch_end, compile_s: float,
             outs: list[_Outputs], signals: _Signals) -> list[dict]:
     """The epochs from the state's own to cfg.epochs (or to --max-minutes): each compiled, then its epoch-end
     hook, and for each run (``outs``) its log line and finite check, then the checkpoints. NonFinite stops the
     program before the checkpoints of an epoch that is not finite in any run."""
-    main, runs, records = sharding.is_main(), len(outs), []
+    main, runs, records, cfg = sharding.is_main(), len(outs), [], prog.train[0]
     start = _counter(ts.epoch)
     # each run's newest checkpoint, all finite: the restored one (of --init-from's run for a fine-tuning stage)
     good = [f"epoch {start} in {run_cfg.init_from or out.logdir}/checkpoints" if start else None for out in outs]
@@ -384,7 +393,7 @@ def _epochs(epoch_fn, ts, env, task: str, cfg: TrainConfig, run_cfg, on_epoch_en
                 m_i = metrics if runs == 1 else {k: v[i] for k, v in metrics.items()}
                 rec = {**epoch_record(ts_i, m_i, seconds, cfg, env.episode_length), **extra}
                 if runs > 1:  # the program's time is every run's: its env steps/s is runs × each run's
-                    rec.update(seed=cfg.seed + i, runs=runs)
+                    rec.update(seed=prog.train[i].seed, runs=runs)
                 if not records and (start == 0 or run_cfg.init_from):
                     rec["compile_s"] = compile_s
                 if main:  # the line goes first: a kill before the checkpoint completes leaves a line trim_log moves

@@ -32,12 +32,12 @@ from typing import Sequence
 
 import jax
 
-from mjx_declutter import env as env_lib, hed_flax, runner, sharding
+from mjx_declutter import env as env_lib, hed_flax, runner, sharding, variants
 from mjx_declutter.checkpoint import (CheckpointError, DamagedCheckpoint, empty_trash, latest_epoch, logged_epoch,
                                       move_aside, saved_configs)
 from mjx_declutter.config import EnvConfig
 from mjx_declutter.ddpg_her import TrainConfig
-from mjx_declutter.job import PROG, Job, build, parser, with_recipe
+from mjx_declutter.job import PROG, VARY_CHOICES, Job, build, labels, named_flags, parser, program, with_recipe
 from mjx_declutter.perception import PerceptionConfig, PerceptionLoop, make_device_measure
 
 # may differ on --resume (hed_batch: images per HED call, memory, not behaviour)
@@ -81,7 +81,7 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     except ValueError as e:
         cli.fail(p.prog, _advice(e))
     env_cfg, train_cfg, perception_cfg, run_cfg = job.env, job.train, job.perception, job.run
-    dirs = runner.run_dirs(run_cfg.logdir, train_cfg.seed, run_cfg.seeds)
+    dirs = runner.run_dirs(run_cfg.logdir, train_cfg.seed, run_cfg.seeds, labels(run_cfg))
     if run_cfg.resume and (latest := min(map(latest_epoch, dirs))) >= train_cfg.epochs:  # before any compile
         if sharding.is_main():
             for d in dirs:  # a retired step whose removal a kill cut short (checkpoint.TRASH)
@@ -95,12 +95,15 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
         params = hed_flax.load_params()
     except hed_flax.WeightsError as e:
         cli.fail(p.prog, e)
-    env = env_lib.make_env(env_cfg, num_envs=train_cfg.num_envs)
+    prog = program(env_cfg, train_cfg, run_cfg)
+    varied = bool(prog.labels)  # the runs' own values, where --vary sets them
+    env = env_lib.make_env(env_cfg, num_envs=train_cfg.num_envs, run_cfgs=prog.env if varied else ())
     if perception_cfg.count_every == "episode":  # every episode measured inside the compiled epoch
         loop = make_device_measure(env, perception_cfg, params)
         hook = {"measure": loop.measure}
     else:
-        loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params, runs=run_cfg.seeds)
+        loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params, runs=prog.runs,
+                              run_cfgs=prog.train if varied else ())
         hook = {"on_epoch_end": loop}
     try:
         return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg, env=env, perception_cfg=perception_cfg, **hook)
@@ -111,13 +114,18 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
 def checked_job(flags: dict) -> Job:
     """The Job the flags ask for, checked: each config's values and the rules between them (for a new run, before
     the filesystem is read), then --logdir, --resume and --init-from. ValueError with one line."""
+    if "vary" in flags:  # the value the program's runs vary, given once (a --recipe's value is overridden)
+        with named_flags():
+            field = variants.parse(flags["vary"], VARY_CHOICES)[0]
+        if field in flags:
+            raise ValueError(f"{cli.flag(field)} and --vary {flags['vary']} both set it: pass one")
     flags = with_recipe(flags)  # what --resume and --init-from compare with the checkpointed run
     new = build(flags)
     run_cfg = new.run
     if not run_cfg.resume and not run_cfg.init_from:  # config errors before filesystem errors
         new.validate(jax.device_count())
     cli.check_logdir(run_cfg.logdir)
-    dirs = runner.run_dirs(run_cfg.logdir, new.train.seed, run_cfg.seeds)
+    dirs = runner.run_dirs(run_cfg.logdir, new.train.seed, run_cfg.seeds, labels(run_cfg))
     latest = _latest(dirs, run_cfg) if run_cfg.resume else next(
         (e for e in map(latest_epoch, dirs) if e is not None), None)
     if run_cfg.resume and run_cfg.init_from:

@@ -14,7 +14,7 @@ PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 # Low to high. The arrows the README forbids follow from the order: env never imports the learner or perception,
 # the learner never imports perception, and no library module imports a command.
 LAYERS = (
-    ("base", ("config", "camera", "appearance", "scene", "cli", "sharding", "noisy", "networks")),
+    ("base", ("config", "variants", "camera", "appearance", "scene", "cli", "sharding", "noisy", "networks")),
     ("env", ("raycount", "env")),
     ("rollout", ("rollout",)),
     ("learner", ("replay", "ddpg_her")),

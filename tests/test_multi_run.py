@@ -128,6 +128,50 @@ def test_resume_with_more_seeds_than_the_program_ran_names_the_missing_run(progr
         in err, err
 
 
+def test_a_vary_program_plays_each_value_as_a_one_run_program_of_it(programs, tmp_path):
+    """`--vary her=future,random --seeds 2`: four runs in one program, LOGDIR/<value>/seed<N>; the future run of
+    seed 4 equals the fixture's one-run program of seed 4 (future is the default), and the random run of seed 5 a
+    one-run program of --her random --seed 5, to 1e-5 on the logs and the parameters."""
+    vary = tmp_path / "vary"
+    train.command([*TINY, "--epochs", "2", "--seed", "4", "--seeds", "2", "--vary", "her=future,random",
+                   "--logdir", str(vary)])
+    assert sorted(os.listdir(vary)) == ["future", "random"] and sorted(os.listdir(vary / "random")) == [
+        "seed4", "seed5"]
+    train.command([*TINY, "--epochs", "2", "--seed", "5", "--her", "random", "--logdir", str(tmp_path / "one")])
+    for run, ref in ((vary / "future" / "seed4", programs / "one4"), (vary / "random" / "seed5", tmp_path / "one")):
+        lines = _lines(run)
+        assert lines[0]["runs"] == 4
+        _same_lines(lines, _lines(ref)[:2])
+        for a, b in zip(_params(run, 2), _params(ref, 2)):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    saved = json.loads(open(vary / "random" / "seed5" / "checkpoints" / "2" / "config" / "metadata").read())
+    assert (saved["train"]["her"], saved["train"]["seed"]) == ("random", 5)
+    assert saved["program"] == {"runs": 4, "run": 3, "vary": "her=future,random"}
+    # the strategies differ in what they learn from, not only in name
+    assert _lines(vary / "future" / "seed5")[-1]["critic_loss"] != _lines(vary / "random" / "seed5")[-1][
+        "critic_loss"]
+    train.command([*TINY, "--epochs", "3", "--seed", "4", "--seeds", "2", "--vary", "her=future,random",
+                   "--logdir", str(vary), "--resume"])  # each value's runs from their own checkpoints
+    _same_lines(_lines(vary / "future" / "seed4"), _lines(programs / "one4"))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--vary", "noise=gaussian,none"], "--vary must be FIELD=V1,V2,... with FIELD one of 'her', 'replay_k'"),
+    (["--vary", "her=future"], "--vary 'her=future': needs two or more different values"),
+    (["--vary", "her=future,later"], "--vary 'her=future,later': 'later' is not one of 'future', 'episode'"),
+    (["--vary", "noise_eps=0.1,lots"], "--vary 'noise_eps=0.1,lots': the values must be floats"),
+    (["--vary", "noise_eps=0.1,-1"], "--noise-eps must be >= 0, got -1.0"),
+    (["--her", "final", "--vary", "her=future,random"], "--her and --vary her=future,random both set it: pass one"),
+    (["--vary", "her=future,random", "--init-from", "runs/x"], "--vary starts new runs: --init-from takes one"),
+])
+def test_bad_vary_flags_are_refused_in_one_line(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main([*TINY, *argv, "--logdir", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and message in err, err
+    assert not os.path.exists(tmp_path / "x")
+
+
 # test_perception's end-to-end flags (so the one-run epoch comes from the disk cache), counting the depth regions
 DECLUTTER = ("--episode-length 4 --num-envs 2 --n-cycles 1 --n-batches 1 --layers 1 --hidden 16 --batch-size 8 "
              "--buffer-size 64 --render-height 60 --render-width 80 --no-progress --count-source depth_regions "

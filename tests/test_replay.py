@@ -82,6 +82,20 @@ def test_relabelled_goal_indices_respect_strategy(strategy):
         assert np.all(ge == e[rel]) and np.all(gt == T)
 
 
+def test_a_traced_strategy_index_draws_as_the_named_strategy():
+    """The runs of one program that differ in the HER strategy (variants.py) pass its index, traced: each index
+    draws what its name draws, from the same key."""
+    key, t = jax.random.PRNGKey(3), jnp.arange(B) % T
+    pool = jnp.full(E, 1.0 / E)
+    ep = jnp.arange(B) % E
+    by_index = jax.jit(lambda i: replay.goal_indices(key, t, T, i, pool, ep))
+    for i, name in enumerate(replay.STRATEGIES):
+        want = replay.goal_indices(key, t, T, name, pool, ep)
+        for a, b in zip(by_index(jnp.int32(i)), want):
+            np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(by_index(jnp.int32(0))[1], by_index(jnp.int32(3))[1])  # future is not final
+
+
 @pytest.mark.parametrize("k,frac", [(4, 0.8), (1, 0.5), (0, 0.0)])
 def test_replay_k_fraction(k, frac):
     _, tr = _sample(_buffer(), "future", k=k)

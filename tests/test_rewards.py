@@ -168,3 +168,21 @@ def test_goal_side_swaps_the_goals_not_the_rewards():
     assert ok["gripper"] == ok["registered"]
     with pytest.raises(ValueError, match="goal_side must be one of"):
         config.preset("single", goal_side="objects").validate()
+
+
+def test_the_runs_of_a_program_each_pay_their_own_reward_function(envs):
+    """make_env's run_cfgs: under the program's run vmap, run i's compute_reward is the one-run env's of its
+    config (the six Table 7.1 functions and two off-table penalties, on the hand example's goals)."""
+    from mjx_declutter import variants
+    cfgs = [config.preset("single", reward=r, off_table_penalty=p) for r in sorted(HAND) for p in (5.0, 2.0)]
+    env = make_env(cfgs[0], run_cfgs=cfgs)
+    ag, dg = (np.stack(x) for x in zip(*[_goals(c, 99.0) for c in (12.0, 8.0)]))
+    info = {"contours": jnp.array([12.0, 8.0]), "contours_prev": jnp.full(2, 10.0),
+            "contours_start": jnp.full(2, 7.0), "off_table": jnp.array([1.0, 0.0])}
+    runs = jax.jit(variants.run_vmap(lambda _: env.compute_reward(ag, dg, info)))(jnp.arange(len(cfgs)))
+    for cfg, r in zip(cfgs, np.asarray(runs)):
+        np.testing.assert_allclose(r, np.asarray(HAND[cfg.reward]) - [cfg.off_table_penalty, 0.0], rtol=1e-6)
+    with pytest.raises(ValueError, match="obs_goal changes the program's shapes"):
+        make_env(cfgs[0], run_cfgs=[cfgs[0], config.preset("single", obs_goal=2)])
+    with pytest.raises(ValueError, match="off_table_penalty 0 and > 0 store different transitions"):
+        make_env(cfgs[0], run_cfgs=[cfgs[0], config.preset("single", off_table_penalty=0.0)])
