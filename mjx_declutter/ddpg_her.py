@@ -702,9 +702,11 @@ def _make_init(env, cfg: TrainConfig, nets: Networks, capacity: int, trace_count
     horizon = env.episode_length
     og0, u0 = jnp.zeros((env.obs_size + env.goal_size,)), jnp.zeros((env.action_size,))
     actor_opt, critic_opt = optax.adam(cfg.lr_actor), optax.adam(cfg.lr_critic)
-    # The info pytree an env step stores, traced once here (init itself is traced twice: shardings, then jit).
-    step_shape = jax.eval_shape(lambda k: env.step(env.reset(k), u0), jax.random.PRNGKey(0))
-    info = stored_info(env, cfg, step_shape.info, label=u0)
+    # The info pytree an env step stores, traced once here (init itself is traced twice: shardings, then jit),
+    # under a run axis of one: a many-run program's env may read its runs' rewards there (variants.per_run).
+    step_shape = jax.eval_shape(variants.run_vmap(lambda k: env.step(env.reset(k), u0)), jnp.zeros((1, 2), jnp.uint32))
+    step_info = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), step_shape.info)
+    info = stored_info(env, cfg, step_info, label=u0)
 
     def init(key):
         trace_counts["init"] += 1

@@ -91,7 +91,7 @@ class RunConfig:
                                      "dispatches, a later stop)")
     seeds: int = option(1, "independent learners trained in one compiled program, of seeds --seed .. --seed + "
                            "K − 1, each in LOGDIR/seed<N> with its own metrics.jsonl, TensorBoard and "
-                           "checkpoints (a one-run logdir each); the perception loop runs for each in turn")
+                           "checkpoints (a one-run logdir each)")
     init_from: Optional[str] = option(None, "a fine-tuning stage: start this new logdir from the latest "
                                       "checkpoint of that run (networks, optimisers, normaliser, "
                                       "replay, counters); of the learner flags only --bc-*, --demo-*, "

@@ -61,6 +61,43 @@ def test_exp1_quick_writes_csv_png_card(tmp_path):
     assert again == resumed
 
 
+@pytest.mark.slow
+def test_variants_of_one_value_train_as_one_program_each_run_as_alone(tmp_path, capsys):
+    """exp1's rewards differ in one value: with --jobs 1 they train as one `train --vary reward=...` program (its
+    perception loop plays both variants' episodes at once), each run in runs/<label>/seed0, and exp6's run equals
+    the one-run program of test_exp1_quick's flags (from the compile cache) on every logged metric and its
+    parameters."""
+    out = str(tmp_path / "exp1")
+    rows = common.sweep("exp1_rewards", exp1_rewards.__doc__, "t", ["--preset", "single"], exp1_rewards.VARIANTS,
+                        argv=["--quick", "--only", "exp2", "exp6", "--out", out])
+    err = capsys.readouterr().err
+    assert "vary-reward, seed 0 of each value in one program" in err and "--vary reward=exp2,exp6" in err, err
+    assert [(r["variant"], r["epoch"]) for r in rows] == [("exp2", 1), ("exp2", 2), ("exp6", 1), ("exp6", 2)]
+    alone = str(tmp_path / "alone")
+    train.command([*common.QUICK, "--preset", "single", "--reward", "exp6", "--seed", "0", "--seeds", "1",
+                   "--logdir", alone, "--no-progress"])
+    with open(os.path.join(alone, "metrics.jsonl")) as f:
+        ref = [json.loads(line) for line in f]
+    timing = lambda k: k.endswith(("_s", "_share", "_per_s")) or k in ("seed", "runs", "variant")
+    for got, want in zip([r for r in rows if r["variant"] == "exp6"], ref):
+        assert {k for k in got if not timing(k)} == {k for k in want if not timing(k)}
+        for k in want:
+            if not timing(k):
+                np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5, err_msg=k)
+    # the two rewards pay differently: HER's relabelled goals put registered objects near, which exp6 pays 10x
+    assert rows[1]["critic_loss"] != rows[3]["critic_loss"]
+    saved = checkpoint.saved_configs(os.path.join(out, "runs", "exp2", "seed0"))[0]
+    assert saved.reward == "exp2"
+    import orbax.checkpoint as ocp
+    params = []
+    for logdir in (os.path.join(out, "runs", "exp6", "seed0"), alone):
+        with checkpoint.manager(logdir, 1, read_only=True) as mngr:
+            state = mngr.restore(2, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+        params.append(jax.tree.leaves(state["actor_params"]))
+    for a, b in zip(*params):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 def _cached_children(monkeypatch):
     """The children compile through conftest's persistent cache too."""
     import jax
