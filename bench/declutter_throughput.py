@@ -15,6 +15,13 @@ env steps/s counts every stored env step of the epoch (the loop's measured episo
 time (compiled epoch + epoch end), all runs of the program together; ``perception share`` is the loop's share of
 the epoch for ``loop`` and 1 − wall(none) / wall(program) for ``program``. Anything after ``--`` goes to every
 train run (e.g. ``-- --impl warp --renderer mjx``). Writes --out (JSON) with the card after every point.
+
+``--vary FIELD=V1,...`` measures each point twice: its V values × K seeds as one `train --vary` program
+(``programs`` 1), and as V programs of K seeds one after another (``programs`` V, the experiment scripts' way
+before --vary; their walls and compiles summed). Both rows count every run's env steps.
+
+    python bench/declutter_throughput.py --num-envs-list 16 --runs-list 5 --paths loop \
+        --vary her=future,episode,random,final -- --n-cycles 5 --n-batches 400   # exp3's grid, one GPU
 """
 from __future__ import annotations
 
@@ -42,24 +49,45 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--paths", nargs="+", choices=list(PATHS), default=list(PATHS))
     ap.add_argument("--epochs", type=cli.at_least(2), default=2, help="per point; the last one is timed")
     ap.add_argument("--quick", action="store_true", help="toy size for a CPU smoke run")
+    ap.add_argument("--vary", default=None, help="FIELD=V1,V2,...: each point as one `train --vary` program and "
+                    "as one program per value, in turn")
     ap.add_argument("--out", default="bench/declutter_throughput.json")
     return ap
 
 
-def point(argv: list[str], runs: int) -> dict:
-    """Train one point in a temporary logdir; the timed figures of its last epoch, over all runs."""
+def point(argv: list[str], seeds: int) -> dict:
+    """Train one point (a program of ``seeds`` learners, of each --vary value where ``argv`` has one) in a
+    temporary logdir; the timed figures of its last epoch, over all its runs."""
     from mjx_declutter import train
     with tempfile.TemporaryDirectory() as logdir:
-        train.command([*argv, "--seeds", str(runs), "--logdir", logdir, "--no-progress", "--keep-checkpoints", "1"])
-        dirs = [logdir] if runs == 1 else [os.path.join(logdir, d) for d in sorted(os.listdir(logdir))]
+        train.command([*argv, "--seeds", str(seeds), "--logdir", logdir, "--no-progress", "--keep-checkpoints", "1"])
+        dirs = sorted(str(p.parent) for p in Path(logdir).rglob("metrics.jsonl"))
         lines = [[json.loads(line) for line in open(os.path.join(d, "metrics.jsonl"))] for d in dirs]
+    runs = len(lines)
     last, before = lines[0][-1], lines[0][-2]
     wall = last["epoch_s"] + last.get("epoch_end_s", 0.0)
     steps = runs * (last["env_steps"] - before["env_steps"])
     return {"wall_s": wall, "epoch_s": last["epoch_s"], "epoch_end_s": last.get("epoch_end_s", 0.0),
-            "env_steps_per_s": steps / wall, "updates_per_s": runs * last["updates_per_s"] * last["epoch_s"] / wall,
+            "env_steps": steps, "updates": runs * last["updates_per_s"] * last["epoch_s"],
             "compile_s": lines[0][0].get("compile_s"), "loop_share": last.get("epoch_end_share", 0.0),
             "revealed": sum(r[-1].get("train/revealed", r[-1].get("perception/revealed", 0.0)) for r in lines) / runs}
+
+
+def programs(argv: list[str], seeds: int, vary: str | None) -> list[dict]:
+    """(programs, figures) rows of a point: one program; with ``vary`` also one program per value, in turn (their
+    walls, compiles, env steps and updates summed, the epoch end's share that of the sum)."""
+    def rates(p: dict, n: int) -> dict:
+        return {"programs": n, **p, "env_steps_per_s": p["env_steps"] / p["wall_s"],
+                "updates_per_s": p["updates"] / p["wall_s"]}
+    if vary is None:
+        return [rates(point(argv, seeds), 1)]
+    field, values = vary.split("=", 1)
+    apart = [point([*argv, f"--{field.replace('_', '-')}", v], seeds) for v in values.split(",")]
+    summed = {k: sum(p[k] or 0.0 for p in apart) for k in ("wall_s", "epoch_s", "epoch_end_s", "env_steps",
+                                                          "updates", "compile_s")}
+    summed.update(loop_share=summed["epoch_end_s"] / summed["wall_s"],
+                  revealed=sum(p["revealed"] for p in apart) / len(apart))
+    return [rates(point([*argv, "--vary", vary], seeds), 1), rates(summed, len(apart))]
 
 
 def main(argv=None) -> int:
@@ -69,6 +97,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
     try:
         cli.check_writable(args.out, "--out")
+        if args.vary is not None:  # before any training: one line
+            from mjx_declutter import job, variants
+            with job.named_flags():
+                variants.parse(args.vary, job.VARY_CHOICES)
     except ValueError as e:
         ap.error(str(e))
     import jax
@@ -76,8 +108,8 @@ def main(argv=None) -> int:
     out = {"device": device.device_kind, "platform": device.platform, "jax": jax.__version__, "extra": extra,
            "rows": []}
     print(f"device {device.device_kind} ({device.platform})")
-    print(f"{'num_envs':>9} {'runs':>5} {'path':>8} {'env steps/s':>12} {'updates/s':>10} {'epoch s':>8} "
-          f"{'end s':>7} {'perception':>10}")
+    print(f"{'num_envs':>9} {'runs':>5} {'programs':>8} {'path':>8} {'env steps/s':>12} {'updates/s':>10} "
+          f"{'epoch s':>8} {'end s':>7} {'compile s':>9} {'perception':>10}")
     try:
         _points(args, extra, out)
     except cli.Interrupted as e:  # a SIGTERM or Ctrl-C: the points measured so far are in --out
@@ -95,18 +127,21 @@ def _points(args, extra: list[str], out: dict) -> None:
             for path in sorted(args.paths, key=lambda p: p != "none"):  # none first: the program's baseline
                 argv_p = [*(QUICK if args.quick else []), "--num-envs", str(n), "--epochs", str(args.epochs),
                           *PATHS[path], *extra]
-                row = {"num_envs": n, "runs": k, "path": path, **point(argv_p, k)}
-                if path == "none":
-                    base = row
-                share = row["loop_share"] if path == "loop" else (
-                    1.0 - base["wall_s"] / row["wall_s"] if path == "program" and base else None)
-                row["perception_share"] = share
-                out["rows"].append(row)
-                print(f"{n:>9} {k:>5} {path:>8} {row['env_steps_per_s']:>12.0f} {row['updates_per_s']:>10.1f} "
-                      f"{row['epoch_s']:>8.2f} {row['epoch_end_s']:>7.2f} "
-                      f"{'' if share is None else f'{share:.0%}':>10}", flush=True)
-                Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-                Path(args.out).write_text(json.dumps(out, indent=1))
+                for figures in programs(argv_p, k, args.vary):
+                    runs = k * len(args.vary.split(",")) if args.vary else k
+                    row = {"num_envs": n, "runs": runs, "path": path, **figures}
+                    if path == "none":
+                        base.setdefault(row["programs"], row)
+                    none = base.get(row["programs"])
+                    share = row["loop_share"] if path == "loop" else (
+                        1.0 - none["wall_s"] / row["wall_s"] if path == "program" and none else None)
+                    row["perception_share"] = share
+                    out["rows"].append(row)
+                    print(f"{n:>9} {runs:>5} {row['programs']:>8} {path:>8} {row['env_steps_per_s']:>12.0f} "
+                          f"{row['updates_per_s']:>10.1f} {row['epoch_s']:>8.2f} {row['epoch_end_s']:>7.2f} "
+                          f"{row['compile_s'] or 0.0:>9.0f} {'' if share is None else f'{share:.0%}':>10}", flush=True)
+                    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+                    Path(args.out).write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

@@ -173,6 +173,7 @@ CASES = [  # script, argv, the message after "PROG: error: "
     ("declutter_throughput", ["--num-envs-list", "0"], "--num-envs-list must be >= 1, got 0"),
     ("declutter_throughput", ["--runs-list", "0"], "--runs-list must be >= 1, got 0"),
     ("declutter_throughput", ["--epochs", "1"], "--epochs must be >= 2, got 1"),
+    ("declutter_throughput", ["--vary", "her=future,later"], "--vary 'her=future,later': 'later' is not one of"),
     ("declutter_throughput", ["--out", "{tmp}/folder"], "--out {tmp}/folder is a directory, not a file"),
     ("scaling", ["--repeats", "0"], "--repeats must be >= 1, got 0"),
     ("scaling", ["--out", "{tmp}/folder"], "--out {tmp}/folder is a directory, not a file"),
