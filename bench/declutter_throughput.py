@@ -73,21 +73,23 @@ def point(argv: list[str], seeds: int) -> dict:
             "revealed": sum(r[-1].get("train/revealed", r[-1].get("perception/revealed", 0.0)) for r in lines) / runs}
 
 
-def programs(argv: list[str], seeds: int, vary: str | None) -> list[dict]:
-    """(programs, figures) rows of a point: one program; with ``vary`` also one program per value, in turn (their
-    walls, compiles, env steps and updates summed, the epoch end's share that of the sum)."""
+def programs(argv: list[str], seeds: int, vary: str | None):
+    """The rows of a point, each as soon as it is measured: one program; with ``vary`` then one program per value,
+    in turn (their walls, compiles, env steps and updates summed, the epoch end's share that of the sum)."""
     def rates(p: dict, n: int) -> dict:
         return {"programs": n, **p, "env_steps_per_s": p["env_steps"] / p["wall_s"],
                 "updates_per_s": p["updates"] / p["wall_s"]}
     if vary is None:
-        return [rates(point(argv, seeds), 1)]
+        yield rates(point(argv, seeds), 1)
+        return
+    yield rates(point([*argv, "--vary", vary], seeds), 1)
     field, values = vary.split("=", 1)
     apart = [point([*argv, f"--{field.replace('_', '-')}", v], seeds) for v in values.split(",")]
     summed = {k: sum(p[k] or 0.0 for p in apart) for k in ("wall_s", "epoch_s", "epoch_end_s", "env_steps",
                                                           "updates", "compile_s")}
     summed.update(loop_share=summed["epoch_end_s"] / summed["wall_s"],
                   revealed=sum(p["revealed"] for p in apart) / len(apart))
-    return [rates(point([*argv, "--vary", vary], seeds), 1), rates(summed, len(apart))]
+    yield rates(summed, len(apart))
 
 
 def main(argv=None) -> int:
