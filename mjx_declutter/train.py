@@ -26,6 +26,7 @@ if __name__ == "__main__":  # a signal while the modules below load (seconds) is
     cli.exit_on_signals("mjx_declutter.train")
 
 import dataclasses
+import glob
 import os
 import sys
 from typing import Sequence
@@ -139,7 +140,7 @@ def checked_job(flags: dict) -> Job:
             raise ValueError(f"--init-from {run_cfg.init_from}: no checkpoint in {run_cfg.init_from}/checkpoints")
     if run_cfg.resume:
         if latest is None:
-            raise ValueError(f"--resume: no checkpoint in {run_cfg.logdir}/checkpoints")
+            raise ValueError(f"--resume: no checkpoint in {run_cfg.logdir}/checkpoints{_held(run_cfg.logdir)}")
         env_cfg, train_cfg, perception_cfg = resume_configs(flags, dirs[0])
     elif latest is not None:
         raise ValueError(f"{run_cfg.logdir} already holds checkpoints (latest epoch {latest}); pass --resume "
@@ -169,6 +170,17 @@ def _latest(dirs: list[str], run_cfg) -> int | None:
             raise ValueError(f"--resume --seeds {len(dirs)}: no checkpoint in {d}/checkpoints"
                              + (f" ({run_cfg.logdir} holds {', '.join(held)}: --seed names the first)" if held else ""))
     return latest_epoch(dirs[0])
+
+
+def _held(logdir: str) -> str:
+    """Where a logdir holds a many-run program's runs instead, the flags that name them; else ''."""
+    runs = lambda *parts: glob.glob(os.path.join(glob.escape(logdir), *parts, "checkpoints"))
+    vary = sorted({p.split(os.sep)[-3] for p in runs("*", "seed*")})
+    if vary:
+        return f" (it holds the runs of a --vary program, of values {', '.join(vary)}: pass its --vary and --seeds)"
+    if runs("seed*"):
+        return " (it holds the runs of a --seeds program: pass its --seed and --seeds)"
+    return ""
 
 
 def _advice(e: ValueError) -> str:

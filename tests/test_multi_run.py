@@ -128,7 +128,7 @@ def test_resume_with_more_seeds_than_the_program_ran_names_the_missing_run(progr
         in err, err
 
 
-def test_a_vary_program_plays_each_value_as_a_one_run_program_of_it(programs, tmp_path):
+def test_a_vary_program_plays_each_value_as_a_one_run_program_of_it(programs, tmp_path, capsys):
     """`--vary her=future,random --seeds 2`: four runs in one program, LOGDIR/<value>/seed<N>; the future run of
     seed 4 equals the fixture's one-run program of seed 4 (future is the default), and the random run of seed 5 a
     one-run program of --her random --seed 5, to 1e-5 on the logs and the parameters."""
@@ -153,6 +153,10 @@ def test_a_vary_program_plays_each_value_as_a_one_run_program_of_it(programs, tm
     train.command([*TINY, "--epochs", "3", "--seed", "4", "--seeds", "2", "--vary", "her=future,random",
                    "--logdir", str(vary), "--resume"])  # each value's runs from their own checkpoints
     _same_lines(_lines(vary / "future" / "seed4"), _lines(programs / "one4"))
+    with pytest.raises(SystemExit) as e:  # a resume that forgets --vary is told what the logdir holds
+        train.main([*TINY, "--epochs", "4", "--logdir", str(vary), "--resume"])
+    assert e.value.code == 2 and "(it holds the runs of a --vary program, of values future, random: pass its " \
+        "--vary and --seeds)" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, message", [
