@@ -94,8 +94,9 @@ class RunConfig:
                            "checkpoints (a one-run logdir each)")
     init_from: Optional[str] = option(None, "a fine-tuning stage: start this new logdir from the latest "
                                       "checkpoint of that run (networks, optimisers, normaliser, "
-                                      "replay, counters); of the learner flags only --bc-*, --demo-*, "
-                                      "--action-l2, --noise-eps and --random-eps may differ")
+                                      "replay, counters; with --seeds K, run i from that program's "
+                                      "seed<N> of the same seed); of the learner flags only --bc-*, "
+                                      "--demo-*, --action-l2, --noise-eps and --random-eps may differ")
     vary: Optional[str] = option(None, "FIELD=V1,V2,...: one program trains --seeds learners of each value of "
                                  f"one field ({', '.join(variants.FIELDS)}; those change no shape), each "
                                  "value's runs in LOGDIR/<value>/seed<N>")
@@ -107,8 +108,6 @@ class RunConfig:
             raise ValueError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
         if self.seeds < 1:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
-        if self.seeds > 1 and self.init_from:
-            raise ValueError(f"--seeds {self.seeds} starts new runs: --init-from takes one run's checkpoint")
         if self.vary is not None:
             variants.parse(self.vary, VARY_CHOICES)
             if self.init_from:

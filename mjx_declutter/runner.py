@@ -216,7 +216,7 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, on_epoch_end: Callable | 
                                                                      sub=checkpoint.POLICY))
         ts = trainer.init(init_keys(cfg.seed, prog.seeds, len(prog.labels) or 1))
         if run_cfg.resume or run_cfg.init_from:
-            ts = _restore(trainer, ts, run_cfg, outs, stack)
+            ts = _restore(trainer, ts, run_cfg, outs, stack, cfg.seed)
         first = outs[0].config.get("init_from", [{"epoch": 0}])[-1]["epoch"] + 1  # a stage logs from its source's next
         epoch, env_steps = _counter(ts.epoch), _counter(ts.env_steps)
         if sharding.is_main():
@@ -246,13 +246,14 @@ def _align_runs(outs: list[_Outputs]) -> None:
                  f"are set aside in {os.path.join(out.logdir, checkpoint.ASIDE)}")
 
 
-def _restore(trainer, ts, run_cfg, outs: list[_Outputs], stack):
-    """The state of --resume (each run's latest checkpoint) or --init-from (another run's), on this run's
-    shardings and laid out for its devices; a fine-tuning stage is recorded in each run's saved config."""
+def _restore(trainer, ts, run_cfg, outs: list[_Outputs], stack, seed: int):
+    """The state of --resume (each run's latest checkpoint) or --init-from (another run's: with several runs of
+    seeds seed.., the source program's run of the same seed), on this run's shardings and laid out for its
+    devices; a fine-tuning stage is recorded in each run's saved config."""
     states, shards = [], 1
     for i, out in enumerate(outs):
         target = ts if trainer.runs == 1 else run_state(ts, i)
-        source = out.logdir if run_cfg.resume else run_dirs(run_cfg.init_from, 0, 1)[0]
+        source = out.logdir if run_cfg.resume else run_dirs(run_cfg.init_from, seed, len(outs))[i]
         src = out.mngr if run_cfg.resume else stack.enter_context(checkpoint.manager(source, 1, read_only=True))
         step = src.latest_step()  # a tree or shapes of another version, or a damaged step: one line
         saved = checkpoint.restore(src, source, "checkpoints", step, ocp.args.Composite(

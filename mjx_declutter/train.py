@@ -132,12 +132,10 @@ def checked_job(flags: dict) -> Job:
     if run_cfg.resume and run_cfg.init_from:
         raise ValueError("--resume continues the run in --logdir and --init-from starts a new one from another "
                          "run: pass one of them")
-    source_epoch = latest_epoch(run_cfg.init_from) if run_cfg.init_from else None
-    if run_cfg.init_from:
-        if os.path.abspath(run_cfg.init_from) == os.path.abspath(run_cfg.logdir):
-            raise ValueError(f"--init-from {run_cfg.init_from} is --logdir itself: pass --resume to continue it")
-        if source_epoch is None:
-            raise ValueError(f"--init-from {run_cfg.init_from}: no checkpoint in {run_cfg.init_from}/checkpoints")
+    sources = runner.run_dirs(run_cfg.init_from, new.train.seed, run_cfg.seeds) if run_cfg.init_from else []
+    source_epoch = _source_epoch(sources, run_cfg) if sources else None
+    if run_cfg.init_from and os.path.abspath(run_cfg.init_from) == os.path.abspath(run_cfg.logdir):
+        raise ValueError(f"--init-from {run_cfg.init_from} is --logdir itself: pass --resume to continue it")
     if run_cfg.resume:
         if latest is None:
             raise ValueError(f"--resume: no checkpoint in {run_cfg.logdir}/checkpoints{_held(run_cfg.logdir)}")
@@ -149,7 +147,7 @@ def checked_job(flags: dict) -> Job:
         raise ValueError(f"{logged[0]}/metrics.jsonl holds {logged[1]} epochs but no checkpoint: a new run "
                          "would overwrite them; choose another --logdir or move the file away")
     elif run_cfg.init_from:
-        env_cfg, train_cfg, perception_cfg = resume_configs(flags, run_cfg.init_from, FINETUNABLE, "--init-from")
+        env_cfg, train_cfg, perception_cfg = resume_configs(flags, sources[0], FINETUNABLE, "--init-from")
         if train_cfg.epochs <= source_epoch:
             raise ValueError(f"--epochs {train_cfg.epochs} counts from the start of {run_cfg.init_from}, which "
                              f"ended at epoch {source_epoch}: pass --epochs above {source_epoch}")
@@ -170,6 +168,20 @@ def _latest(dirs: list[str], run_cfg) -> int | None:
             raise ValueError(f"--resume --seeds {len(dirs)}: no checkpoint in {d}/checkpoints"
                              + (f" ({run_cfg.logdir} holds {', '.join(held)}: --seed names the first)" if held else ""))
     return latest_epoch(dirs[0])
+
+
+def _source_epoch(sources: list[str], run_cfg) -> int:
+    """The epoch every run of an --init-from source holds as its newest checkpoint; ValueError naming a run with none,
+    or saying that they differ (a program stopped between its runs' saves: --resume it first)."""
+    epochs = []
+    for d in sources:
+        if (epoch := latest_epoch(d)) is None:
+            raise ValueError(f"--init-from {run_cfg.init_from}: no checkpoint in {d}/checkpoints{_held(d)}")
+        epochs.append(epoch)
+    if len(set(epochs)) > 1:
+        raise ValueError(f"--init-from {run_cfg.init_from}: its runs' newest checkpoints are of epochs "
+                         f"{min(epochs)}-{max(epochs)}; --resume it to one epoch first")
+    return epochs[0]
 
 
 def _held(logdir: str) -> str:

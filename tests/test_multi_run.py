@@ -100,9 +100,24 @@ def test_a_run_of_a_program_resumes_alone_as_a_one_run_logdir(programs, tmp_path
     _same_lines(_lines(run), _lines(programs / "one6"))
 
 
+def test_a_fine_tuning_stage_of_a_program_starts_each_run_from_its_seed_in_the_source(programs, tmp_path):
+    """`--init-from MANY --seeds 3`: run i of the new program starts from the source program's run of the same seed;
+    its run of seed 6 equals a one-run stage --init-from that run's folder, and its saved config names that run."""
+    import shutil
+    source = tmp_path / "many"
+    shutil.copytree(programs / "many", source)
+    epochs = str(checkpoint.latest_epoch(str(source / "seed4")) + 1)
+    stage = [*TINY, "--epochs", epochs, "--action-l2", "0.5"]
+    train.command([*stage, "--seed", "4", "--seeds", "3", "--init-from", str(source), "--logdir", str(tmp_path / "ft")])
+    train.command([*stage, "--init-from", str(source / "seed6"), "--logdir", str(tmp_path / "ft6")])
+    _same_lines(_lines(tmp_path / "ft" / "seed6"), _lines(tmp_path / "ft6"))
+    saved = json.loads(open(tmp_path / "ft" / "seed6" / "checkpoints" / epochs / "config" / "metadata").read())
+    assert saved["init_from"][-1]["logdir"] == str(source / "seed6") and saved["train"]["action_l2"] == 0.5
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--seeds", "0"], "--seeds must be >= 1, got 0"),
-    (["--seeds", "2", "--init-from", "runs/x"], "--seeds 2 starts new runs: --init-from takes one run's checkpoint"),
+    (["--seeds", "2", "--init-from", "runs/x"], "--init-from runs/x: no checkpoint in runs/x/seed0/checkpoints"),
     (["--count-every", "episode", "--measure", "step"], "--measure step is the epoch-end loop's: it needs "
                                                         "--count-every epoch"),
     (["--count-every", "episode", "--demo-episodes", "2"], "--demo-episodes 2 is the epoch-end loop's: it needs "
