@@ -474,12 +474,12 @@ def make_train(env, cfg: TrainConfig, mesh: Optional[jax.sharding.Mesh] = None,
                    reset=jax.jit(lambda key: _reset_envs(env, split, key, n_envs)), policy=policy, runs=runs)
 
 
-def init_keys(seed: int, runs: int = 1, variants: int = 1) -> jax.Array:
+def init_keys(seed: int, runs: int = 1, values: int = 1) -> jax.Array:
     """``Trainer.init``'s key: that of seed ``seed`` for one run, else the stacked keys of seeds seed..seed+runs−1,
-    repeated for each of ``variants`` (a --vary program's runs: its values' seeds, value by value)."""
-    if runs * variants == 1:
+    repeated for each of ``values`` (a --vary program's runs: its values' seeds, value by value)."""
+    if runs * values == 1:
         return jax.random.PRNGKey(seed)
-    return jnp.stack([jax.random.PRNGKey(seed + i) for _ in range(variants) for i in range(runs)])
+    return jnp.stack([jax.random.PRNGKey(seed + i) for _ in range(values) for i in range(runs)])
 
 
 def run_state(ts, i: int):
