@@ -702,10 +702,14 @@ def _make_init(env, cfg: TrainConfig, nets: Networks, capacity: int, trace_count
     horizon = env.episode_length
     og0, u0 = jnp.zeros((env.obs_size + env.goal_size,)), jnp.zeros((env.action_size,))
     actor_opt, critic_opt = optax.adam(cfg.lr_actor), optax.adam(cfg.lr_critic)
-    # The info pytree an env step stores, traced once here (init itself is traced twice: shardings, then jit),
-    # under a run axis of one: a many-run program's env may read its runs' rewards there (variants.per_run).
-    step_shape = jax.eval_shape(variants.run_vmap(lambda k: env.step(env.reset(k), u0)), jnp.zeros((1, 2), jnp.uint32))
-    step_info = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), step_shape.info)
+    # The info pytree an env step stores, traced once here (init itself is traced twice: shardings, then jit). An
+    # env whose runs pay different rewards reads its run's under the run axis (variants.per_run): one of size 1.
+    step = lambda k: env.step(env.reset(k), u0)
+    if getattr(env, "run_cfgs", ()):
+        step_shape = jax.eval_shape(variants.run_vmap(step), jnp.zeros((1, 2), jnp.uint32))
+        step_info = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), step_shape.info)
+    else:
+        step_info = jax.eval_shape(step, jax.random.PRNGKey(0)).info
     info = stored_info(env, cfg, step_info, label=u0)
 
     def init(key):

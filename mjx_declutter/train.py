@@ -132,10 +132,10 @@ def checked_job(flags: dict) -> Job:
     if run_cfg.resume and run_cfg.init_from:
         raise ValueError("--resume continues the run in --logdir and --init-from starts a new one from another "
                          "run: pass one of them")
-    sources = runner.run_dirs(run_cfg.init_from, new.train.seed, run_cfg.seeds) if run_cfg.init_from else []
-    source_epoch = _source_epoch(sources, run_cfg) if sources else None
     if run_cfg.init_from and os.path.abspath(run_cfg.init_from) == os.path.abspath(run_cfg.logdir):
         raise ValueError(f"--init-from {run_cfg.init_from} is --logdir itself: pass --resume to continue it")
+    sources = runner.run_dirs(run_cfg.init_from, new.train.seed, run_cfg.seeds) if run_cfg.init_from else []
+    source_epoch = _source_epoch(sources, run_cfg) if sources else None
     if run_cfg.resume:
         if latest is None:
             raise ValueError(f"--resume: no checkpoint in {run_cfg.logdir}/checkpoints{_held(run_cfg.logdir)}")
