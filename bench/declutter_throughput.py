@@ -84,7 +84,7 @@ def programs(argv: list[str], seeds: int, vary: str | None):
         return
     yield rates(point([*argv, "--vary", vary], seeds), 1)
     field, values = vary.split("=", 1)
-    apart = [point([*argv, f"--{field.replace('_', '-')}", v], seeds) for v in values.split(",")]
+    apart = [point([*argv, cli.flag(field), v], seeds) for v in values.split(",")]
     summed = {k: sum(p[k] or 0.0 for p in apart) for k in ("wall_s", "epoch_s", "epoch_end_s", "env_steps",
                                                           "updates", "compile_s")}
     summed.update(loop_share=summed["epoch_end_s"] / summed["wall_s"],
@@ -125,12 +125,11 @@ def _points(args, extra: list[str], out: dict) -> None:
     """Measure every point the flags name, writing --out after each."""
     for n in args.num_envs_list:
         for k in args.runs_list:
-            base = {}
+            base, runs = {}, k * len(args.vary.split(",")) if args.vary else k
             for path in sorted(args.paths, key=lambda p: p != "none"):  # none first: the program's baseline
                 argv_p = [*(QUICK if args.quick else []), "--num-envs", str(n), "--epochs", str(args.epochs),
                           *PATHS[path], *extra]
                 for figures in programs(argv_p, k, args.vary):
-                    runs = k * len(args.vary.split(",")) if args.vary else k
                     row = {"num_envs": n, "runs": runs, "path": path, **figures}
                     if path == "none":
                         base.setdefault(row["programs"], row)

@@ -160,11 +160,12 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
     from mjx_declutter import job, train
     size, train_parser = QUICK if args.quick else FULL, job.parser()  # parsed once per variant for its --epochs
     programs, done = [], []  # (name, [(label, logdirs)], argv) to train; (label, logdirs) at their --epochs
+    command = lambda flags, logdir: [*size, *base, *flags, "--seed", "0", "--seeds", str(args.seeds), "--logdir",
+                                     logdir, "--no-progress", *args.extra]  # a program's train argv
     for label in _selected(args, variants):
         logdirs = seed_dirs(args, label)
         top = logdirs[0] if args.seeds == 1 else os.path.dirname(logdirs[0])  # train's own layout for K runs
-        argv = [*size, *base, *variants[label], "--seed", "0", "--seeds", str(args.seeds), "--logdir", top,
-                "--no-progress", *args.extra]
+        argv = command(variants[label], top)
         latest = [checkpoint.latest_epoch(d) for d in logdirs]
         logged = [checkpoint.logged_epoch(d) if e is None else 0 for d, e in zip(logdirs, latest)]  # > 1: logs only
         held = [d for d, e, n in zip(logdirs, latest, logged) if e is not None or n > 1]
@@ -185,13 +186,11 @@ def train_variants(args: Args, base: Sequence[str], variants: dict[str, Sequence
                                     "train: a variant's seeds train as one program; train them in another --out")
         programs.append((label, [(label, logdirs)], argv + ["--resume"] * any(e is not None for e in latest)))
     field = shared_field(variants)
-    if field and args.jobs == 1 and len(programs) > 1 and len({"--resume" in a for *_, a in programs}) == 1:
-        runs = [run for _, r, _ in programs for run in r]
-        values = ",".join(label for label, _ in runs)
-        argv = [*size, *base, "--vary", f"{field}={values}", "--seed", "0", "--seeds", str(args.seeds), "--logdir",
-                os.path.join(args.out, "runs"), "--no-progress", *args.extra] + ["--resume"] * ("--resume" in
-                                                                                         programs[0][2])
-        programs = [(f"vary-{field.replace('_', '-')}", runs, argv)]
+    resumed = {"--resume" in argv for *_, argv in programs}
+    if field and args.jobs == 1 and len(programs) > 1 and len(resumed) == 1:
+        runs = _runs(programs)
+        argv = command(["--vary", f"{field}={','.join(label for label, _ in runs)}"], os.path.join(args.out, "runs"))
+        programs = [(f"vary-{field.replace('_', '-')}", runs, argv + ["--resume"] * resumed.pop())]
     if args.jobs > 1:
         trained = _train_jobs(args, programs)
     else:
@@ -226,10 +225,9 @@ def shared_field(variants: dict[str, Sequence[str]]) -> str | None:
     """The field each variant sets alone, with its label as the value (``--her future``), where that field is a
     value of one program (mjx_declutter.variants.FIELDS): its variants then train as one `train --vary` program."""
     from mjx_declutter import variants as variants_lib
-    flags = {tuple(v[:1]) for v in variants.values()}
-    if len(flags) != 1 or any(len(v) != 2 for v in variants.values()):
+    if any(len(v) != 2 for v in variants.values()) or len(flags := {v[0] for v in variants.values()}) != 1:
         return None
-    field = next(iter(flags))[0].lstrip("-").replace("-", "_") if next(iter(flags)) else None
+    field = flags.pop().lstrip("-").replace("-", "_")
     ok = field in variants_lib.FIELDS and all(label == v[1] for label, v in variants.items())
     return field if ok else None
 

@@ -136,11 +136,21 @@ class Program(NamedTuple):
     def runs(self) -> int:
         return len(self.train)
 
+    @property
+    def varied(self) -> tuple[tuple, tuple]:
+        """(env, train) configs of each run where --vary sets them, else ((), ()): make_env's, make_train's and
+        PerceptionLoop's ``run_cfgs``, which a one-value program leaves out so that it compiles as before."""
+        return (self.env, self.train) if self.labels else ((), ())
+
 
 def labels(run_cfg) -> tuple:
     """The name of each --vary value (its runs' folder under the logdir); () without --vary."""
     vary = getattr(run_cfg, "vary", None)
-    return () if vary is None else tuple(map(variants.label, variants.parse(vary, VARY_CHOICES)[1]))
+    return () if vary is None else _labels(variants.parse(vary, VARY_CHOICES)[1])
+
+
+def _labels(values: tuple) -> tuple:
+    return tuple(map(variants.label, values))
 
 
 def program(env_cfg: EnvConfig, train_cfg: TrainConfig, run_cfg) -> Program:
@@ -159,7 +169,7 @@ def program(env_cfg: EnvConfig, train_cfg: TrainConfig, run_cfg) -> Program:
         envs += [env_v] * seeds
         trains += [dataclasses.replace(train_v, seed=train_cfg.seed + s) for s in range(seeds)]
     variants.check(envs)
-    return Program(labels(run_cfg), tuple(envs), tuple(trains), seeds)
+    return Program(() if field is None else _labels(values), tuple(envs), tuple(trains), seeds)
 
 
 CONFIGS = (EnvConfig, TrainConfig, PerceptionConfig, RunConfig)

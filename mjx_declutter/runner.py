@@ -186,10 +186,11 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, on_epoch_end: Callable | 
     """
     prog = program(env_cfg, cfg, run_cfg)
     runs = prog.runs
+    env_runs, train_runs = prog.varied
     if env is None:
-        env = make_env(env_cfg, num_envs=cfg.num_envs, run_cfgs=prog.env if prog.labels else ())
+        env = make_env(env_cfg, num_envs=cfg.num_envs, run_cfgs=env_runs)
     trainer = make_train(env, cfg, mesh, demo_policy=rollout.demo_policy(env, cfg), runs=runs, measure=measure,
-                         run_cfgs=prog.train if prog.labels else ())
+                         run_cfgs=train_runs)
     check_memory(trainer, cfg, runs)  # before anything is allocated, written or compiled
     outs = []
     for i, logdir in enumerate(run_dirs(run_cfg.logdir, cfg.seed, prog.seeds, prog.labels)):

@@ -97,14 +97,13 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     except hed_flax.WeightsError as e:
         cli.fail(p.prog, e)
     prog = program(env_cfg, train_cfg, run_cfg)
-    varied = bool(prog.labels)  # the runs' own values, where --vary sets them
-    env = env_lib.make_env(env_cfg, num_envs=train_cfg.num_envs, run_cfgs=prog.env if varied else ())
+    env_runs, train_runs = prog.varied
+    env = env_lib.make_env(env_cfg, num_envs=train_cfg.num_envs, run_cfgs=env_runs)
     if perception_cfg.count_every == "episode":  # every episode measured inside the compiled epoch
         loop = make_device_measure(env, perception_cfg, params)
         hook = {"measure": loop.measure}
     else:
-        loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params, runs=prog.runs,
-                              run_cfgs=prog.train if varied else ())
+        loop = PerceptionLoop(env, train_cfg, perception_cfg, params=params, runs=prog.runs, run_cfgs=train_runs)
         hook = {"on_epoch_end": loop}
     try:
         return _run_or_fail(p.prog, env_cfg, train_cfg, run_cfg, env=env, perception_cfg=perception_cfg, **hook)
