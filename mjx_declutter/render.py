@@ -140,9 +140,13 @@ class BatchRenderer:
         shapes += (jax.ShapeDtypeStruct((*lead, h, w), jnp.float32),) if depth else ()
 
         def host(part):
-            shape = np.shape(part.data.time)
+            # A vmap adds a leading axis to every leaf, of size 1 where that leaf is the same for every member (the
+            # time of a program's runs, say): broadcast the leaves to the batch that the batched ones span.
+            k = np.ndim(part.data.time)
+            shape = np.broadcast_shapes(*(np.shape(x)[:k] for x in jax.tree.leaves(part)))
             n = int(np.prod(shape))  # not -1: a leaf may be empty (act, for no actuators with state)
-            flat = jax.tree.map(lambda x: np.reshape(np.asarray(x), (n, *np.shape(x)[len(shape):])), part)
+            flat = jax.tree.map(lambda x: np.reshape(np.broadcast_to(x, (*shape, *np.shape(x)[k:])),
+                                                     (n, *np.shape(x)[k:])), part)
             pool, own = self._render_worker()
             out = pool.submit(self._render_host, flat, True, *own, depth=depth).result()
             return tuple(x.reshape(*shape, *x.shape[1:]) for x in out[:len(shapes)])

@@ -436,11 +436,21 @@ def test_device_measure_counts_depth(env, perception, states):
     from mjx_declutter.perception import make_device_measure
     cfg = dataclasses.replace(PCFG, count_source="depth_regions", count_every="episode")
     ref = perception.measure(states, count_source="depth_regions")
-    count, stats = jax.jit(make_device_measure(env, cfg, perception=perception).measure)(states)
+    measure = make_device_measure(env, cfg, perception=perception).measure
+    count, stats = jax.jit(measure)(states)
     assert ref.depth_count.min() > 0  # the scenes show objects, and the depth count sees them
     np.testing.assert_array_equal(stats["depth_regions"], ref.depth_count)
     np.testing.assert_array_equal(count, ref.depth_count)
     np.testing.assert_array_equal(stats["contours"], ref.counts)
+    # Under a program's run vmap a leaf that every run shares (the time) comes to the callback unbatched
+    # (session 28's crash of `--count-every episode --seeds 5`): each run still counts its own scenes.
+    other = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(6), N))
+    ref_other = perception.measure(other, count_source="depth_regions")
+    two = jax.tree.map(lambda a, b: jnp.stack([a, b]), states, other)
+    shared_time = lambda s: s.replace(data=s.data.replace(time=states.data.time))
+    counts, _ = jax.jit(jax.vmap(lambda s: measure(shared_time(s))))(two)
+    np.testing.assert_array_equal(np.asarray(counts), np.stack([ref.depth_count, ref_other.depth_count]))
+    assert not np.array_equal(ref.depth_count, ref_other.depth_count)
 
 
 def test_every_stored_episode_carries_its_measured_counts(env, device_measure, perception):
