@@ -30,6 +30,7 @@ import csv
 import json
 import os
 import sys
+import time
 
 import common
 from mjx_declutter import checkpoint, cli, config, pretrained, rollout
@@ -225,12 +226,13 @@ def main(argv=None):
     starts = {}  # every policy starts from the same scenes: each batch's start is measured once
     try:
         for i, (name, (penv, act)) in enumerate(policies.items(), 1):
+            t0 = time.perf_counter()
             results[name] = evaluate(penv, act, perception, n, min(a.batch, n), a.scene_key, starts,
                                      a.start_count if name == "trained" else None)
             r = results[name]
             print(f"{PROG}: {name}: revealed {(r['visible_end'] - r['visible_start']).mean():+.3f} "
                   f"(start {r['visible_start'].mean():.2f}), blowups {r['blowup'].mean():.2f}, "
-                  f"off the table {(r['off_table'] > 0).mean():.2f}",
+                  f"off the table {(r['off_table'] > 0).mean():.2f}; {time.perf_counter() - t0:.0f} s with its compile",
                   file=sys.stderr, flush=True)
             # the table so far, after every policy: a run cut short (a device call's timeout) keeps what it played;
             # the last one is the whole table, printed

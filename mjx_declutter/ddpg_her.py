@@ -207,11 +207,15 @@ class Policy(NamedTuple):
     max_u: float
 
     def mean(self, ps) -> Act:
-        """The mean policy of ``ps`` (no exploration) as env actions in [-1, 1]: what play and the evaluations run."""
-        def act(states, key):
-            n = states.obs["observation"].shape[0]
-            return self.act(ps, states.obs, self.new_noise(key, n), key, False) / self.max_u
-        return act
+        """The mean policy of ``ps`` (no exploration) as env actions in [-1, 1]: what play and the evaluations run.
+        A ``jax.tree_util.Partial`` holding the PolicyState as its leaves, so that a compiled rollout takes the
+        parameters as an argument (rollout.rollout): every checkpoint of one architecture shares its compile, also
+        through JAX's persistent cache, and no parameter is folded into the program as a constant."""
+        return jax.tree_util.Partial(self._mean, PolicyState.of(ps))
+
+    def _mean(self, ps, states, key):
+        n = states.obs["observation"].shape[0]
+        return self.act(ps, states.obs, self.new_noise(key, n), key, False) / self.max_u
 
 
 def make_policy(env, cfg: TrainConfig, nets: Optional[Networks] = None, cfgs: Sequence[TrainConfig] = ()) -> Policy:

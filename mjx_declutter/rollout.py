@@ -105,26 +105,28 @@ def run_episode(env, act: Act, key: jax.Array, n: int, on_step=None, steps: int 
 def rollout(env, act: Act, key: jax.Array, n: int, steps: int | None = None, record=None, start_count=None):
     """run_episode's episodes (the same keys, so the same scenes) as one jitted scan over the steps: returns
     (start states, end states, trace), the trace being ``record(states)`` after every step stacked time-major
-    (None without ``record``). One compile per (env, act, steps, record) and batch size.
+    (None without ``record``). One compile per (env, act's function, steps, record) and batch size: the leaves of
+    an ``act`` that is a ``jax.tree_util.Partial`` (a trained policy's parameters, Policy.mean) are arguments.
 
     ``start_count(start states) -> (n,) counts``, a host function (a render and a count), writes its count into
     the reset states (``env.set_contours``) before the first step: the episode begins as a measured training
     episode began (``--count-every episode``, the perception loop), with the count in the policy's observation.
     The scenes and the step keys are the same as without it."""
     steps = steps or env.episode_length
+    act = act if isinstance(act, jax.tree_util.Partial) else jax.tree_util.Partial(act)
     if start_count is None:
-        return _compiled_rollout(env, act, steps, record)(key, n)
+        return _compiled_rollout(env, steps, record)(key, act, n)
     k_reset, k_steps = jax.random.split(key)
     start = _compiled_reset(env)(k_reset, n)
     start = _compiled_set_contours(env)(start, jnp.asarray(start_count(start), jnp.float32))
-    return (start, *_compiled_scan(env, act, steps, record)(start, k_steps))
+    return (start, *_compiled_scan(env, steps, record)(act, start, k_steps))
 
 
 def _resets(env, key, n):
     return jax.vmap(env.reset)(jax.random.split(key, n))
 
 
-def _scan(env, act: Act, steps: int, record, start, key):
+def _scan(env, steps: int, record, act: Act, start, key):
     def body(states, k):
         states = jax.vmap(env.step)(states, act(states, k))
         return states, None if record is None else record(states)
@@ -132,12 +134,12 @@ def _scan(env, act: Act, steps: int, record, start, key):
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled_rollout(env, act: Act, steps: int, record):
-    def run(key, n):
+def _compiled_rollout(env, steps: int, record):
+    def run(key, act, n):
         k_reset, k_steps = jax.random.split(key)
         start = _resets(env, k_reset, n)
-        return (start, *_scan(env, act, steps, record, start, k_steps))
-    return jax.jit(run, static_argnums=1)
+        return (start, *_scan(env, steps, record, act, start, k_steps))
+    return jax.jit(run, static_argnums=2)
 
 
 @functools.lru_cache(maxsize=8)
@@ -151,5 +153,5 @@ def _compiled_set_contours(env):
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled_scan(env, act: Act, steps: int, record):
-    return jax.jit(functools.partial(_scan, env, act, steps, record))
+def _compiled_scan(env, steps: int, record):
+    return jax.jit(functools.partial(_scan, env, steps, record))

@@ -229,3 +229,22 @@ def test_a_shipped_policy_loads_as_its_card_says(name):
     u = np.asarray(act(states, jax.random.PRNGKey(1)))
     assert u.shape == (2, small.action_size) and np.isfinite(u).all() and np.abs(u).max() <= 1 + 1e-6
     assert os.path.isfile(os.path.join(os.path.dirname(__file__), "..", shipped.card.results))
+
+
+def test_policies_of_one_architecture_share_one_compiled_rollout():
+    """Policy.mean hands the rollout its parameters as arguments: a second checkpoint of the same architecture
+    (here the shipped policy with its actor's weights halved) plays through the first one's compiled program,
+    acts differently, and plays as the same policy written as a plain function (compiled on its own)."""
+    shipped = pretrained.get(SHIPPED[0])
+    env0, train_cfg, ps, _ = ckpt.load_checkpoint(shipped.logdir, shipped.card.epoch)
+    env = DeclutterEnv(env0.cfg, num_envs=2)
+    from mjx_declutter.ddpg_her import make_policy
+    policy = make_policy(env, train_cfg)
+    halved = ps.replace(actor_params=jax.tree.map(lambda w: w / 2, ps.actor_params))
+    key, steps = jax.random.PRNGKey(8), 3
+    runs = [rollout.rollout(env, policy.mean(p), key, 2, steps, record=_qpos) for p in (ps, halved)]
+    assert rollout._compiled_rollout(env, steps, _qpos)._cache_size() == 1
+    assert not np.allclose(np.asarray(runs[0][2]), np.asarray(runs[1][2]), atol=1e-4)
+    plain = rollout.rollout(env, lambda s, k: policy._mean(halved, s, k), key, 2, steps, record=_qpos)
+    assert rollout._compiled_rollout(env, steps, _qpos)._cache_size() == 2
+    np.testing.assert_allclose(np.asarray(plain[2]), np.asarray(runs[1][2]), atol=1e-5)
