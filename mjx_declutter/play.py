@@ -4,11 +4,16 @@
     python -m mjx_declutter.play --checkpoint runs/declutter-seed0 --side-by-side --out play.gif
     python -m mjx_declutter.play --policy sweep --preset multi --out sweep.mp4       # a baseline, no checkpoint
     python -m mjx_declutter.play --pretrained declutter-camera --side-by-side        # a shipped policy (pretrained.py)
+    python -m mjx_declutter.play --pretrained push --success 512                     # and its success on 512 scenes
 
 ``--side-by-side`` puts three panels in each frame: the camera view (arm shown), HED's edge map of the view
 the perception loop sees (arm hidden), and that view with the counted contours drawn and the count, the
 ground-truth visible objects and the step written on it. The file type follows ``--out``: ``.mp4`` (H.264
 through imageio-ffmpeg) or ``.gif``.
+
+``--success N`` (reach and push) also plays N fresh episodes at once, seeded from ``--seed`` + 1, and prints the
+share that end in success (the train command's success_rate: the goal reached at the last step) with its 95% Wilson
+interval. A declutter policy's measure is experiments/objects_revealed.py.
 
 The policies and the episode runner are rollout.py's; the checkpoint loading is checkpoint.py's.
 """
@@ -110,7 +115,22 @@ def parser() -> cli.ArgumentParser:
     p.add_argument("--width", type=int, default=320, help="frame columns per panel")
     p.add_argument("--seed", type=int, default=12345, help="scene seed of the rollout")
     p.add_argument("--fps", type=float, default=None, help="frames per second (default: real time, 1/control_dt)")
+    p.add_argument("--success", type=cli.at_least(1), default=None, metavar="N",
+                   help="reach and push: also play N fresh episodes at once and print their success rate")
     return p
+
+
+def success(env, act: rollout.Act, key, n: int) -> tuple[float, float, float]:
+    """The share of n fresh episodes that end with the goal reached, and its 95% Wilson interval."""
+    _, end, _ = rollout.rollout(env, act, key, n)
+    k = int(np.asarray(env.is_success(end.obs["achieved_goal"], end.obs["desired_goal"])).sum())
+    return (k / n, *wilson(k, n))
+
+
+def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The 95% Wilson score interval of k successes in n trials."""
+    mid, half = (k + z * z / 2) / (n + z * z), z * np.sqrt(k * (n - k) / n + z * z / 4) / (n + z * z)
+    return float(mid - half), float(mid + half)
 
 
 def command(argv: Sequence[str] | None = None) -> str:
@@ -150,6 +170,9 @@ def command(argv: Sequence[str] | None = None) -> str:
             env = make_env(job.configs({"preset": a.preset}).env)  # the train command's checks and messages
             act = rollout.scripted_policy(policy, env)
             seen = None
+        if a.success and env.cfg.task == "declutter":
+            raise ValueError("--success is for reach and push; a declutter policy's measure is "
+                             "experiments/objects_revealed.py")
     except checkpoint.DamagedCheckpoint as e:
         cli.fail(p.prog, f"{e}: pass --epoch {e.intact}" if e.intact is not None else e)
     except ValueError as e:
@@ -160,6 +183,9 @@ def command(argv: Sequence[str] | None = None) -> str:
         cli.fail(p.prog, e)
     write_video(out, images, a.fps or 1.0 / env.cfg.control_dt)
     print(f"{PROG}: wrote {len(images)} frames to {out}", file=sys.stderr)
+    if a.success:
+        rate, lo, hi = success(make_env(env.cfg, a.success), act, jax.random.PRNGKey(a.seed + 1), a.success)
+        print(f"{PROG}: success {rate:.3f} [{lo:.3f}, {hi:.3f}] over {a.success} episodes", file=sys.stderr)
     return out
 
 

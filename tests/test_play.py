@@ -10,7 +10,7 @@ import json
 
 from mjx_declutter import checkpoint as ckpt
 from mjx_declutter import config, play, pretrained, rollout, scene, train
-from mjx_declutter.env import DeclutterEnv
+from mjx_declutter.env import DeclutterEnv, make_env
 
 H, W, T, N = 60, 80, 4, 2
 # The same flags as test_perception's end-to-end run, so that the compiled epoch comes from JAX's disk cache.
@@ -204,7 +204,7 @@ def test_a_broken_card_is_named(shelf, capsys):
     assert "--epoch is for --checkpoint" in _exit_2(capsys, ["--pretrained", "tiny", "--epoch", "1"])
 
 
-SHIPPED = ("declutter-camera",)  # the policies the README and docs/usage.md name
+SHIPPED = ("declutter-camera", "push")  # the policies the README and docs/usage.md name
 
 
 def test_the_named_policies_ship():
@@ -222,7 +222,7 @@ def test_a_shipped_policy_loads_as_its_card_says(name):
     assert epoch == shipped.card.epoch and env.cfg.task == shipped.card.task
     assert ckpt.saved_epochs(shipped.logdir) == []  # the policy alone, 0.6 MB
     assert ckpt.measured_count(shipped.logdir, epoch) == shipped.card.figures.get("trained_start_count")
-    small = DeclutterEnv(env.cfg, num_envs=2)
+    small = make_env(env.cfg, num_envs=2)
     states = jax.vmap(small.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
     from mjx_declutter.ddpg_her import make_policy
     act = make_policy(small, train_cfg).mean(ps)
@@ -248,3 +248,25 @@ def test_policies_of_one_architecture_share_one_compiled_rollout():
     plain = rollout.rollout(env, lambda s, k: policy._mean(halved, s, k), key, 2, steps, record=_qpos)
     assert rollout._compiled_rollout(env, steps, _qpos)._cache_size() == 2
     np.testing.assert_allclose(np.asarray(plain[2]), np.asarray(runs[1][2]), atol=1e-5)
+
+
+def test_a_push_policy_reports_the_success_of_fresh_episodes(capsys, tmp_path):
+    """play --success N: the shipped push policy's printed success rate is the share of N episodes of the same
+    keys whose box ends within distance_threshold of the goal; the interval is Wilson's (8 of 10: [0.490, 0.943]).
+    (Through the same compiled rollout: contacts amplify the host loop's last-bit differences over 50 steps.)"""
+    n, seed = 6, 3
+    play.command(["--pretrained", "push", "--success", str(n), "--seed", str(seed), "--height", "16", "--width",
+                  "16", "--out", str(tmp_path / "push.gif")])
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    shipped = pretrained.get("push")
+    env0, train_cfg, ps, _ = ckpt.load_checkpoint(shipped.logdir, shipped.card.epoch)
+    env = make_env(env0.cfg, n)
+    from mjx_declutter.ddpg_her import make_policy
+    _, end, _ = rollout.rollout(env, make_policy(env, train_cfg).mean(ps), jax.random.PRNGKey(seed + 1), n)
+    gap = np.linalg.norm(np.asarray(end.obs["achieved_goal"]) - np.asarray(end.obs["desired_goal"]), axis=-1)
+    k = int((gap < env.cfg.distance_threshold).sum())
+    assert line.startswith(f"{play.PROG}: success {k / n:.3f} [") and line.endswith(f"over {n} episodes"), line
+    assert k > 0  # the shipped policy pushes
+    np.testing.assert_allclose(play.wilson(8, 10), (0.4902, 0.9433), atol=1e-4)
+    assert "--success is for reach and push" in _exit_2(capsys, ["--pretrained", "declutter-camera", "--success",
+                                                                 "4"])
