@@ -97,6 +97,10 @@ class RunConfig:
                                       "replay, counters; with --seeds K, run i from that program's "
                                       "seed<N> of the same seed); of the learner flags only --bc-*, "
                                       "--demo-*, --action-l2, --noise-eps and --random-eps may differ")
+    compile_only: bool = option(False, "compile the training epoch into JAX's persistent cache and exit, writing "
+                                "no logdir: a later run of these flags, or a fine-tuning stage of them "
+                                "(--init-from), starts from the cache (the epoch-end perception loop "
+                                "compiles at its first call)")
     vary: Optional[str] = option(None, "FIELD=V1,V2,...: one program trains --seeds learners of each value of "
                                  f"one field ({', '.join(variants.FIELDS)}; those change no shape), each "
                                  "value's runs in LOGDIR/<value>/seed<N>")
@@ -112,6 +116,10 @@ class RunConfig:
             variants.parse(self.vary, VARY_CHOICES)
             if self.init_from:
                 raise ValueError("--vary starts new runs: --init-from takes one run's checkpoint")
+        if self.compile_only and (self.resume or self.init_from):
+            raise ValueError(f"--compile-only compiles a new run's program: drop "
+                             f"{'--resume' if self.resume else '--init-from'} (a fine-tuning stage compiles the "
+                             "program of its flags alone)")
         if self.cycles_per_call < 1:
             raise ValueError(f"cycles_per_call must be >= 1, got {self.cycles_per_call}")
         if self.keep_policies < 0:

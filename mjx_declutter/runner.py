@@ -192,6 +192,11 @@ def run(env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, on_epoch_end: Callable | 
     trainer = make_train(env, cfg, mesh, demo_policy=rollout.demo_policy(env, cfg), runs=runs, measure=measure,
                          run_cfgs=train_runs)
     check_memory(trainer, cfg, runs)  # before anything is allocated, written or compiled
+    if run_cfg.compile_only:  # into the persistent cache (cli.compile_cache); nothing written
+        with _Signals(run_cfg.logdir, None) as signals:
+            _compile(trainer, trainer.init(init_keys(cfg.seed, prog.seeds, len(prog.labels) or 1)), env_cfg, cfg,
+                     run_cfg, signals)
+        return []
     outs = []
     for i, logdir in enumerate(run_dirs(run_cfg.logdir, cfg.seed, prog.seeds, prog.labels)):
         os.makedirs(logdir, exist_ok=True)
@@ -303,7 +308,8 @@ def _compile(trainer, ts, env_cfg: EnvConfig, cfg: TrainConfig, run_cfg, signals
                         chunk.output_shardings[1])
     finish = trainer.finish.lower(ts, [outs] * len(starts)).compile()
     compile_s = time.perf_counter() - t0
-    _say(f"compiled in {compile_s:.0f} s; logs in {run_cfg.logdir}")
+    _say(f"compiled in {compile_s:.0f} s; " + ("nothing written (--compile-only)" if run_cfg.compile_only else
+                                                f"logs in {run_cfg.logdir}"))
 
     def epoch(ts, ran: Callable[[int], None] = lambda cycles: None):
         """The epoch's training and test rollouts; ``ran(k)`` after each call's k cycles have run (progress)."""

@@ -82,6 +82,9 @@ def command(argv: Sequence[str] | None = None) -> list[dict]:
     except ValueError as e:
         cli.fail(p.prog, _advice(e))
     env_cfg, train_cfg, perception_cfg, run_cfg = job.env, job.train, job.perception, job.run
+    if run_cfg.compile_only and not jax.config.jax_compilation_cache_dir:
+        cli.fail(p.prog, f"--compile-only fills JAX's persistent compilation cache, which is off here "
+                         f"(${cli.CACHE_ENV}=off)")
     dirs = runner.run_dirs(run_cfg.logdir, train_cfg.seed, run_cfg.seeds, labels(run_cfg))
     if run_cfg.resume and (latest := min(map(latest_epoch, dirs))) >= train_cfg.epochs:  # before any compile
         if sharding.is_main():

@@ -148,6 +148,29 @@ def test_num_envs_not_divisible_by_devices(tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+def test_compile_only_fills_the_persistent_cache_and_writes_nothing(tmp_path, capsys):
+    """--compile-only compiles the training epoch into JAX's persistent cache and exits 0 with no logdir; the same
+    flags again find every program of it there (no new entry). Refused with --resume and --init-from."""
+    cache = tmp_path / "cache"
+    env = {**os.environ, "PYTHONPATH": REPO, "JAX_PLATFORMS": "cpu", "MJX_DECLUTTER_JAX_CACHE": str(cache),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    argv = [sys.executable, "-m", "mjx_declutter.train", "--task", "reach", "--num-envs", "2", "--n-cycles", "1",
+            "--n-batches", "1", "--batch-size", "8", "--episode-length", "5", "--no-progress", "--compile-only",
+            "--logdir", str(tmp_path / "run")]
+    seen = []
+    for _ in range(2):
+        out = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr
+        assert out.stderr.strip().splitlines()[-1].endswith("nothing written (--compile-only)"), out.stderr
+        assert not (tmp_path / "run").exists()
+        seen.append(sorted(os.listdir(cache)))
+    assert seen[0] and seen[1] == seen[0]
+    for flag in (["--resume"], ["--init-from", str(tmp_path)]):
+        err = exit_2(capsys, ["--task", "reach", "--compile-only", *flag, "--logdir", str(tmp_path / "x")])
+        assert "--compile-only compiles a new run's program: drop " + flag[0] in err
+
+
 def _config_only_checkpoint(logdir, env_values, train_values, step=3):
     with ocp.CheckpointManager(os.path.join(logdir, "checkpoints")) as mngr:
         mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave({"x": jnp.zeros(2)}),
