@@ -12,6 +12,8 @@ from mjx_declutter import job, rollout
     ("scaling", ["--devices-list", "9999"], "scaling: error: --devices-list 9999:"),
     ("clone_gap", ["--checkpoint", "/nonexistent/run"], "clone_gap: error: --checkpoint /nonexistent/run: no such"),
     ("clone_gap", ["--checkpoint", "/tmp", "--scenes", "0"], "clone_gap: error: --scenes must be >= 1, got 0"),
+    ("sb3_peer", ["--target", "2"], "sb3_peer: error: --target must be in (0, 1], got 2.0"),
+    ("sb3_peer", ["--only", "sb4"], "sb3_peer: error: --only must be ours or sb3, got 'sb4'"),
 ])
 def test_bad_flag_is_one_line(name, argv, message, capsys):
     main = load_bench(name).main
@@ -66,3 +68,15 @@ def test_clone_gap_measures_against_the_sweep():
     np.testing.assert_array_equal(res["sweep"]["policy"], 0.0)
     z = res["policy"]["grip_z"]
     assert np.ptp(z) < 1e-3 and np.ptp(res["sweep"]["grip_z"]) > 0.01, (z, res["sweep"]["grip_z"])
+
+
+def test_the_sb3_peer_without_its_extra_names_it(capsys):
+    """bench/sb3_peer.py on an install without the [peers] extra (CI's): one line naming the extra, exit 2."""
+    import importlib.util
+    if importlib.util.find_spec("stable_baselines3") is not None:
+        pytest.skip("stable-baselines3 is installed here")
+    with pytest.raises(SystemExit) as e:
+        load_bench("sb3_peer").main(["--max-minutes", "0.01", "--out", "/nonexistent/peer.json"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and err == ["sb3_peer: error: the SB3 peer needs stable_baselines3, which is not "
+                                         "installed: pip install -e '.[peers]'"], err
