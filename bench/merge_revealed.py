@@ -19,8 +19,7 @@ from mjx_declutter import cli, config
 from mjx_declutter.env import DeclutterEnv
 
 PROG = "bench/merge_revealed.py"
-KEYS = ("scenes", "scene_batches", "preset", "episode_length", "render", "held_out_key", "policy_view",
-        "checkpoint", "checkpoint_epoch", "device", "jax")
+KEYS = rev.SCENES_CARD + ("policy_view", "checkpoint", "checkpoint_epoch", "device", "jax")
 
 
 def main(argv=None):

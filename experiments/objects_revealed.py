@@ -39,6 +39,7 @@ from mjx_declutter.ddpg_her import make_policy
 PROG = "experiments/objects_revealed.py"
 HELD_OUT_KEY = 0x5EED_0B5  # root of the evaluation scenes; never a training --seed
 POLICIES = ("trained", "random", "sweep", "noop")
+SCENES_CARD = ("scenes", "scene_batches", "preset", "episode_length", "render", "held_out_key")  # scenes_card
 COLUMNS = ("visible_start", "visible_end", "contours_start", "contours_end", "blowup", "off_table")  # per scene
 
 
@@ -139,8 +140,7 @@ def evaluate(env, act, perception, n: int, batch: int, scene_key: int = HELD_OUT
 def scenes_card(n: int, batch: int, preset: str, env, size, scene_key: int = HELD_OUT_KEY) -> dict:
     """The card.json fields that name the scenes played: report() writes them, --baselines checks them. The
     scenes' keys are split per batch (evaluate), so the number of batches names them too."""
-    return {"scenes": n, "scene_batches": -(-n // batch), "preset": preset, "episode_length": env.episode_length,
-            "render": list(size), "held_out_key": scene_key}
+    return dict(zip(SCENES_CARD, (n, -(-n // batch), preset, env.episode_length, list(size), scene_key)))
 
 
 def read_policy(rows: list[dict], name: str) -> dict:

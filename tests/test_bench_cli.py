@@ -80,3 +80,51 @@ def test_the_sb3_peer_without_its_extra_names_it(capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and err == ["sb3_peer: error: the SB3 peer needs stable_baselines3, which is not "
                                          "installed: pip install -e '.[peers]'"], err
+
+
+def _revealed_folder(path, card, policies):
+    """An objects_revealed.py output folder written by hand: card.json and one CSV row per policy and scene."""
+    import csv
+    import json
+    path.mkdir()
+    (path / "card.json").write_text(json.dumps(card))
+    with open(path / "objects_revealed.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["policy", "scene", "visible_start", "visible_end", "revealed", "contours_start", "contours_end",
+                    "blowup", "off_table"])
+        for name, (start, end) in policies.items():
+            for i, (a, b) in enumerate(zip(start, end)):
+                w.writerow([name, i, a, b, b - a, 5, 5, False, 0])
+
+
+def test_revealed_over_seeds_by_hand(tmp_path, capsys):
+    """bench/revealed_seeds.py on two hand-written seeds of three scenes: per-seed means, the mean over seeds with
+    Student's t interval (t = 12.706 at one degree of freedom), worked out by hand; other scenes are refused."""
+    import json
+    seeds = load_bench("revealed_seeds")
+    card = {"scenes": 3, "scene_batches": 1, "preset": "multi", "episode_length": 50, "render": [240, 320],
+            "held_out_key": 7}
+    start, sweep, rand = [8, 9, 9], [9, 10, 9], [8, 9, 9]  # the baselines reveal +1, +1, 0 and nothing
+    _revealed_folder(tmp_path / "s0", card, {"trained": (start, [9, 9, 11]), "random": (start, rand),
+                                             "sweep": (start, sweep)})
+    _revealed_folder(tmp_path / "s1", card, {"trained": (start, [8, 9, 10]), "random": (start, rand),
+                                             "sweep": (start, sweep)})
+    out = str(tmp_path / "seeds")
+    seeds.main([out, str(tmp_path / "s0"), str(tmp_path / "s1")])
+    s = json.load(open(out + ".json"))
+    assert s["per_seed"]["trained"] == pytest.approx([1.0, 1 / 3])
+    assert s["per_seed"]["trained - sweep"] == pytest.approx([1 / 3, -1 / 3])
+    assert s["baselines"] == pytest.approx({"random": 0.0, "sweep": 2 / 3})
+    o = s["over_seeds"]
+    assert o["trained"]["mean"] == pytest.approx(2 / 3) and o["trained - sweep"]["mean"] == pytest.approx(0.0)
+    assert o["trained"]["ci95"] == pytest.approx(12.706 * (2 / 3) / 2)  # t * sd / sqrt(2), sd = (2/3) / sqrt(2)
+    assert "| **mean** | **+0.667** [-3.569, +4.902]" in open(out + ".md").read()
+    _revealed_folder(tmp_path / "other", {**card, "held_out_key": 8}, {"trained": (start, start), "random": (start, rand)})
+    _revealed_folder(tmp_path / "drift", card, {"trained": (start, start), "random": (start, sweep)})
+    for folder, message in (("other", "played other scenes: its held_out_key is 8"),
+                            ("drift", "its random baseline differs")):
+        with pytest.raises(SystemExit) as e:
+            seeds.main([str(tmp_path / "bad"), str(tmp_path / "s0"), str(tmp_path / folder)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(err) == 1 and message in err[0], err
+    assert not list(tmp_path.glob("bad*"))
