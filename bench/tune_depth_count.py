@@ -45,6 +45,7 @@ from mjx_declutter.render import BatchRenderer, RenderConfig  # noqa: E402
 
 PROG = "tune_depth_count"
 DEFAULT = depth_count.DepthConfig()
+FIELDS = ("rise", "jump", "min_area", "cut", "colour")  # the grid's DepthConfig fields, the CSV's first columns
 
 
 def parser():
@@ -61,6 +62,11 @@ def parser():
                    help="metres of depth step that part two surfaces")
     p.add_argument("--min-area", type=cli.at_least(0.0, float), nargs="+", default=[DEFAULT.min_area, 10.0, 40.0],
                    help="px^2 at 240x320 of the smallest counted region")
+    p.add_argument("--cut", choices=depth_count.CUTS, nargs="+", default=[DEFAULT.cut],
+                   help="which side of a depth step is cut (depth_count.DepthConfig.cut)")
+    p.add_argument("--colour", type=cli.at_least(0.0, float), nargs="+", default=[],
+                   help="chromaticity steps that also part two surfaces (the RGB-D count), each tried beside "
+                   "depth alone")
     p.add_argument("--episode-length", type=cli.at_least(1), default=None, help="default: the preset's (quick 4)")
     p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
     p.add_argument("--out", required=True, help="output prefix (.csv of the grid, .json of the choice)")
@@ -69,31 +75,37 @@ def parser():
 
 def grid(a) -> list[depth_count.DepthConfig]:
     """DepthConfig's defaults, then every other config of the flags' values."""
-    out = [depth_count.DepthConfig(rise=r, jump=j, min_area=m)
-           for r, j, m in itertools.product(a.rise, a.jump, a.min_area)]
+    out = [depth_count.DepthConfig(rise=r, jump=j, min_area=m, cut=k, colour=c)
+           for r, j, m, k, c in itertools.product(a.rise, a.jump, a.min_area, a.cut, [None, *a.colour])]
     return list(dict.fromkeys([DEFAULT, *out]))
 
 
 
-def episodes(env, renderer, key, scenes: int, batch: int) -> dict[str, np.ndarray]:
+def episodes(env, renderer, key, scenes: int, batch: int, rgb: bool = False,
+             segmentation: bool = False) -> dict[str, np.ndarray]:
     """Depth at the start and at each policy's end, and visible objects, of ``scenes`` scenes from ``key`` (one
-    key per batch, objects_revealed's layout), blown-up episodes left out. One row per (scene, policy)."""
+    key per batch, objects_revealed's layout), blown-up episodes left out. One row per (scene, policy); with
+    ``rgb`` the start's and end's colour images too (rgb_start, rgb_end), with ``segmentation`` their
+    segmentations (seg_start, seg_end: int16 object indices)."""
     policies = {"sweep": rollout.sweep_policy(env), "random": rollout.random_policy(env)}
-    rows = {k: [] for k in ("scene", "policy", "depth_start", "depth_end", "visible_start", "visible_end")}
+    rows = {k: [] for k in ("scene", "policy", "depth_start", "depth_end", "visible_start", "visible_end",
+                            *(("rgb_start", "rgb_end") if rgb else ()),
+                            *(("seg_start", "seg_end") if segmentation else ()))}
     for i, k in enumerate(jax.random.split(key, -(-scenes // batch))):
         m = min(batch, scenes - i * batch)
         start = None
         for name, act in policies.items():
             s0, s1, blown = rollout.rollout(env, act, k, m, record=_blowup)
             if start is None:
-                _, seg, depth = renderer.render_rgbd(s0)
-                start = depth, renderer.visible_objects(seg)
-            _, seg, depth = renderer.render_rgbd(s1)
+                rgb0, seg0, depth0 = renderer.render_rgbd(s0)
+                start = {"depth_start": depth0, "visible_start": renderer.visible_objects(seg0),
+                         "seg_start": seg0.astype(np.int16), "rgb_start": rgb0}
+            colour, seg, depth = renderer.render_rgbd(s1)
             keep = ~np.asarray(blown).any(0)
-            for key_, value in (("scene", np.arange(m) + i * batch), ("policy", np.full(m, name)),
-                                ("depth_start", start[0]), ("depth_end", depth), ("visible_start", start[1]),
-                                ("visible_end", renderer.visible_objects(seg))):
-                rows[key_].append(np.asarray(value)[keep])
+            got = {**start, "scene": np.arange(m) + i * batch, "policy": np.full(m, name), "depth_end": depth,
+                   "visible_end": renderer.visible_objects(seg), "seg_end": seg.astype(np.int16), "rgb_end": colour}
+            for key_ in rows:
+                rows[key_].append(np.asarray(got[key_])[keep])
         print(f"{PROG}: scenes {i * batch + m} of {scenes}", file=sys.stderr, flush=True)
     return {k: np.concatenate(v) for k, v in rows.items()}
 
@@ -105,8 +117,8 @@ def choose(rhos) -> int:
 
 def score(data: dict, source: str, plane, roi, cfg) -> dict:
     """rho (with its scene-bootstrap interval), sign agreement and level error of one config's count."""
-    start = depth_count.count(source, data["depth_start"], plane, roi, cfg)
-    end = depth_count.count(source, data["depth_end"], plane, roi, cfg)
+    start = depth_count.count(source, data["depth_start"], plane, roi, cfg, data.get("rgb_start"))
+    end = depth_count.count(source, data["depth_end"], plane, roi, cfg, data.get("rgb_end"))
     revealed = data["visible_end"] - data["visible_start"]
     change = end - start
     rows = [{"scene": int(s), "change": int(c), "revealed": int(r)}
@@ -136,20 +148,19 @@ def main(argv=None):
     t0 = time.perf_counter()
     with BatchRenderer(env, RenderConfig(*size)) as renderer:
         plane, roi = depth_count.table_depth(renderer.model, renderer.camera, *size), renderer.table_roi()
-        train = episodes(env, renderer, jax.random.PRNGKey(a.seed), scenes, a.batch)
+        train = episodes(env, renderer, jax.random.PRNGKey(a.seed), scenes, a.batch, rgb=bool(a.colour))
         table = []
         for cfg in configs:
-            table.append({"rise": cfg.rise, "jump": cfg.jump, "min_area": cfg.min_area,
-                          **score(train, a.source, plane, roi, cfg)})
+            table.append({**{k: getattr(cfg, k) for k in FIELDS}, **score(train, a.source, plane, roi, cfg)})
         best = choose([r["rho"] for r in table])
         chosen = configs[best]
-        test = episodes(env, renderer, jax.random.PRNGKey(objects_revealed.HELD_OUT_KEY), heldout, a.batch)
+        test = episodes(env, renderer, jax.random.PRNGKey(objects_revealed.HELD_OUT_KEY), heldout, a.batch,
+                        rgb=chosen.colour is not None)
         held = {"default": score(test, a.source, plane, roi, configs[0]),
                 "chosen": score(test, a.source, plane, roi, chosen)}
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["rise", "jump", "min_area", "rho", "rho_lo", "rho_hi", "sign_agreement",
-                                          "level_mae"])
+        w = csv.DictWriter(f, fieldnames=[*FIELDS, "rho", "rho_lo", "rho_hi", "sign_agreement", "level_mae"])
         w.writeheader()
         for r in table:
             w.writerow({**{k: v for k, v in r.items() if k != "rho_ci95"}, "rho_lo": r["rho_ci95"][0],
@@ -161,10 +172,12 @@ def main(argv=None):
               "training": {"default": table[0], "chosen": table[best]}, "heldout": held,
               "seconds": time.perf_counter() - t0}
     out.with_suffix(".json").write_text(json.dumps(report, indent=1))
-    print(f"{'config':<34} {'rho train':>9} {'rho held-out':>12} {'95% scene bootstrap':>19} {'sign agr.':>9}")
+    print(f"{'config (rise/jump/min_area/cut)':<34} {'rho train':>9} {'rho held-out':>12} {'95% scene bootstrap':>19} "
+          f"{'sign agr.':>9}")
     for name, cfg, tr in (("default", configs[0], table[0]), ("chosen", chosen, table[best])):
         h = held[name]
-        label = f"{name} {cfg.rise:g}/{cfg.jump:g}/{cfg.min_area:g}"
+        label = (f"{name} {cfg.rise:g}/{cfg.jump:g}/{cfg.min_area:g}/{cfg.cut}"
+                 + (f"/colour {cfg.colour:g}" if cfg.colour is not None else ""))
         lo, hi = h["rho_ci95"]
         print(f"{label:<34} {tr['rho']:>9.3f} {h['rho']:>12.3f} {f'[{lo:.3f}, {hi:.3f}]':>19} "
               f"{h['sign_agreement']:>9.2f}")

@@ -13,6 +13,10 @@ segmentation, ray casts or object poses:
 - ``edges``: the depth steps and the objects' outline on the table as an edge map, counted by contours.py's
   rule (external contours inside the table-top ROI): HED's pipeline with depth edges in place of HED's.
 
+``DepthConfig.cut`` says which side of a depth step is cut away, and with ``DepthConfig.colour`` both counts
+also cut where the chromaticity of the RGB image steps between neighbouring object pixels: the RGB-D count,
+in which objects of two hues that touch at one depth part too. bench/depth_misses.py measures what each does.
+
 NOT jittable (OpenCV): it runs on the host, where the contour count runs. Depth is MuJoCo's (render.py
 ``render_rgbd``): metres along the optical axis, which tests/test_depth_count.py checks against the table
 plane of the pinhole.
@@ -28,6 +32,7 @@ from mjx_declutter import contours, scene
 from mjx_declutter.camera import REF_AREA, pinhole
 
 SOURCES = ("regions", "edges")
+CUTS = ("both", "near", "far")  # DepthConfig.cut
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,12 +44,21 @@ class DepthConfig:
     jump: float = 0.015  # metres of depth between neighbouring pixels that separate two surfaces
     min_area: float = 20.0  # px^2 at 240x320 (scaled with H*W): the smallest region or contour counted
     refit: bool = True  # fit the table plane to each image (table_seen): calibration errors, a jittered camera
+    cut: str = "both"  # which pixels of a depth step are cut: "both" sides, or only the "near" one (a sliver
+    #                    of an object peeking out from behind a nearer one keeps its pixels; the nearer loses its
+    #                    rim) or only the "far" one
+    colour: float | None = None  # chromaticity step (r, g, b over their sum) between neighbouring object pixels
+    #                              that also separates two surfaces: the RGB-D count (needs the RGB image); None:
+    #                              depth alone. Chromaticity, not brightness: one object's lit and shaded faces
+    #                              keep their hue.
 
     def validate(self) -> "DepthConfig":
-        for name in ("rise", "jump", "min_area"):
+        for name in ("rise", "jump", "min_area", *(("colour",) if self.colour is not None else ())):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"depth {name} must be finite and >= 0, got {value}")
+        if self.cut not in CUTS:
+            raise ValueError(f"depth cut must be one of {CUTS}, got {self.cut!r}")
         return self
 
 
@@ -86,28 +100,55 @@ def _batch(depth) -> tuple[np.ndarray, bool]:
     return (depth[None], True) if depth.ndim == 2 else (depth, False)
 
 
-def _parts(d: np.ndarray, plane: np.ndarray, roi: np.ndarray, cfg: DepthConfig):
+def _spread(x: np.ndarray, objects: np.ndarray, side: str = "both") -> np.ndarray:
+    """float32 (H, W): the range of ``x`` (H, W) over the object pixels of each pixel's 3x3 neighbourhood; for
+    ``side`` "near" how far the pixel's own value lies below the highest of them (the near side of a depth
+    step), for "far" how far above the lowest."""
+    k = np.ones((3, 3), np.uint8)
+    high = x if side == "far" else cv2.dilate(np.where(objects, x, -1e3).astype(np.float32), k)  # in (-1e3, 1e3)
+    low = x if side == "near" else cv2.erode(np.where(objects, x, 1e3).astype(np.float32), k)
+    return high - low
+
+
+def _parts(d: np.ndarray, plane: np.ndarray, roi: np.ndarray, cfg: DepthConfig, rgb: np.ndarray | None = None):
     """uint8 (H, W) masks of one image: the object pixels inside the ROI, and those of them at a step between two
-    surfaces (the depth range over the object pixels of their 3x3 neighbourhood exceeds ``jump``; an object's
-    outline against the table is no step, so a small object keeps its pixels)."""
+    surfaces: the depth range over the object pixels of their 3x3 neighbourhood exceeds ``jump`` (with ``cut``
+    "near" or "far", only the pixels on that side of it: one side suffices, since every such pixel 4-adjacent
+    to the other side is cut, so no 4-connected region crosses the step), or with ``colour`` the range of a
+    chromaticity channel of ``rgb`` exceeds that. An object's outline against the table is no step, so a small
+    object keeps its pixels."""
     if cfg.refit:
         plane = table_seen(d, plane, roi)
     objects = ((plane - d) > cfg.rise) & roi
-    k = np.ones((3, 3), np.uint8)
-    far = cv2.dilate(np.where(objects, d, 0.0).astype(np.float32), k)  # depths are > 0 and < 1 km
-    near = cv2.erode(np.where(objects, d, 1e3).astype(np.float32), k)
-    steps = objects & ((far - near) > cfg.jump)
+    steps = objects & (_spread(d, objects, cfg.cut) > cfg.jump)
+    if cfg.colour is not None:
+        c = np.asarray(rgb, np.float32)
+        chroma = c / np.maximum(c.sum(-1, keepdims=True), 1.0)
+        steps |= objects & (np.max([_spread(chroma[..., i], objects) for i in range(3)], 0) > cfg.colour)
     return objects.astype(np.uint8), steps.astype(np.uint8)
 
 
-def region_labels(depth, plane, roi, cfg: DepthConfig = DepthConfig()) -> list[np.ndarray]:
-    """Per image, int32 (H, W) labels of the counted regions (0: none), 1..k in no particular order."""
+def _colours(rgb, batch: np.ndarray, cfg: DepthConfig) -> list:
+    """Per depth image, its RGB image where ``cfg.colour`` reads one (uint8 (N, H, W, 3), as rendered), else None."""
+    if cfg.colour is None:
+        return [None] * len(batch)
+    if rgb is None:
+        raise ValueError("a depth count with a colour step needs the RGB images (rgb=)")
+    rgb = np.asarray(rgb).reshape(-1, *np.shape(rgb)[-3:])
+    if rgb.shape != (*batch.shape, 3):
+        raise ValueError(f"RGB images {rgb.shape} do not match the depth images {batch.shape}")
+    return list(rgb)
+
+
+def region_labels(depth, plane, roi, cfg: DepthConfig = DepthConfig(), rgb=None) -> list[np.ndarray]:
+    """Per image, int32 (H, W) labels of the counted regions (0: none), 1..k in no particular order. ``rgb``
+    (N, H, W, 3): the colour images, read where ``cfg.colour`` is set."""
     cfg.validate()
     batch, _ = _batch(depth)
     min_area = cfg.min_area * batch.shape[1] * batch.shape[2] / REF_AREA
     out = []
-    for d in batch:
-        objects, steps = _parts(d, plane, roi, cfg)
+    for d, c in zip(batch, _colours(rgb, batch, cfg)):
+        objects, steps = _parts(d, plane, roi, cfg, c)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(objects & (1 - steps), connectivity=4)
         keep = np.zeros(n, np.int32)
         big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_area) + 1
@@ -116,32 +157,33 @@ def region_labels(depth, plane, roi, cfg: DepthConfig = DepthConfig()) -> list[n
     return out
 
 
-def count_regions(depth, plane, roi, cfg: DepthConfig = DepthConfig()) -> np.ndarray:
+def count_regions(depth, plane, roi, cfg: DepthConfig = DepthConfig(), rgb=None) -> np.ndarray:
     """Depth images (N, H, W) -> int32 region counts (N,); a (H, W) image gives a 0-d count."""
-    counts = np.asarray([int(lab.max()) for lab in region_labels(depth, plane, roi, cfg)], np.int32)
+    counts = np.asarray([int(lab.max()) for lab in region_labels(depth, plane, roi, cfg, rgb)], np.int32)
     return counts[0] if np.ndim(depth) == 2 else counts
 
 
-def edge_maps(depth, plane, roi, cfg: DepthConfig = DepthConfig()) -> np.ndarray:
+def edge_maps(depth, plane, roi, cfg: DepthConfig = DepthConfig(), rgb=None) -> np.ndarray:
     """float32 (N, H, W) 0/1 maps of depth steps and the objects' outlines on the table: what contours.py counts."""
     cfg.validate()
     batch, added = _batch(depth)
     k = np.ones((3, 3), np.uint8)
     maps = np.empty(batch.shape, np.float32)
-    for i, d in enumerate(batch):
-        objects, steps = _parts(d, plane, roi, cfg)
+    for i, (d, c) in enumerate(zip(batch, _colours(rgb, batch, cfg))):
+        objects, steps = _parts(d, plane, roi, cfg, c)
         maps[i] = steps | (cv2.dilate(objects, k) - objects)  # steps, and the ring just outside each object
     return maps[0] if added else maps
 
 
-def count_edges(depth, plane, roi, cfg: DepthConfig = DepthConfig()) -> np.ndarray:
+def count_edges(depth, plane, roi, cfg: DepthConfig = DepthConfig(), rgb=None) -> np.ndarray:
     """Depth images -> int32 counts of external contours of their edge maps inside the ROI (contours.py's rule)."""
     rule = contours.ContourConfig(threshold=0.5, min_area=cfg.min_area, mode="external")
-    return contours.count_contours(edge_maps(depth, plane, roi, cfg), rule, roi)
+    return contours.count_contours(edge_maps(depth, plane, roi, cfg, rgb), rule, roi)
 
 
-def count(source: str, depth, plane, roi, cfg: DepthConfig = DepthConfig()) -> np.ndarray:
-    """The count of ``source`` (one of SOURCES) for depth images (N, H, W)."""
+def count(source: str, depth, plane, roi, cfg: DepthConfig = DepthConfig(), rgb=None) -> np.ndarray:
+    """The count of ``source`` (one of SOURCES) for depth images (N, H, W), and their RGB images where
+    ``cfg.colour`` reads them."""
     if source not in SOURCES:
         raise ValueError(f"depth count source must be one of {SOURCES}, got {source!r}")
-    return (count_regions if source == "regions" else count_edges)(depth, plane, roi, cfg)
+    return (count_regions if source == "regions" else count_edges)(depth, plane, roi, cfg, rgb)

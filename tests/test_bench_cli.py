@@ -119,7 +119,8 @@ def test_revealed_over_seeds_by_hand(tmp_path, capsys):
     assert o["trained"]["mean"] == pytest.approx(2 / 3) and o["trained - sweep"]["mean"] == pytest.approx(0.0)
     assert o["trained"]["ci95"] == pytest.approx(12.706 * (2 / 3) / 2)  # t * sd / sqrt(2), sd = (2/3) / sqrt(2)
     assert "| **mean** | **+0.667** [-3.569, +4.902]" in open(out + ".md").read()
-    _revealed_folder(tmp_path / "other", {**card, "held_out_key": 8}, {"trained": (start, start), "random": (start, rand)})
+    _revealed_folder(tmp_path / "other", {**card, "held_out_key": 8},
+                     {"trained": (start, start), "random": (start, rand)})
     _revealed_folder(tmp_path / "drift", card, {"trained": (start, start), "random": (start, sweep)})
     for folder, message in (("other", "played other scenes: its held_out_key is 8"),
                             ("drift", "its random baseline differs")):

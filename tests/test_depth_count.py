@@ -70,6 +70,51 @@ def test_hand_built_depth_images():
     assert sorted(np.unique(labels)) == [0, 1, 2] and (labels[10:25, 10:25] > 0).all()
 
 
+def test_a_near_cut_keeps_a_sliver_behind_a_nearer_box():
+    """A box 5 cm nearer hides all but a 1-px column of the box behind it. Cutting both sides of the step (the
+    default) or the far side erases the sliver; cutting the near side keeps it and still parts the two. A box on
+    a box parts under every cut."""
+    plane, behind, roi = _table()
+    behind[10:30, 10:40] = 0.95
+    behind[10:30, 11:40] = 0.90  # column 10 of the far box shows
+    stacked = plane.copy()
+    stacked[10:40, 10:50] = 0.95
+    stacked[18:30, 20:35] = 0.90
+    counts = {cut: list(depth_count.count_regions(np.stack([behind, stacked]), plane, roi,
+                                                  depth_count.DepthConfig(cut=cut)))
+              for cut in depth_count.CUTS}
+    assert counts == {"both": [1, 2], "near": [2, 2], "far": [1, 2]}
+    labels = depth_count.region_labels(behind, plane, roi, depth_count.DepthConfig(cut="near"))[0]
+    assert len(np.unique(labels[10:30, 10])) == 1 and labels[15, 10] != labels[15, 20] > 0  # the sliver is whole
+    with pytest.raises(ValueError, match="depth cut must be one of"):
+        depth_count.DepthConfig(cut="left").validate()
+
+
+def test_a_colour_step_parts_touching_objects_of_two_hues():
+    """The RGB-D count (DepthConfig.colour): two boxes touching at one depth are one depth region; a red one
+    beside a green one are two with the colour step, a box whose halves differ only in brightness (a lit and a
+    shaded face) stays one, and the count asks for the RGB images it reads."""
+    plane, touching, roi = _table()
+    touching[10:30, 10:30] = touching[10:30, 30:50] = 0.95
+    rgb = np.full((60, 80, 3), 128, np.uint8)
+    two = rgb.copy()
+    two[10:30, 10:30], two[10:30, 30:50] = (200, 40, 40), (40, 200, 40)
+    shaded = rgb.copy()
+    shaded[10:30, 10:30], shaded[10:30, 30:50] = (200, 40, 40), (100, 20, 20)
+    cut = depth_count.DepthConfig(colour=0.05)
+    images, colours = np.stack([touching] * 3), np.stack([two, shaded, rgb])
+    assert list(depth_count.count_regions(images, plane, roi)) == [1, 1, 1]
+    assert list(depth_count.count_regions(images, plane, roi, cut, colours)) == [2, 1, 1]
+    assert depth_count.count_regions(touching, plane, roi, cut, two) == 2  # one image, 0-d
+    assert list(depth_count.count("regions", images, plane, roi, cut, colours)) == [2, 1, 1]
+    with pytest.raises(ValueError, match="needs the RGB images"):
+        depth_count.count_regions(images, plane, roi, cut)
+    with pytest.raises(ValueError, match="do not match the depth images"):
+        depth_count.count_regions(images, plane, roi, cut, colours[:2])
+    with pytest.raises(ValueError, match="colour must be finite and >= 0"):
+        depth_count.DepthConfig(colour=-1.0).validate()
+
+
 def test_regions_follow_the_visible_objects(rendered):
     """On rendered multi scenes at 240x320 the region count is near the segmentation's visible objects (objects
     that touch at one depth merge, so it may fall short; 16 scenes of another key: mean |error| 0.19)."""

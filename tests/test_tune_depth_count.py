@@ -74,3 +74,69 @@ def test_quick_run_agrees_with_itself(tune, tmp_path):
     assert float(chosen["min_area"]) == report["chosen"]["min_area"]
     assert float(rows[0]["level_mae"]) == pytest.approx(report["training"]["default"]["level_mae"])
     assert set(report["heldout"]) == {"default", "chosen"}
+
+
+def test_grid_tries_each_colour_step_beside_depth_alone(tune):
+    a = tune.parser().parse_args(["--out", "x", "--rise", "0.01", "--jump", "0.015", "--min-area", "20",
+                                  "--colour", "0.05", "0.1"])
+    assert tune.grid(a) == [depth_count.DepthConfig(), depth_count.DepthConfig(colour=0.05),
+                            depth_count.DepthConfig(colour=0.1)]
+
+
+@pytest.fixture(scope="module")
+def misses():
+    return load_bench("depth_misses")
+
+
+def test_misses_attribute_a_frame_by_hand(misses):
+    """Five objects in a 20x30 frame: objects 0 and 1 share region 1 (merged), object 2 has region 2 and region 3
+    holds no object's majority (extra: object 2 cut in two), object 3 shows 3 px that no region covers (missed,
+    under min_area 5), object 4 shows 2 px (under min_pixels 3: not visible, so not missed)."""
+    seg = np.full((20, 30), -1, np.int16)
+    labels = np.zeros((20, 30), np.int32)
+    seg[0:5, 0:5], seg[0:5, 5:10] = 0, 1
+    labels[0:5, 0:10] = 1
+    seg[10:15, 0:10] = 2
+    labels[10:15, 0:7], labels[10:15, 7:10] = 2, 3
+    seg[18, 20:23] = 3
+    seg[18, 25:27] = 4
+    got = misses.attribute(labels, seg, n_objects=5, min_pixels=3, min_area=5)
+    assert got == {"visible": 4, "regions": 3, "missed": 1, "missed_small": 1, "merged": 1, "extra": 1}
+
+
+def test_misses_split_an_episode_by_hand(misses):
+    """One episode at 60x80: red and green boxes touch at one depth throughout, and a blue box appears apart
+    (visible 2 -> 3). The depth regions go 1 -> 2: the pair is one region at both ends (merged 1), so the change
+    is right and the level one short. With the colour step the pair is two regions (merged 0): 2 -> 3. An
+    episode whose frames do not change is exact too."""
+    plane = np.full((60, 80), 1.0, np.float32)
+    roi = np.ones_like(plane, bool)
+    start, end = plane.copy(), plane.copy()
+    seg0, seg1 = np.full((60, 80), -1, np.int16), np.full((60, 80), -1, np.int16)
+    start[10:30, 10:30] = start[10:30, 30:50] = 0.95  # objects 0 and 1 touch
+    seg0[10:30, 10:30], seg0[10:30, 30:50] = 0, 1
+    end[10:30, 10:30] = end[10:30, 30:50] = 0.95
+    seg1[10:30, 10:30], seg1[10:30, 30:50] = 0, 1
+    end[40:50, 60:70] = 0.95  # object 2 appears apart
+    seg1[40:50, 60:70] = 2
+    rgb = np.full((60, 80, 3), 128, np.uint8)
+    rgb[10:30, 10:30], rgb[10:30, 30:50], rgb[40:50, 60:70] = (200, 40, 40), (40, 200, 40), (40, 40, 200)
+    data = {"scene": np.array([0]), "policy": np.array(["sweep"]), "depth_start": start[None],
+            "depth_end": end[None], "seg_start": seg0[None], "seg_end": seg1[None], "rgb_start": rgb[None],
+            "rgb_end": rgb[None]}
+    plain = misses.split(data, plane, roi, depth_count.DepthConfig(), 3, 3)[0]
+    assert (plain["revealed"], plain["change"], plain["merged_start"], plain["merged_end"]) == (1, 1, 1, 1)
+    coloured = misses.split(data, plane, roi, depth_count.DepthConfig(colour=0.05), 3, 3)[0]
+    assert (coloured["regions_start"], coloured["regions_end"], coloured["merged_end"]) == (2, 3, 0)
+    hidden = {**data, "depth_end": start[None], "seg_end": seg0[None]}  # the same frames: nothing happens
+    s = misses.summarise([plain, misses.split(hidden, plane, roi, depth_count.DepthConfig(), 3, 3)[0]])
+    assert s["exact_episodes"] == 2 and s["wrong_sign_episodes"] == 0
+
+
+def test_misses_refuse_the_held_out_scenes(misses, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        misses.main(["--seed", str(0x5EED_0B5), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and err == [f"depth_misses: error: --seed {0x5EED_0B5} is objects_revealed's held-out "
+                                         "key: diagnose on other scenes"], err
+    assert not list(tmp_path.iterdir())
