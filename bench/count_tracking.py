@@ -7,7 +7,9 @@ the arm hidden (RGB, depth and segmentation), and each count source reads them:
 
 - hed@HxW: HED contours (hed_flax, contours.py's rule) at each --hed-sizes render size (Table 7.3's scales);
 - canny: Canny edges of the grey image, counted by the same rule (contours_vs_visible's baseline);
-- depth_regions, depth_edges: depth_count.py's counts of MuJoCo's depth render (a Fetch head camera is RGB-D);
+- depth_regions, depth_edges, depth_regions_fine: depth_count.py's counts of MuJoCo's depth render (a Fetch head
+  camera is RGB-D), each with its config (perception.DEPTH_SOURCES); the paired bootstrap of a depth source's rho
+  minus depth_regions' says whether it tracks better on the same episodes;
 - learned: with --counter FILE, the frozen learned counter (counter.py, trained by bench/train_counter.py on
   training scenes only) on the base render's RGB-D.
 
@@ -25,6 +27,7 @@ JSON summary and a scatter PNG per source (change against revealed, coloured by 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import sys
 import time
@@ -41,13 +44,14 @@ import objects_revealed  # noqa: E402
 from contours_vs_visible import canny_counts, spearman  # noqa: E402
 
 from mjx_declutter import checkpoint, cli, config, contours, counter, depth_count, hed_flax, rollout  # noqa: E402
+from mjx_declutter.perception import DEPTH_SOURCES  # noqa: E402
 from mjx_declutter.ddpg_her import make_policy  # noqa: E402
 from mjx_declutter.env import DeclutterEnv  # noqa: E402
 from mjx_declutter.render import BatchRenderer, RenderConfig  # noqa: E402
 
 PROG = "count_tracking"
 POLICIES = ("sweep", "random", "trained")
-BASE = ("canny", "depth_regions", "depth_edges")  # the sources read from the base-size render
+BASE = ("canny", *DEPTH_SOURCES)  # the sources read from the base-size render
 
 
 def parser():
@@ -143,8 +147,8 @@ class Sources:
             out[f"hed@{h}x{w}"] = self._timed(f"hed@{h}x{w}", contours.count_contours, prob, self.rule,
                                               self.rois[(h, w)])
         out["canny"] = self._timed("canny", canny_counts, rgb, 50, 150, self.rule, self.roi)
-        for name in ("regions", "edges"):
-            out[f"depth_{name}"] = self._timed(f"depth_{name}", depth_count.count, name, depth, self.plane, self.roi)
+        for name, (kind, cfg) in DEPTH_SOURCES.items():
+            out[name] = self._timed(name, depth_count.count, kind, depth, self.plane, self.roi, cfg, rgb)
         if self.learned:
             out["learned"] = self._timed("learned", self.learned, rgb, depth, self.plane, self.roi)
         return out
@@ -162,20 +166,22 @@ def sign_agreement(change, revealed) -> float:
     return float(np.mean(np.sign(change[moved]) == np.sign(revealed[moved]))) if moved.any() else float("nan")
 
 
-def scene_bootstrap(rows: list[dict], key: str, n_boot: int = 2000, seed: int = 0) -> list[float]:
+def scene_bootstrap(rows: list[dict], key: str, n_boot: int = 2000, seed: int = 0, minus: str | None = None
+                    ) -> list[float]:
     """95% percentile interval of Spearman's rho of ``key`` against revealed, resampling the scenes with
-    replacement and keeping each scene's episodes (one per policy) together; [nan, nan] when every resample's
-    rho is undefined (a constant count)."""
+    replacement and keeping each scene's episodes (one per policy) together; with ``minus``, of rho(key) minus
+    rho(minus) on each resample (paired: the same episodes); [nan, nan] when every resample's rho is undefined
+    (a constant count)."""
     scenes = sorted({r["scene"] for r in rows})
     by_scene = {s: [] for s in scenes}
     for r in rows:
-        by_scene[r["scene"]].append((r[key], r["revealed"]))
+        by_scene[r["scene"]].append((r[key], r["revealed"], r[minus or key]))
     pairs = [np.array(by_scene[s], float) for s in scenes]
     rng = np.random.default_rng(seed)
     rhos = []
     for _ in range(n_boot):
         xy = np.concatenate([pairs[i] for i in rng.integers(0, len(scenes), len(scenes))])
-        rhos.append(spearman(xy[:, 0], xy[:, 1]))
+        rhos.append(spearman(xy[:, 0], xy[:, 1]) - (spearman(xy[:, 2], xy[:, 1]) if minus else 0.0))
     rhos = np.array(rhos)
     rhos = rhos[np.isfinite(rhos)]
     return [float(np.percentile(rhos, 2.5)), float(np.percentile(rhos, 97.5))] if rhos.size else [np.nan] * 2
@@ -196,6 +202,8 @@ def summarise(rows: list[dict], names: list[str], seconds: dict, images: int) ->
             "sign_agreement": sign_agreement(col(ch), col("revealed")),
             "mean_change": {p: float(col(ch, p).mean()) for p in policies},
             "ms_per_image": 1e3 * seconds[name] / max(images, 1)}
+        if name in DEPTH_SOURCES and name != "depth_regions" and "depth_regions" in names:
+            out["sources"][name]["minus_depth_regions_ci95"] = scene_bootstrap(rows, ch, minus="depth_regions_change")
     out["render_ms_per_image"] = 1e3 * seconds["render"] / max(images, 1)
     return out
 
@@ -271,7 +279,8 @@ def main(argv=None):
     summary.update(device=jax.devices()[0].device_kind, scenes=a.scenes, episodes=len(rows), blowups=len(rows) -
                    len(kept), size=list(a.size), hed_sizes=[list(s) for s in hed_sizes],
                    episode_length=env.episode_length, scene_key=a.scene_key, policies=list(policies),
-                   checkpoint=a.checkpoint, epoch=a.epoch, depth_config=vars(depth_count.DepthConfig()),
+                   checkpoint=a.checkpoint, epoch=a.epoch,
+                   depth_configs={k: dataclasses.asdict(c) for k, (_, c) in DEPTH_SOURCES.items()},
                    counter=a.counter and {"file": a.counter, **learned[1]})
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
@@ -319,6 +328,11 @@ def report(kept: list[dict], summary: dict, out: Path) -> None:
               + " ".join(f"{s['spearman_per_policy'][p]:>13.3f}" for p in pols)
               + f" {s['sign_agreement']:>9.2f} " + " ".join(f"{s['mean_change'][p]:>+13.2f}" for p in pols)
               + f" {s['ms_per_image']:>9.1f}")
+    for name, s in summary["sources"].items():
+        if "minus_depth_regions_ci95" in s:
+            lo, hi = s["minus_depth_regions_ci95"]
+            d = s["spearman"] - summary["sources"]["depth_regions"]["spearman"]
+            print(f"{name} - depth_regions: rho {d:+.3f} [{lo:+.3f}, {hi:+.3f}] (paired scene bootstrap)")
     print(f"render {summary['render_ms_per_image']:.1f} ms per image (every size); {summary['blowups']} blown-up "
           f"episodes left out; wrote {out.with_suffix('.json')} and a PNG per source")
 

@@ -62,6 +62,12 @@ class DepthConfig:
         return self
 
 
+# The config bench/tune_depth_count.py chose on training scenes in session 29 (a 1 cm step, 10 px regions, the near
+# side of a step cut, so that a sliver of an object behind another keeps its pixels): held-out rho 0.705
+# [0.630, 0.776] against the defaults' 0.646 [0.563, 0.724] (bench/RESULTS.md). perception's depth_regions_fine.
+FINE = DepthConfig(jump=0.01, min_area=10.0, cut="near")
+
+
 def table_depth(model, camera: int, height: int, width: int) -> np.ndarray:
     """float32 (H, W): the depth (along the optical axis) of the table-top plane seen at each pixel's centre, inf
     where the pixel's ray never meets it. The plane, not the table: outside the top, mask with render.table_roi."""

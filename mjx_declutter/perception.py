@@ -34,9 +34,13 @@ Measure = Literal["episode", "step"]
 HedDtype = Literal["bfloat16", "float32"]
 ContourMode = Literal["external", "list", "ccomp", "tree"]  # contours.MODES
 Renderer = Literal["auto", "egl", "mjx"]  # render.RENDERERS
-CountSource = Literal["contours", "visible", "depth_regions", "depth_edges"]
+CountSource = Literal["contours", "visible", "depth_regions", "depth_edges", "depth_regions_fine"]
 CountEvery = Literal["epoch", "episode"]
-DEPTH_SOURCES = {"depth_regions": "regions", "depth_edges": "edges"}  # count_source -> depth_count source
+DEPTH_SOURCES = {  # count_source -> (depth_count source, its config)
+    "depth_regions": ("regions", depth_count.DepthConfig()), "depth_edges": ("edges", depth_count.DepthConfig()),
+    "depth_regions_fine": ("regions", depth_count.FINE)}
+if any(c.colour is not None for _, c in DEPTH_SOURCES.values()):  # the program hands its callback depth alone
+    raise AssertionError("a count source that reads colour needs the RGB images in make_device_measure's callback")
 COUNT_SOURCES = ("contours", "visible", *DEPTH_SOURCES)
 
 
@@ -57,8 +61,9 @@ class PerceptionConfig:
     perceived_episodes: int = option(1, "measured episodes per env slot per epoch, inserted into the HER buffer")
     perceive_explore: bool = option(True, "measured episodes use the training exploration (else the mean policy)")
     count_source: CountSource = option("contours", "count set_contours writes: HED contours; visible (the "
-                                       "ground-truth oracle); depth_regions or depth_edges (the depth render's "
-                                       "counts, depth_count.py)")
+                                       "ground-truth oracle); depth_regions, depth_edges or "
+                                       "depth_regions_fine (the depth render's counts, depth_count.py; fine: the "
+                                       "thresholds chosen on training scenes)")
     demo_episodes: int = option(0, "measured episodes per env slot per epoch of "
                                 "the scripted sweep, stored as demonstrations")
     count_every: CountEvery = option("epoch", "epoch: the thesis's loop measures perceived_episodes extra episodes "
@@ -176,7 +181,8 @@ class Perception:
         prob = self.edges(rgb)
         t2 = time.perf_counter()
         counts = contours.count_contours(prob, self.contour_cfg, self.roi)
-        camera = depth_count.count(depth_source, depth, self.plane, self.roi) if depth_source else None
+        camera = depth_count.count(*depth_source[:1], depth, self.plane, self.roi, depth_source[1], rgb) \
+            if depth_source else None
         t3 = time.perf_counter()
         self.seconds.update(render=t1 - t0, hed=t2 - t1, count=t3 - t2)
         visible = self.renderer.visible_objects(seg)
@@ -213,7 +219,8 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
                                                 vmap_method="expand_dims")
 
     count_contours = on_host(lambda prob: contours.count_contours(prob, p.contour_cfg, p.roi))
-    count_depth = on_host(lambda depth: depth_count.count(source, depth, p.plane, p.roi)) if source else None
+    count_depth = on_host(lambda depth: depth_count.count(source[0], depth, p.plane, p.roi, source[1])) \
+        if source else None  # depth alone: no DEPTH_SOURCES config reads colour (checked where they are listed)
 
     def measure(states):
         rgb, seg, *depth = p.renderer.render_traced(states, depth=bool(source))

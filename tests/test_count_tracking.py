@@ -55,6 +55,22 @@ def test_scene_bootstrap_by_hand(ct):
         ct.scene_bootstrap(one, "src_change", n_boot=500))
 
 
+def test_paired_bootstrap_of_two_counts_by_hand(ct):
+    """rho(a) - rho(b) on the same resampled scenes: a count against itself differs by 0 in every resample; a
+    perfect count against a reversed one by 2; against a noisy one the interval lies inside the two unpaired
+    intervals' difference, since both counts see the same scenes."""
+    rows = [{"scene": i, "revealed": i % 3, "a": 2 * (i % 3), "b": -(i % 3)} for i in range(12) for _ in range(2)]
+    assert ct.scene_bootstrap(rows, "a", minus="a") == pytest.approx([0.0, 0.0])
+    assert ct.scene_bootstrap(rows, "a", minus="b") == pytest.approx([2.0, 2.0])
+    rng = np.random.default_rng(2)
+    noisy = [{"scene": i, "revealed": int(r), "a": int(r) + int(e), "b": int(r) + int(f)}
+             for i, (r, e, f) in enumerate(zip(rng.integers(-2, 3, 60), rng.integers(-1, 2, 60),
+                                               rng.integers(-3, 4, 60)))]
+    lo, hi = ct.scene_bootstrap(noisy, "a", minus="b", n_boot=500)
+    (alo, ahi), (blo, bhi) = (ct.scene_bootstrap(noisy, k, n_boot=500) for k in ("a", "b"))
+    assert alo - bhi < lo < hi < ahi - blo and lo > 0  # the less noisy count tracks better, paired
+
+
 @pytest.mark.parametrize("name, argv, message", [
     ("count_tracking", ["--policies", "trained"], "count_tracking: error: --policies trained needs --checkpoint"),
     ("count_tracking", ["--redraw"], "count_tracking: error: --redraw needs the CSV and JSON of an earlier run"),
@@ -130,7 +146,7 @@ def test_quick_runs_agree_with_themselves(ct, tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "t.csv")))
     summary = json.loads((tmp_path / "t.json").read_text())
     assert len(rows) == 4 and set(summary["sources"]) == {"hed@60x80", "canny", "depth_regions", "depth_edges",
-                                                          "learned"}
+                                                          "depth_regions_fine", "learned"}
     for r in rows:
         assert int(r["revealed"]) == int(r["visible_end"]) - int(r["visible_start"])
         for src in summary["sources"]:

@@ -474,3 +474,18 @@ def test_every_stored_episode_carries_its_measured_counts(env, device_measure, p
     np.testing.assert_allclose(m["train/contours_start"], start.mean(), rtol=1e-6)
     np.testing.assert_allclose(m["train/revealed"], m["train/visible_end"] - m["train/visible_start"], atol=1e-6)
     assert 1 <= m["visible_start"] <= 3
+
+
+def test_the_fine_depth_count_reads_its_config_on_both_paths(env, perception, states):
+    """--count-source depth_regions_fine: the host pipeline's count is depth_count's with FINE on the same depth
+    render, and the program's callback gives the same count."""
+    from mjx_declutter import depth_count
+    from mjx_declutter.perception import make_device_measure
+    ref = perception.measure(states, count_source="depth_regions_fine")
+    _, _, depth = perception.renderer.render_rgbd(states)
+    np.testing.assert_array_equal(ref.depth_count, depth_count.count("regions", depth, perception.plane,
+                                                                     perception.roi, depth_count.FINE))
+    cfg = dataclasses.replace(PCFG, count_source="depth_regions_fine", count_every="episode")
+    count, stats = jax.jit(make_device_measure(env, cfg, perception=perception).measure)(states)
+    np.testing.assert_array_equal(count, ref.depth_count)
+    np.testing.assert_array_equal(stats["depth_regions_fine"], ref.depth_count)
