@@ -320,11 +320,12 @@ def report(kept: list[dict], summary: dict, out: Path) -> None:
         scatter(kept, name, stats, out.with_name(f"{out.name}_{name.replace('@', '_')}.png"), title)
     pols = summary["policies"]
     print("revealed per episode: " + ", ".join(f"{p} {summary['revealed'][p]:+.2f}" for p in pols))
-    print(f"{'source':<16} {'Spearman':>8} {'95% scene bootstrap':>19} " + " ".join(f"{'rho ' + p:>13}" for p in pols)
+    w = max(len(n) for n in summary["sources"])
+    print(f"{'source':<{w}} {'Spearman':>8} {'95% scene bootstrap':>19} " + " ".join(f"{'rho ' + p:>13}" for p in pols)
           + f" {'sign agr.':>9} " + " ".join(f"{'change ' + p:>13}" for p in pols) + f" {'ms/image':>9}")
     for name, s in summary["sources"].items():
         lo, hi = s["spearman_ci95"]
-        print(f"{name:<16} {s['spearman']:>8.3f} {f'[{lo:.3f}, {hi:.3f}]':>19} "
+        print(f"{name:<{w}} {s['spearman']:>8.3f} {f'[{lo:.3f}, {hi:.3f}]':>19} "
               + " ".join(f"{s['spearman_per_policy'][p]:>13.3f}" for p in pols)
               + f" {s['sign_agreement']:>9.2f} " + " ".join(f"{s['mean_change'][p]:>+13.2f}" for p in pols)
               + f" {s['ms_per_image']:>9.1f}")

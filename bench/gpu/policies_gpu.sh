@@ -2,7 +2,9 @@
 # and 25) on the card, SEEDS seeds each: per recipe, a DAgger clone of the sweep for 9 epochs, then a fine-tuning
 # stage (--init-from, Q-filter on, cloning weight 1) to epoch 18, with one count in its reward:
 #   rays:  the ray-cast oracle (--ray-count 60, no perception loop), session 11's recipe;
-#   depth: the depth-region count of the camera's depth image, every episode (--count-every episode), session 25's.
+#   depth: a depth-region count of the camera's depth image, every episode (--count-every episode), session 25's
+#          recipe; DEPTH names the count source (default depth_regions_fine, the thresholds chosen in session 29;
+#          depth_regions: session 25's).
 # Each stage is one program of the SEEDS runs (`train --seeds`; the stage's run i starts from the clone's run of the
 # same seed); the fine-tuning program compiles into the persistent cache (train --compile-only) while the clone
 # trains: session 28's call ended during that compile (169 s). Session 27 ran each seed as a process of its own:
@@ -17,7 +19,7 @@ D=$HOME/pol
 F="--preset multi --impl jax --num-envs 16 --n-cycles 5 --reward exp1 --obs-time --demo-envs 4 --bc-weight 10 \
   --action-l2 0 --no-bc-q-filter --demo-fraction 0.25 --dagger --no-progress --keep-checkpoints 1 --keep-policies 1 \
   --seed 0 --seeds ${SEEDS:-5}"
-declare -A COUNT=([rays]="--ray-count 60 --no-perceive" [depth]="--count-source depth_regions --count-every episode --renderer egl")
+declare -A COUNT=([rays]="--ray-count 60 --no-perceive" [depth]="--count-source ${DEPTH:-depth_regions_fine} --count-every episode --renderer egl")
 pipeline() {  # $1 = rays | depth: the clone program, then its fine-tuning program, compiled while the clone trains
   local c=$D/$1 T="--bc-weight 1 --bc-q-filter --epochs 18"
   python -m mjx_declutter.train $F ${COUNT[$1]} $T --compile-only --logdir $c-tune > $c-tune-compile.log 2>&1 &
