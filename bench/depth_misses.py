@@ -40,13 +40,11 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 sys.path.insert(0, str(ROOT / "bench"))
 
-import objects_revealed  # noqa: E402
 from contours_vs_visible import spearman  # noqa: E402
-from tune_depth_count import DEFAULT, episodes  # noqa: E402
+from tune_depth_count import DEFAULT, check_scenes, episodes, multi_env, scene_flags  # noqa: E402
 
-from mjx_declutter import cli, config, depth_count  # noqa: E402
+from mjx_declutter import cli, depth_count  # noqa: E402
 from mjx_declutter.camera import REF_AREA  # noqa: E402
-from mjx_declutter.env import DeclutterEnv  # noqa: E402
 from mjx_declutter.render import BatchRenderer, RenderConfig  # noqa: E402
 
 PROG = "depth_misses"
@@ -55,11 +53,7 @@ TERMS = ("missed", "merged", "extra")
 
 def parser():
     p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
-    p.add_argument("--scenes", type=cli.at_least(2), default=None, help="training scenes (default 128, quick 4)")
-    p.add_argument("--batch", type=cli.at_least(1), default=64, help="scenes rolled out at once")
-    p.add_argument("--seed", type=cli.at_least(0), default=2, help="root key of the training scenes "
-                   "(tune_depth_count's)")
-    p.add_argument("--size", type=cli.parse_size, default=None, help="render HxW (default 240x320, quick 60x80)")
+    scene_flags(p)  # tune_depth_count's training scenes
     p.add_argument("--rise", type=cli.at_least(0.0, float), default=DEFAULT.rise)
     p.add_argument("--jump", type=cli.at_least(0.0, float), default=DEFAULT.jump)
     p.add_argument("--min-area", type=cli.at_least(0.0, float), default=DEFAULT.min_area)
@@ -69,8 +63,6 @@ def parser():
                    help="chromaticity steps (the RGB-D count, depth_count.DepthConfig.colour), each split beside "
                    "depth alone on the same frames")
     p.add_argument("--panels", type=cli.at_least(0), default=4, help="worst episodes drawn in the PNG")
-    p.add_argument("--episode-length", type=cli.at_least(1), default=None, help="default: the preset's (quick 4)")
-    p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
     p.add_argument("--out", required=True, help="output prefix (.json, .csv, .png)")
     return p
 
@@ -171,17 +163,12 @@ def main(argv=None):
     scenes, size = pick(a.scenes, 4, 128), pick(a.size, (60, 80), (240, 320))
     out = Path(a.out)
     try:
-        cli.check_writable(str(out.with_suffix(".json")), "--out")
-        RenderConfig(*size).validate()
-        if a.seed == objects_revealed.HELD_OUT_KEY:
-            raise ValueError(f"--seed {a.seed} is objects_revealed's held-out key: diagnose on other scenes")
+        check_scenes(a, out, size, "diagnose")
         configs = [depth_count.DepthConfig(rise=a.rise, jump=a.jump, min_area=a.min_area, cut=k, colour=c).validate()
                    for k in a.cut for c in [None, *a.colour]]
     except ValueError as e:
         cli.fail(PROG, e)
-    length = pick(a.episode_length, 4, None)
-    env = DeclutterEnv(config.preset("multi", **({"episode_length": length} if length else {})),
-                       num_envs=min(a.batch, scenes))
+    env = multi_env(a, pick, scenes)
     t0 = time.perf_counter()
     with BatchRenderer(env, RenderConfig(*size)) as renderer:
         plane, roi = depth_count.table_depth(renderer.model, renderer.camera, *size), renderer.table_roi()

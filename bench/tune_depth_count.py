@@ -48,14 +48,36 @@ DEFAULT = depth_count.DepthConfig()
 FIELDS = ("rise", "jump", "min_area", "cut", "colour")  # the grid's DepthConfig fields, the CSV's first columns
 
 
-def parser():
-    p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
-    p.add_argument("--source", choices=depth_count.SOURCES, default="regions", help="the depth count to tune")
+def scene_flags(p) -> None:
+    """The training scenes' flags, which bench/depth_misses.py shares."""
     p.add_argument("--scenes", type=cli.at_least(2), default=None, help="training scenes (default 128, quick 4)")
-    p.add_argument("--heldout", type=cli.at_least(2), default=None, help="held-out scenes (default 256, quick 4)")
     p.add_argument("--batch", type=cli.at_least(1), default=64, help="scenes rolled out at once")
     p.add_argument("--seed", type=cli.at_least(0), default=2, help="root key of the training scenes")
     p.add_argument("--size", type=cli.parse_size, default=None, help="render HxW (default 240x320, quick 60x80)")
+    p.add_argument("--episode-length", type=cli.at_least(1), default=None, help="default: the preset's (quick 4)")
+    p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
+
+
+def check_scenes(a, out: Path, size, verb: str) -> None:
+    """ValueError unless --out can be written, the render size is valid and --seed is not the held-out key."""
+    cli.check_writable(str(out.with_suffix(".json")), "--out")
+    RenderConfig(*size).validate()
+    if a.seed == objects_revealed.HELD_OUT_KEY:
+        raise ValueError(f"--seed {a.seed} is objects_revealed's held-out key: {verb} on other scenes")
+
+
+def multi_env(a, pick, n: int) -> DeclutterEnv:
+    """The `multi` env of the scenes, --batch of them at once (at most n)."""
+    length = pick(a.episode_length, 4, None)
+    return DeclutterEnv(config.preset("multi", **({"episode_length": length} if length else {})),
+                        num_envs=min(a.batch, n))
+
+
+def parser():
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
+    p.add_argument("--source", choices=depth_count.SOURCES, default="regions", help="the depth count to tune")
+    scene_flags(p)
+    p.add_argument("--heldout", type=cli.at_least(2), default=None, help="held-out scenes (default 256, quick 4)")
     p.add_argument("--rise", type=cli.at_least(0.0, float), nargs="+", default=[DEFAULT.rise, 0.005, 0.02],
                    help="metres above the table plane for an object pixel")
     p.add_argument("--jump", type=cli.at_least(0.0, float), nargs="+", default=[DEFAULT.jump, 0.01, 0.02, 0.03],
@@ -67,8 +89,6 @@ def parser():
     p.add_argument("--colour", type=cli.at_least(0.0, float), nargs="+", default=[],
                    help="chromaticity steps that also part two surfaces (the RGB-D count), each tried beside "
                    "depth alone")
-    p.add_argument("--episode-length", type=cli.at_least(1), default=None, help="default: the preset's (quick 4)")
-    p.add_argument("--quick", action="store_true", help="toy size on CPU (smoke test)")
     p.add_argument("--out", required=True, help="output prefix (.csv of the grid, .json of the choice)")
     return p
 
@@ -135,16 +155,11 @@ def main(argv=None):
     scenes, heldout, size = pick(a.scenes, 4, 128), pick(a.heldout, 4, 256), pick(a.size, (60, 80), (240, 320))
     out = Path(a.out)
     try:
-        cli.check_writable(str(out.with_suffix(".json")), "--out")
-        RenderConfig(*size).validate()
-        if a.seed == objects_revealed.HELD_OUT_KEY:
-            raise ValueError(f"--seed {a.seed} is objects_revealed's held-out key: choose on other scenes")
+        check_scenes(a, out, size, "choose")
         configs = [c.validate() for c in grid(a)]
     except ValueError as e:
         cli.fail(PROG, e)
-    length = pick(a.episode_length, 4, None)
-    env = DeclutterEnv(config.preset("multi", **({"episode_length": length} if length else {})),
-                       num_envs=min(a.batch, max(scenes, heldout)))
+    env = multi_env(a, pick, max(scenes, heldout))
     t0 = time.perf_counter()
     with BatchRenderer(env, RenderConfig(*size)) as renderer:
         plane, roi = depth_count.table_depth(renderer.model, renderer.camera, *size), renderer.table_roi()
