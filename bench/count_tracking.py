@@ -44,7 +44,7 @@ import objects_revealed  # noqa: E402
 from contours_vs_visible import canny_counts, spearman  # noqa: E402
 
 from mjx_declutter import checkpoint, cli, config, contours, counter, depth_count, hed_flax, rollout  # noqa: E402
-from mjx_declutter.perception import DEPTH_SOURCES  # noqa: E402
+from mjx_declutter.perception import DEPTH_SOURCES, count_depth  # noqa: E402
 from mjx_declutter.ddpg_her import make_policy  # noqa: E402
 from mjx_declutter.env import DeclutterEnv  # noqa: E402
 from mjx_declutter.render import BatchRenderer, RenderConfig  # noqa: E402
@@ -147,8 +147,8 @@ class Sources:
             out[f"hed@{h}x{w}"] = self._timed(f"hed@{h}x{w}", contours.count_contours, prob, self.rule,
                                               self.rois[(h, w)])
         out["canny"] = self._timed("canny", canny_counts, rgb, 50, 150, self.rule, self.roi)
-        for name, (kind, cfg) in DEPTH_SOURCES.items():
-            out[name] = self._timed(name, depth_count.count, kind, depth, self.plane, self.roi, cfg, rgb)
+        for name in DEPTH_SOURCES:
+            out[name] = self._timed(name, count_depth, name, depth, self.plane, self.roi, rgb)
         if self.learned:
             out["learned"] = self._timed("learned", self.learned, rgb, depth, self.plane, self.roi)
         return out

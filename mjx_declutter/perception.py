@@ -44,6 +44,12 @@ if any(c.colour is not None for _, c in DEPTH_SOURCES.values()):  # the program 
 COUNT_SOURCES = ("contours", "visible", *DEPTH_SOURCES)
 
 
+def count_depth(count_source: str, depth, plane, roi, rgb=None) -> np.ndarray:
+    """The count of one of DEPTH_SOURCES for depth images (N, H, W): depth_count's count with that source's config."""
+    kind, cfg = DEPTH_SOURCES[count_source]
+    return depth_count.count(kind, depth, plane, roi, cfg, rgb)
+
+
 @dataclasses.dataclass(frozen=True)
 class PerceptionConfig:
     """The perception loop of the declutter task; train.py builds the CLI from these fields."""
@@ -173,7 +179,7 @@ class Perception:
     def measure(self, states, keep_images: bool = False, count_source: CountSource = "contours") -> Measurement:
         """Counts and ground-truth visibility for a batch of env states (leading axis N); a depth ``count_source``
         also renders depth and counts it (Measurement.depth_count)."""
-        depth_source = DEPTH_SOURCES.get(count_source)
+        depth_source = count_source in DEPTH_SOURCES
         t0 = time.perf_counter()
         rgb, seg, depth = (self.renderer.render_rgbd(states) if depth_source else
                            (*self.renderer.render(states), None))
@@ -181,8 +187,7 @@ class Perception:
         prob = self.edges(rgb)
         t2 = time.perf_counter()
         counts = contours.count_contours(prob, self.contour_cfg, self.roi)
-        camera = depth_count.count(*depth_source[:1], depth, self.plane, self.roi, depth_source[1], rgb) \
-            if depth_source else None
+        camera = count_depth(count_source, depth, self.plane, self.roi, rgb) if depth_source else None
         t3 = time.perf_counter()
         self.seconds.update(render=t1 - t0, hed=t2 - t1, count=t3 - t2)
         visible = self.renderer.visible_objects(seg)
@@ -207,7 +212,7 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
     """The device-side twin of ``Perception.measure`` (the reference, tests/test_perception.py checks they agree)."""
     p = perception or Perception(env, cfg, params)
     workers = concurrent.futures.ThreadPoolExecutor(os.cpu_count() or 1)  # OpenCV releases the GIL
-    source = DEPTH_SOURCES.get(cfg.count_source)
+    source = cfg.count_source in DEPTH_SOURCES
 
     def on_host(count):  # count(images) -> (n,) over the images' leading axes, spread over the host's cores
         def run(images):
@@ -219,7 +224,7 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
                                                 vmap_method="expand_dims")
 
     count_contours = on_host(lambda prob: contours.count_contours(prob, p.contour_cfg, p.roi))
-    count_depth = on_host(lambda depth: depth_count.count(source[0], depth, p.plane, p.roi, source[1])) \
+    count_source_depth = on_host(lambda depth: count_depth(cfg.count_source, depth, p.plane, p.roi)) \
         if source else None  # depth alone: no DEPTH_SOURCES config reads colour (checked where they are listed)
 
     def measure(states):
@@ -227,7 +232,7 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
         prob = _chunked(p.hed, rgb, cfg.hed_batch)
         stats = {"contours": count_contours(prob), "visible": p.renderer.visible_traced(seg)}
         if source:
-            stats[cfg.count_source] = count_depth(depth[0])
+            stats[cfg.count_source] = count_source_depth(depth[0])
         return stats.get(cfg.count_source, stats["contours"]), stats
 
     return DeviceMeasure(measure, p)
