@@ -4,7 +4,7 @@ The device machine has no network, and one call may carry at most 64 MiB. The fl
 beside nothing else, so it took a staging call of its own, and a call after it on the same warm machine.
 Under `hed_dtype="bfloat16"` (the default, `PerceptionConfig`) `make_hed_fn` rounds the backbone convolutions
 to bfloat16 anyway, so their bfloat16 bits are all the network uses: this packs those bits (uint16) and the
-float32 side outputs into a 30 MB archive that travels with the wheels in one call. `unpack` writes them
+float32 side outputs into a 23 MB archive that travels with the wheels in one call. `unpack` writes them
 back as the usual float32 cache, so a bfloat16 HED built from it equals one built from the full weights, bit
 for bit (tests/test_hed.py). A float32 HED built from it is not exact: `meta/rounded` marks such a cache, and
 `hed_flax.load_params` says so when it loads one.
@@ -37,7 +37,7 @@ def pack(params: dict, path: Path) -> Path:
         for k, v in layer.items():
             flat[f"{name}/{k}"] = v.astype(ml_dtypes.bfloat16).view(np.uint16) if rounded(name) else v
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, **flat)
+    np.savez_compressed(path, **flat)  # 23 MB: the carry beside the wheels and the tracked tree stays under 64 MiB
     return path
 
 
