@@ -3,15 +3,19 @@
 Scenes: `multi` scenes from PRNGKey(--seed) (never objects_revealed's held-out key), each played by the scripted
 sweep and by a uniformly random policy; the start and every --every-th step are rendered from the scene camera with
 the arm hidden (RGB, depth, segmentation at --size). Labels: the segmentation's visible objects (render.py's
-rule). A tenth of the scenes (whole episodes) is kept apart to validate; the script prints the validation error
+rule). On `multi` alone 89% of the frames show 9 objects, and a counter fitted to them learns that constant
+(bench/RESULTS.md, "Camera-only counts"); --levels N ... trains on contours_vs_visible's clutter levels instead
+(N objects on the table, stacks and hidden objects as there), --episodes episodes per policy of each level. A tenth of the scenes (whole episodes) is kept apart to validate; the script prints the validation error
 and writes the counter (.npz) and a JSON report beside it. bench/count_tracking.py --counter FILE then reads it as
 the `learned` count source on the held-out scenes.
 
     python bench/train_counter.py --out docs/results/counter/counter.npz     # 512 episodes, 120x160 inputs
+    python bench/train_counter.py --levels 3 6 9 12 18 24 --episodes 64 --out /tmp/counter/levels.npz
     python bench/train_counter.py --quick --out /tmp/counter.npz             # a smoke run
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -25,14 +29,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mjx_declutter import cli, config, counter, depth_count, rollout  # noqa: E402
 from mjx_declutter.env import DeclutterEnv  # noqa: E402
 from mjx_declutter.render import BatchRenderer, RenderConfig, written  # noqa: E402
+from contours_vs_visible import level_config  # noqa: E402  (bench/ is on the path: this script's folder)
 
 PROG = "train_counter"
 
 
 def parser():
     p = cli.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
-    p.add_argument("--episodes", type=cli.at_least(2), default=None, help="episodes per policy (default 256, "
-                   "quick 4)")
+    p.add_argument("--episodes", type=cli.at_least(2), default=None, help="episodes per policy (and per level; "
+                   "default 256, quick 4)")
+    p.add_argument("--levels", nargs="+", type=cli.at_least(1), default=None, metavar="N",
+                   help="clutter levels, objects on the table (contours_vs_visible's scenes; default: `multi` only)")
     p.add_argument("--batch", type=cli.at_least(1), default=64, help="scenes rolled out at once")
     p.add_argument("--every", type=cli.at_least(1), default=10, help="render every this many steps (and the start)")
     p.add_argument("--size", type=cli.parse_size, default=(240, 320), help="render HxW (count_tracking's base)")
@@ -63,6 +70,24 @@ def frames(env, policies, renderer, key, n: int, every: int):
     return np.concatenate(rgb), np.concatenate(depth), np.concatenate(visible), np.concatenate(episode)
 
 
+def level_frames(env, root, n: int, a, size, first: int, label) -> list:
+    """(inputs, visible, episode) of n episodes per policy on ``env``'s scenes from ``root``, in batches; episode
+    indices from ``first``."""
+    parts = []
+    policies = (rollout.sweep_policy(env), rollout.random_policy(env))  # made once: one compiled rollout each
+    with BatchRenderer(env, RenderConfig(*a.size)) as renderer:
+        plane, roi = depth_count.table_depth(renderer.model, renderer.camera, *a.size), renderer.table_roi()
+        keys = jax.random.split(root, -(-n // a.batch))
+        for i, key in enumerate(keys):
+            m = min(a.batch, n - i * a.batch)
+            rgb, dep, vis, ep = frames(env, policies, renderer, key, m, a.every)
+            parts.append((counter.inputs(rgb, dep, plane, roi, size), vis, ep + first + len(policies) * i * a.batch))
+            where = "" if label is None else f"level {label}: "
+            print(f"{PROG}: {where}scenes {i + 1} of {len(keys)}: {len(vis)} frames, visible {vis.min()}-"
+                  f"{vis.max()}", file=sys.stderr, flush=True)
+    return parts
+
+
 def main(argv=None):
     a = parser().parse_args(argv)
     pick = cli.sizer(a.quick)
@@ -76,27 +101,26 @@ def main(argv=None):
     except ValueError as e:
         cli.fail(PROG, e)
     length = pick(a.episode_length, 4, None)
-    env = DeclutterEnv(config.preset("multi", **({"episode_length": length} if length else {})),
-                       num_envs=min(a.batch, n))
+    over = {"episode_length": length} if length else {}
+    try:
+        scenes = [(None, config.preset("multi", **over))] if a.levels is None else [
+            (k, dataclasses.replace(level_config(k), **over).validate()) for k in a.levels]
+    except ValueError as e:
+        cli.fail(PROG, f"--levels: {e}")
     t0 = time.perf_counter()
     parts = []
-    policies = (rollout.sweep_policy(env), rollout.random_policy(env))  # made once: one compiled rollout each
-    with BatchRenderer(env, RenderConfig(*a.size)) as renderer:
-        plane, roi = depth_count.table_depth(renderer.model, renderer.camera, *a.size), renderer.table_roi()
-        keys = jax.random.split(jax.random.PRNGKey(a.seed), -(-n // a.batch))
-        for i, key in enumerate(keys):
-            m = min(a.batch, n - i * a.batch)
-            rgb, dep, vis, ep = frames(env, policies, renderer, key, m, a.every)
-            parts.append((counter.inputs(rgb, dep, plane, roi, size), vis, ep + len(policies) * i * a.batch))
-            print(f"{PROG}: scenes {i + 1} of {len(keys)}: {len(vis)} frames", file=sys.stderr, flush=True)
+    for k, cfg in scenes:  # one env (shapes) per level; `multi` alone keeps PRNGKey(seed)'s scenes of old
+        root = jax.random.PRNGKey(a.seed) if k is None else jax.random.fold_in(jax.random.PRNGKey(a.seed), k)
+        parts += level_frames(DeclutterEnv(cfg, num_envs=min(a.batch, n)), root, n, a, size,
+                              first=len(parts) and max(p[2].max() for p in parts) + 1, label=k)
     x, y, ep = (np.concatenate(v) for v in zip(*parts))
     data_s = time.perf_counter() - t0
     held = np.random.default_rng(a.seed).random(ep.max() + 1) < 0.1  # whole episodes kept apart
     held[ep[0]] = False  # at least one episode to train on
     val, train = held[ep], ~held[ep]
     card = {"size": list(size), "channels": [16, 32, 64, 64], "hidden": 64, "render": list(a.size),
-            "seed": a.seed, "episodes": 2 * n, "frames": int(train.sum()), "every": a.every,
-            "episode_length": env.episode_length}
+            "seed": a.seed, "episodes": int(ep.max() + 1), "frames": int(train.sum()), "every": a.every,
+            "episode_length": cfg.episode_length, "levels": a.levels}
     t1 = time.perf_counter()
     params = counter.fit(x[train], y[train], card, steps, seed=a.seed,
                          log=lambda s, loss: print(f"{PROG}: step {s} of {steps}: loss {loss:.3f}",
@@ -110,7 +134,8 @@ def main(argv=None):
     report = {**card, "device": jax.devices()[0].device_kind, "steps": steps, "data_s": data_s, "fit_s": fit_s,
               "validation_frames": int(val.sum()), "validation_mae": mae(val), "validation_exact": exact,
               "train_mae": mae(train), "constant": mode, "constant_validation_mae": constant,
-              "label_mean": float(y.mean()), "label_std": float(y.std())}
+              "label_mean": float(y.mean()), "label_std": float(y.std()),
+              "label_range": [int(y.min()), int(y.max())]}
     counter.save(str(out), params, card)
     out.with_suffix(".json").write_text(json.dumps(report, indent=1))
     print(f"{PROG}: {len(y)} frames ({data_s:.0f} s), fitted in {fit_s:.0f} s; MAE train {report['train_mae']}, "

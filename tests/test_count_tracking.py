@@ -136,6 +136,18 @@ def test_inputs_carry_rgb_and_the_rise():
 
 
 @pytest.mark.slow
+def test_train_counter_levels_label_the_levels_scenes(tmp_path):
+    """--levels 3: every frame comes from a 3-object scene, so no label exceeds 3 (`multi`'s frames show about 9),
+    and the counter's card names the level."""
+    load_bench("train_counter").main(["--quick", "--levels", "3", "--episodes", "2", "--steps", "5",
+                                      "--out", str(tmp_path / "c.npz")])
+    report = json.loads((tmp_path / "c.json").read_text())
+    assert report["levels"] == [3] and report["episodes"] == 4
+    assert 1 <= report["label_range"][0] <= report["label_range"][1] <= 3
+    assert counter.load(str(tmp_path / "c.npz"))[1]["levels"] == [3]
+
+
+@pytest.mark.slow
 def test_quick_runs_agree_with_themselves(ct, tmp_path):
     """train_counter --quick writes a counter that count_tracking --quick reads as 'learned'; every change in the
     CSV is end − start, and the JSON's Spearman is the CSV's."""
