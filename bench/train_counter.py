@@ -113,6 +113,7 @@ def main(argv=None):
         root = jax.random.PRNGKey(a.seed) if k is None else jax.random.fold_in(jax.random.PRNGKey(a.seed), k)
         parts += level_frames(DeclutterEnv(cfg, num_envs=min(a.batch, n)), root, n, a, size,
                               first=len(parts) and max(p[2].max() for p in parts) + 1, label=k)
+        jax.clear_caches()  # each level's compiled rollouts: seven levels' worth ran LLVM out of memory at 24 GiB
     x, y, ep = (np.concatenate(v) for v in zip(*parts))
     data_s = time.perf_counter() - t0
     held = np.random.default_rng(a.seed).random(ep.max() + 1) < 0.1  # whole episodes kept apart
