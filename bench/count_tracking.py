@@ -2,7 +2,9 @@
 
 On `--scenes` held-out `multi` scenes (experiments/objects_revealed.py's held-out key and batches, so the same
 scenes as its table), each policy plays one episode per scene: the scripted sweep, a uniformly random policy and,
-with --checkpoint, a trained one. The start and the end of every episode are rendered from the scene camera with
+with --checkpoint DIR or --pretrained NAME, a trained one, whose episodes begin with the count it trained on
+(checkpoint.measured_count) as objects_revealed's do (the CSV's seen_start: the count in the policy's first
+observation, empty where none was measured). The start and the end of every episode are rendered from the scene camera with
 the arm hidden (RGB, depth and segmentation), and each count source reads them:
 
 - hed@HxW: HED contours (hed_flax, contours.py's rule) at each --hed-sizes render size (Table 7.3's scales);
@@ -43,7 +45,8 @@ sys.path.insert(0, str(ROOT / "experiments"))  # objects_revealed: the held-out 
 import objects_revealed  # noqa: E402
 from contours_vs_visible import canny_counts, spearman  # noqa: E402
 
-from mjx_declutter import checkpoint, cli, config, contours, counter, depth_count, hed_flax, rollout  # noqa: E402
+from mjx_declutter import (checkpoint, cli, config, contours, counter, depth_count, hed_flax, pretrained,  # noqa: E402
+                           rollout)
 from mjx_declutter.perception import DEPTH_SOURCES, count_depth  # noqa: E402
 from mjx_declutter.ddpg_her import make_policy  # noqa: E402
 from mjx_declutter.env import DeclutterEnv  # noqa: E402
@@ -62,6 +65,7 @@ def parser():
                    help="policies to play (default sweep random, and trained with --checkpoint)")
     p.add_argument("--checkpoint", metavar="DIR", help="logdir of a trained declutter run (the trained policy)")
     p.add_argument("--epoch", type=cli.at_least(1), default=None, help="the checkpoint's epoch (default: newest)")
+    pretrained.add_flag(p)
     p.add_argument("--size", type=cli.parse_size, default=None,
                    help="the base render, HxW (default 240x320, quick 60x80): segmentation, depth and the base sources")
     p.add_argument("--hed-sizes", type=cli.parse_size, nargs="+", default=None,
@@ -84,9 +88,14 @@ def _policies(a, env_kwargs):
     if "trained" in names and not a.checkpoint:
         raise ValueError("--policies trained needs --checkpoint DIR")
     kwargs = dict(env_kwargs)
+    a.start_count = None
     if a.checkpoint:
         trained_env, train_cfg, ts, a.epoch = checkpoint.load_checkpoint(a.checkpoint, a.epoch)
         kwargs.update({k: getattr(trained_env.cfg, k) for k in objects_revealed.POLICY_VIEW})
+        a.start_count = checkpoint.measured_count(a.checkpoint, a.epoch)  # what its episodes began with
+        if a.start_count not in (None, "visible", *DEPTH_SOURCES):
+            raise ValueError(f"the checkpoint's policy began its episodes with the {a.start_count!r} count, which "
+                             "this bench does not give its start: measure it with experiments/objects_revealed.py")
     n = min(a.batch, a.scenes)
     env = DeclutterEnv(config.preset("multi", **kwargs), num_envs=n)
     blind = DeclutterEnv(config.preset("multi", **{**kwargs, "ray_count": 0}), num_envs=n) if env.cfg.ray_count \
@@ -244,6 +253,7 @@ def main(argv=None):
         for size in (a.size, *hed_sizes):
             RenderConfig(*size).validate()
         learned = counter.load(a.counter) if a.counter else None
+        pretrained.checkpoint_of(a)
         length = pick(a.episode_length, 4, None)
         policies, env = _policies(a, {"episode_length": length} if length else {})
         params = hed_flax.load_params()
@@ -258,13 +268,23 @@ def main(argv=None):
             start = None  # every policy starts from the batch's same scenes: measured once
             for name, (penv, act) in policies.items():
                 t0 = time.perf_counter()
-                s0, s1, blown = rollout.rollout(penv, act, key, m, record=_blowup)
-                start = sources(s0) if start is None else start
+                seen = {}  # a trained policy's start count, as objects_revealed gives it: its counts are the start's
+
+                def seed(s, seen=seen):
+                    seen["start"] = sources(s)
+                    return seen["start"][a.start_count]
+
+                s0, s1, blown = rollout.rollout(penv, act, key, m, record=_blowup, start_count=seed if (
+                    name == "trained" and a.start_count) else None)
+                start = start or seen.get("start") or sources(s0)
                 end = sources(s1)
                 blown = np.asarray(blown).any(0)
+                seen_start = np.where(np.asarray(s0.info["contours_measured"]), np.asarray(s0.info["contours"]),
+                                      np.nan)
                 for j in range(m):
                     row = {"policy": name, "scene": i * a.batch + j, "blowup": bool(blown[j]),
-                           "visible_start": int(start["visible"][j]), "visible_end": int(end["visible"][j])}
+                           "visible_start": int(start["visible"][j]), "visible_end": int(end["visible"][j]),
+                           "seen_start": "" if np.isnan(seen_start[j]) else int(seen_start[j])}  # in its obs
                     row["revealed"] = row["visible_end"] - row["visible_start"]
                     for src in sources.names:
                         row[f"{src}_start"], row[f"{src}_end"] = int(start[src][j]), int(end[src][j])

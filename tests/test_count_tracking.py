@@ -136,6 +136,24 @@ def test_inputs_carry_rgb_and_the_rise():
 
 
 @pytest.mark.slow
+def test_a_shipped_policy_plays_as_objects_revealed_plays_it(ct, tmp_path, monkeypatch):
+    """--pretrained declutter-camera: its episodes begin with the depth-region count it trained on, as in
+    objects_revealed, an independent bench: the same two scenes end with the same visible objects and contours."""
+    monkeypatch.chdir(tmp_path)
+    ct.objects_revealed.main(["--quick", "--pretrained", "declutter-camera", "--policies", "trained", "--scenes", "2"])
+    want = list(csv.DictReader(open(tmp_path / "objects_revealed-declutter-camera" / "objects_revealed.csv")))
+    ct.main(["--quick", "--pretrained", "declutter-camera", "--policies", "trained", "--scenes", "2",
+             "--out", str(tmp_path / "t")])
+    got = list(csv.DictReader(open(tmp_path / "t.csv")))
+    assert [r["policy"] for r in got] == ["trained", "trained"]
+    assert [int(r["seen_start"]) for r in got] == [int(r["depth_regions_start"]) for r in got]  # in its first obs
+    for w, g in zip(want, got, strict=True):
+        assert (int(g["visible_start"]), int(g["visible_end"])) == (int(w["visible_start"]), int(w["visible_end"]))
+        assert (int(g["hed@60x80_start"]), int(g["hed@60x80_end"])) == (int(w["contours_start"]),
+                                                                       int(w["contours_end"]))
+
+
+@pytest.mark.slow
 def test_train_counter_levels_label_the_levels_scenes(tmp_path):
     """--levels 3: every frame comes from a 3-object scene, so no label exceeds 3 (`multi`'s frames show about 9),
     and the counter's card names the level."""
