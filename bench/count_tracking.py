@@ -324,7 +324,7 @@ def redraw(out: Path) -> None:
         r["blowup"] = r["blowup"] == "True"
         for k in r:
             if k not in ("policy", "blowup"):
-                r[k] = int(r[k])
+                r[k] = int(r[k]) if r[k] != "" else None  # seen_start: empty where nothing was measured
     kept = [r for r in rows if not r["blowup"]]
     names = list(old["sources"])
     per = {n: old["sources"][n]["ms_per_image"] for n in names} | {"render": old["render_ms_per_image"]}
