@@ -4,8 +4,8 @@ On `--scenes` held-out `multi` scenes (experiments/objects_revealed.py's held-ou
 scenes as its table), each policy plays one episode per scene: the scripted sweep, a uniformly random policy and,
 with --checkpoint DIR or --pretrained NAME, a trained one, whose episodes begin with the count it trained on
 (checkpoint.measured_count) as objects_revealed's do (the CSV's seen_start: the count in the policy's first
-observation, empty where none was measured). The start and the end of every episode are rendered from the scene camera with
-the arm hidden (RGB, depth and segmentation), and each count source reads them:
+observation, empty where none was measured). The start and the end of every episode are rendered from the scene
+camera with the arm hidden (RGB, depth and segmentation), and each count source reads them:
 
 - hed@HxW: HED contours (hed_flax, contours.py's rule) at each --hed-sizes render size (Table 7.3's scales);
 - canny: Canny edges of the grey image, counted by the same rule (contours_vs_visible's baseline);

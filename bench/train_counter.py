@@ -5,8 +5,9 @@ sweep and by a uniformly random policy; the start and every --every-th step are 
 the arm hidden (RGB, depth, segmentation at --size). Labels: the segmentation's visible objects (render.py's
 rule). On `multi` alone 89% of the frames show 9 objects, and a counter fitted to them learns that constant
 (bench/RESULTS.md, "Camera-only counts"); --levels N ... trains on contours_vs_visible's clutter levels instead
-(N objects on the table, stacks and hidden objects as there), --episodes episodes per policy of each level. A tenth of the scenes (whole episodes) is kept apart to validate; the script prints the validation error
-and writes the counter (.npz) and a JSON report beside it. bench/count_tracking.py --counter FILE then reads it as
+(N objects on the table, stacks and hidden objects as there), --episodes episodes per policy of each level. A
+tenth of the scenes (whole episodes) is kept apart to validate; the script prints the validation error and
+writes the counter (.npz) and a JSON report beside it. bench/count_tracking.py --counter FILE then reads it as
 the `learned` count source on the held-out scenes.
 
     python bench/train_counter.py --out docs/results/counter/counter.npz     # 512 episodes, 120x160 inputs
