@@ -113,7 +113,7 @@ def main(argv=None):
     for k, cfg in scenes:  # one env (shapes) per level; `multi` alone keeps PRNGKey(seed)'s scenes of old
         root = jax.random.PRNGKey(a.seed) if k is None else jax.random.fold_in(jax.random.PRNGKey(a.seed), k)
         parts += level_frames(DeclutterEnv(cfg, num_envs=min(a.batch, n)), root, n, a, size,
-                              first=len(parts) and max(p[2].max() for p in parts) + 1, label=k)
+                              first=int(parts[-1][2].max()) + 1 if parts else 0, label=k)
         jax.clear_caches()  # each level's compiled rollouts: seven levels' worth ran LLVM out of memory at 24 GiB
     x, y, ep = (np.concatenate(v) for v in zip(*parts))
     data_s = time.perf_counter() - t0
@@ -122,7 +122,7 @@ def main(argv=None):
     val, train = held[ep], ~held[ep]
     card = {"size": list(size), "channels": [16, 32, 64, 64], "hidden": 64, "render": list(a.size),
             "seed": a.seed, "episodes": int(ep.max() + 1), "frames": int(train.sum()), "every": a.every,
-            "episode_length": cfg.episode_length, "levels": a.levels}
+            "episode_length": scenes[0][1].episode_length, "levels": a.levels}
     t1 = time.perf_counter()
     params = counter.fit(x[train], y[train], card, steps, seed=a.seed,
                          log=lambda s, loss: print(f"{PROG}: step {s} of {steps}: loss {loss:.3f}",

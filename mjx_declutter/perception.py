@@ -212,7 +212,7 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
     """The device-side twin of ``Perception.measure`` (the reference, tests/test_perception.py checks they agree)."""
     p = perception or Perception(env, cfg, params)
     workers = concurrent.futures.ThreadPoolExecutor(os.cpu_count() or 1)  # OpenCV releases the GIL
-    source = cfg.count_source in DEPTH_SOURCES
+    depth_source = cfg.count_source in DEPTH_SOURCES
 
     def on_host(count):  # count(images) -> (n,) over the images' leading axes, spread over the host's cores
         def run(images):
@@ -225,13 +225,13 @@ def make_device_measure(env, cfg: PerceptionConfig = PerceptionConfig(), params=
 
     count_contours = on_host(lambda prob: contours.count_contours(prob, p.contour_cfg, p.roi))
     count_source_depth = on_host(lambda depth: count_depth(cfg.count_source, depth, p.plane, p.roi)) \
-        if source else None  # depth alone: no DEPTH_SOURCES config reads colour (checked where they are listed)
+        if depth_source else None  # depth alone: no DEPTH_SOURCES config reads colour (checked where they are listed)
 
     def measure(states):
-        rgb, seg, *depth = p.renderer.render_traced(states, depth=bool(source))
+        rgb, seg, *depth = p.renderer.render_traced(states, depth=depth_source)
         prob = _chunked(p.hed, rgb, cfg.hed_batch)
         stats = {"contours": count_contours(prob), "visible": p.renderer.visible_traced(seg)}
-        if source:
+        if depth_source:
             stats[cfg.count_source] = count_source_depth(depth[0])
         return stats.get(cfg.count_source, stats["contours"]), stats
 
